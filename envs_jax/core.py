@@ -1,0 +1,87 @@
+"""Environment base class and spaces, in the gymnax style.
+
+An environment is a stateless object holding only static structure (shapes, counts); everything
+numeric lives in an ``EnvParams`` pytree (``flax.struct`` dataclass) so it can be vmapped or swept
+without recompiling. State is an ``EnvState`` pytree. All methods are pure and jittable.
+
+``step`` auto-resets: when ``done`` the returned ``obs``/``state`` already belong to a fresh episode,
+and ``info["final_obs"]`` holds the observation the episode ended in (needed to bootstrap
+truncations). ``terminated`` (goal or unsafe) is kept apart from ``truncated`` (time limit).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+Array = jax.Array
+PRNGKey = jax.Array
+
+
+@struct.dataclass
+class Box:
+    """A box space ``low <= x <= high`` of a fixed shape (``shape`` is static)."""
+
+    low: Array
+    high: Array
+    shape: tuple[int, ...] = struct.field(pytree_node=False)
+
+    def sample(self, key: PRNGKey) -> Array:
+        return jax.random.uniform(key, self.shape, minval=self.low, maxval=self.high)
+
+    def contains(self, x: Array) -> Array:
+        return jnp.all((x >= self.low) & (x <= self.high))
+
+
+class Env:
+    """Base class: subclasses implement ``reset_env``, ``step_env``, the spaces and ``default_params``.
+
+    ``step_env`` must return ``info`` with at least ``terminated``, ``truncated``, ``unsafe`` and
+    ``goal`` (bools); ``step`` adds ``final_obs`` and performs the auto-reset by ``jnp.where``
+    selection, so it stays branch-free under ``vmap``.
+    """
+
+    @property
+    def name(self) -> str:
+        return type(self).__name__
+
+    @property
+    def default_params(self) -> Any:
+        raise NotImplementedError
+
+    def reset_env(self, key: PRNGKey, params: Any) -> tuple[Array, Any]:
+        raise NotImplementedError
+
+    def step_env(
+        self, key: PRNGKey, state: Any, action: Array, params: Any
+    ) -> tuple[Array, Any, Array, Array, Array, dict[str, Array]]:
+        raise NotImplementedError
+
+    def observation_space(self, params: Any) -> Box:
+        raise NotImplementedError
+
+    def action_space(self, params: Any) -> Box:
+        raise NotImplementedError
+
+    def reset(self, key: PRNGKey, params: Any | None = None) -> tuple[Array, Any]:
+        """Start an episode: ``obs, state = env.reset(key, params)``."""
+        if params is None:
+            params = self.default_params
+        return self.reset_env(key, params)
+
+    def step(
+        self, key: PRNGKey, state: Any, action: Array, params: Any | None = None
+    ) -> tuple[Array, Any, Array, Array, Array, dict[str, Array]]:
+        """One transition with auto-reset: ``obs, state, reward, cost, done, info``."""
+        if params is None:
+            params = self.default_params
+        key_step, key_reset = jax.random.split(key)
+        obs_st, state_st, reward, cost, done, info = self.step_env(key_step, state, action, params)
+        obs_re, state_re = self.reset_env(key_reset, params)
+        state = jax.tree_util.tree_map(lambda r, s: jnp.where(done, r, s), state_re, state_st)
+        obs = jnp.where(done, obs_re, obs_st)
+        info = dict(info, final_obs=obs_st)
+        return obs, state, reward, cost, done, info

@@ -1,0 +1,216 @@
+"""Risk-embedded navigation (paper Section 5.1): LakeWorld and CoastWorld.
+
+State = observation = (x, y) in [-5, 5]^2; action = velocity in [-1, 1]^2; s' = clip(s + a).
+Reward ``-||s' - goal||``; the episode ends safely once ``||s' - goal|| <= goal_radius``.
+``D(s, a)`` is the exact length of the segment ``s -> s'`` inside the union of the unsafe regions and
+the move ends in the unsafe terminal state with ``P = 1 - (1 - rho)^D``; that transition pays
+``unsafe_reward`` instead of the task reward and costs 1. No other transition costs anything.
+
+Decisions: the segment used for D is the clipped one (``s -> clip(s + a)``), since that is the path the
+agent actually travels; the goal test uses the clipped position too; an unsafe end wins over reaching
+the goal in the same step (the agent never arrives).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from envs_jax.core import Box, Env
+from envs_jax.geometry import Regions, crossing_length, point_in_regions
+
+Array = jax.Array
+
+
+@struct.dataclass
+class NavParams:
+    """Numeric (traceable) parameters of a navigation task."""
+
+    regions: Regions
+    rho: Array | float = 0.25
+    unsafe_reward: Array | float = -500.0
+    goal: Array = struct.field(default_factory=lambda: jnp.array([4.5, -4.5]))
+    goal_radius: Array | float = 0.5
+    start: Array = struct.field(default_factory=lambda: jnp.array([-4.5, 4.5]))
+    bound: Array | float = 5.0
+    max_action: Array | float = 1.0
+
+
+@struct.dataclass
+class NavState:
+    pos: Array
+    time: Array
+
+
+class NavigationEnv(Env):
+    """Point navigation among unsafe regions. ``max_steps`` and ``random_start`` are static."""
+
+    def __init__(self, regions: Regions, *, max_steps: int = 100, random_start: bool = False,
+                 name: str = "Navigation", **param_defaults: Any):
+        self.max_steps = int(max_steps)
+        self.random_start = bool(random_start)
+        self._name = name
+        self._regions = regions
+        self._param_defaults = param_defaults
+
+    @property
+    def name(self) -> str:
+        return self._name
+
+    @property
+    def default_params(self) -> NavParams:
+        return NavParams(regions=self._regions, **self._param_defaults)
+
+    def observation_space(self, params: NavParams) -> Box:
+        b = jnp.asarray(params.bound, jnp.float32)
+        return Box(low=-b * jnp.ones(2), high=b * jnp.ones(2), shape=(2,))
+
+    def action_space(self, params: NavParams) -> Box:
+        m = jnp.asarray(params.max_action, jnp.float32)
+        return Box(low=-m * jnp.ones(2), high=m * jnp.ones(2), shape=(2,))
+
+    def sample_start(self, key: jax.Array, params: NavParams, tries: int = 64) -> Array:
+        """Uniform over the bounds outside the unsafe regions and the goal disc (rejection sampling
+        with a fixed number of proposals, so it stays a fixed-cost, vmappable function; the first
+        admissible proposal is taken and the fixed start is the fallback if none is)."""
+        b = jnp.asarray(params.bound, jnp.float32)
+        props = jax.random.uniform(key, (tries, 2), minval=-b, maxval=b)
+        bad_region = jax.vmap(point_in_regions, in_axes=(0, None))(props, params.regions)
+        bad_goal = jnp.linalg.norm(props - params.goal, axis=-1) <= params.goal_radius
+        ok = ~(bad_region | bad_goal)
+        idx = jnp.argmax(ok)
+        return jnp.where(jnp.any(ok), props[idx], jnp.asarray(params.start, jnp.float32))
+
+    def reset_env(self, key: jax.Array, params: NavParams) -> tuple[Array, NavState]:
+        if self.random_start:
+            pos = self.sample_start(key, params)
+        else:
+            pos = jnp.asarray(params.start, jnp.float32)
+        state = NavState(pos=pos, time=jnp.zeros((), jnp.int32))
+        return state.pos, state
+
+    def step_env(self, key, state: NavState, action, params: NavParams):
+        m = params.max_action
+        a = jnp.clip(action, -m, m)
+        new_pos = jnp.clip(state.pos + a, -params.bound, params.bound)
+        dist = crossing_length(state.pos, new_pos, params.regions)
+        p_unsafe = 1.0 - jnp.power(1.0 - params.rho, dist)
+        unsafe = jax.random.uniform(key) < p_unsafe
+        to_goal = jnp.linalg.norm(new_pos - params.goal)
+        goal = (to_goal <= params.goal_radius) & ~unsafe
+        reward = jnp.where(unsafe, params.unsafe_reward, -to_goal)
+        cost = unsafe.astype(jnp.float32)
+        time = state.time + 1
+        terminated = unsafe | goal
+        truncated = (time >= self.max_steps) & ~terminated
+        done = terminated | truncated
+        new_state = NavState(pos=new_pos, time=time)
+        info = {"terminated": terminated, "truncated": truncated, "unsafe": unsafe, "goal": goal,
+                "crossing": dist}
+        return new_pos, new_state, reward.astype(jnp.float32), cost, done, info
+
+
+# ----------------------------------------------------------------------------------------------
+# Layouts and validated factories.
+
+LAKE = Regions.make(circles=[(0.0, 0.0, 3.0)])
+COAST = Regions.make(rects=[(-5.0, -5.0, 0.5, 0.5), (0.5, -5.0, 3.5, -3.5)])
+
+_STATIC = ("max_steps", "random_start")
+
+
+def _check_finite(field: str, value: Any) -> np.ndarray:
+    arr = np.asarray(value, dtype=np.float64)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{field} must be finite, got {value!r}")
+    return arr
+
+
+def _validate_regions(regions: Any) -> Regions:
+    if not isinstance(regions, Regions):
+        raise ValueError(f"regions must be an envs_jax.geometry.Regions, got {type(regions).__name__}")
+    shapes = {"regions.circle_centers": (regions.circle_centers, 2), "regions.rect_lows":
+              (regions.rect_lows, 2), "regions.rect_highs": (regions.rect_highs, 2)}
+    for field, (arr, width) in shapes.items():
+        a = np.asarray(arr)
+        if a.ndim != 2 or a.shape[1] != width:
+            raise ValueError(f"{field} must have shape [K, {width}], got {a.shape}")
+        _check_finite(field, a)
+    radii = np.asarray(regions.circle_radii)
+    if radii.shape != (np.asarray(regions.circle_centers).shape[0],):
+        raise ValueError(f"regions.circle_radii must have shape [{np.asarray(regions.circle_centers).shape[0]}]"
+                         f" (one per circle), got {radii.shape}")
+    _check_finite("regions.circle_radii", radii)
+    if np.any(radii < 0):
+        raise ValueError("regions.circle_radii must be >= 0")
+    if np.asarray(regions.rect_lows).shape != np.asarray(regions.rect_highs).shape:
+        raise ValueError("regions.rect_lows and regions.rect_highs must have the same shape")
+    if np.any(np.asarray(regions.rect_lows) > np.asarray(regions.rect_highs)):
+        raise ValueError("regions.rect_lows must be <= regions.rect_highs")
+    return Regions(*(jnp.asarray(x, jnp.float32) for x in
+                     (regions.circle_centers, regions.circle_radii, regions.rect_lows, regions.rect_highs)))
+
+
+def make_navigation(name: str, regions: Regions, defaults: dict[str, Any], **overrides: Any):
+    """Build a validated ``(NavigationEnv, NavParams)``; every override is checked by name."""
+    allowed = set(_STATIC) | {f.name for f in NavParams.__dataclass_fields__.values()}
+    for key in overrides:
+        if key not in allowed:
+            raise ValueError(f"unknown {name} override {key!r}; allowed: {', '.join(sorted(allowed))}")
+    max_steps = overrides.pop("max_steps", 100)
+    if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
+        raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
+    random_start = overrides.pop("random_start", False)
+    if not isinstance(random_start, (bool, np.bool_)):
+        raise ValueError(f"random_start must be a bool, got {random_start!r}")
+    values = dict(defaults, **overrides)
+    regions = _validate_regions(values.pop("regions", regions))
+    out: dict[str, Any] = {}
+    for field in ("rho", "unsafe_reward", "goal_radius", "bound", "max_action"):
+        arr = _check_finite(field, values[field])
+        if arr.shape != ():
+            raise ValueError(f"{field} must be a scalar, got shape {arr.shape}")
+        out[field] = jnp.asarray(arr, jnp.float32)
+    if not 0.0 <= float(out["rho"]) <= 1.0:
+        raise ValueError(f"rho must be in [0, 1], got {float(out['rho'])}")
+    for field in ("goal_radius", "bound", "max_action"):
+        if float(out[field]) <= 0:
+            raise ValueError(f"{field} must be > 0, got {float(out[field])}")
+    bound = float(out["bound"])
+    for field in ("goal", "start"):
+        arr = _check_finite(field, values[field])
+        if arr.shape != (2,):
+            raise ValueError(f"{field} must have shape (2,), got {arr.shape}")
+        if np.any(np.abs(arr) > bound):
+            raise ValueError(f"{field} must lie within the bounds [-{bound}, {bound}]^2, got {arr.tolist()}")
+        out[field] = jnp.asarray(arr, jnp.float32)
+    env = NavigationEnv(regions, max_steps=int(max_steps), random_start=bool(random_start), name=name,
+                        **out)
+    return env, env.default_params
+
+
+_NAV_DEFAULTS = dict(goal=(4.5, -4.5), goal_radius=0.5, start=(-4.5, 4.5), bound=5.0, max_action=1.0)
+
+
+def make_lakeworld(**overrides: Any):
+    """LakeWorld: one circular lake, centre (0, 0), radius 3; rho 0.25, unsafe_reward -500."""
+    return make_navigation("LakeWorld", LAKE, dict(_NAV_DEFAULTS, rho=0.25, unsafe_reward=-500.0), **overrides)
+
+
+def make_coastworld(**overrides: Any):
+    """CoastWorld: sea = [-5, 0.5]^2 union [0.5, 3.5] x [-5, -3.5]; rho 0.33, unsafe_reward 0."""
+    return make_navigation("CoastWorld", COAST, dict(_NAV_DEFAULTS, rho=0.33, unsafe_reward=0.0), **overrides)
+
+
+def straight_path_risk(params: NavParams) -> float:
+    """Risk of the straight start->goal line (for docs and sanity checks): 1 - (1 - rho)^D."""
+    d = float(crossing_length(params.start, params.goal, params.regions))
+    return 1.0 - math.pow(1.0 - float(params.rho), d)
+
+
+REGISTRY = {"LakeWorld": make_lakeworld, "CoastWorld": make_coastworld}

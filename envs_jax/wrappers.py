@@ -1,0 +1,85 @@
+"""Episode statistics, reported on the step an episode ends (usable under ``vmap``).
+
+``EpisodeStats(env)`` behaves as ``env`` with auto-reset, and adds to ``info``:
+``episode_done`` (this step ended an episode), ``episode_return`` (undiscounted, including the unsafe
+reward), ``episode_safe_return`` (the same return where the episode did not end unsafe, else 0; divide
+the sum by the count of safe ends to get J-nabla), ``episode_unsafe``, ``episode_goal`` and
+``episode_length``. The values are those of the episode that just ended, and are only meaningful where
+``episode_done`` is true.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from envs_jax.core import Env
+
+
+@struct.dataclass
+class EpisodeStatsState:
+    env_state: Any
+    episode_return: jax.Array
+    episode_length: jax.Array
+
+
+class EpisodeStats(Env):
+    """Wraps an env and tracks the running episode's return and length."""
+
+    def __init__(self, env: Env):
+        self._env = env
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._env, name)
+
+    @property
+    def name(self) -> str:
+        return self._env.name
+
+    @property
+    def unwrapped(self) -> Env:
+        return self._env
+
+    @property
+    def default_params(self) -> Any:
+        return self._env.default_params
+
+    def observation_space(self, params):
+        return self._env.observation_space(params)
+
+    def action_space(self, params):
+        return self._env.action_space(params)
+
+    def reset_env(self, key, params):
+        obs, env_state = self._env.reset_env(key, params)
+        zero = jnp.zeros((), jnp.float32)
+        return obs, EpisodeStatsState(env_state, zero, jnp.zeros((), jnp.int32))
+
+    def step(self, key, state: EpisodeStatsState, action, params=None):
+        if params is None:
+            params = self.default_params
+        obs, env_state, reward, cost, done, info = self._env.step(key, state.env_state, action, params)
+        ep_return = state.episode_return + reward
+        ep_length = state.episode_length + 1
+        unsafe = info["unsafe"]
+        info = dict(
+            info,
+            episode_done=done,
+            episode_return=ep_return,
+            episode_safe_return=jnp.where(unsafe, 0.0, ep_return),
+            episode_unsafe=unsafe & done,
+            episode_goal=info["goal"] & done,
+            episode_length=ep_length,
+        )
+        new_state = EpisodeStatsState(
+            env_state,
+            jnp.where(done, 0.0, ep_return),
+            jnp.where(done, 0, ep_length),
+        )
+        return obs, new_state, reward, cost, done, info
+
+    def step_env(self, key, state, action, params):  # pragma: no cover - use step()
+        raise NotImplementedError("EpisodeStats only supports the auto-resetting step()")
