@@ -3,8 +3,12 @@
 ``D(s, a)`` of paper Section 5.1 is the distance the straight move ``s -> s'`` travels over unsafe
 areas. Each region meets the segment ``p(t) = p0 + t (p1 - p0), t in [0, 1]`` in one interval (circles
 and rectangles are convex), so the length inside the union is ``|p1 - p0|`` times the measure of the
-union of at most K intervals, computed in closed form: sort intervals by start, and interval i adds
+union of at most K intervals, computed in closed form: in order of start, interval i adds
 ``max(0, b_i - max(a_i, max_{j<i} b_j))``.
+
+Regions are closed: a point on a boundary is inside, so a segment running along a rectangle's edge
+lies wholly inside it (and along an edge shared by two rectangles it is counted once), while a
+segment tangent to a circle or touching a corner has length 0.
 """
 
 from __future__ import annotations
@@ -91,13 +95,22 @@ def region_intervals(p0: Array, p1: Array, regions: Regions) -> tuple[Array, Arr
 
 
 def union_measure(starts: Array, ends: Array) -> Array:
-    """Measure of the union of intervals ``[starts_i, ends_i]`` (empty ones have start > end)."""
-    if starts.shape[0] == 0:
+    """Measure of the union of intervals ``[starts_i, ends_i]`` (empty ones have start > end).
+
+    Interval i adds ``max(0, b_i - max(a_i, max_{j before i} b_j))`` where "j before i" is the order
+    of a stable sort by start: ``a_j < a_i``, or ``a_j == a_i`` and ``j < i``. That predecessor set is
+    formed directly by a K x K comparison instead of sorting, which is cheaper for the handful of
+    regions a layout has (a sort per env under ``vmap`` costs more than the K^2 compares). An empty
+    interval never hides a later one: its end lies below its start, hence below every later start.
+    """
+    k = starts.shape[0]
+    if k == 0:
         return jnp.zeros((), starts.dtype)
-    order = jnp.argsort(starts)
-    a, b = starts[order], ends[order]
-    prev_max = jnp.concatenate([jnp.full((1,), -jnp.inf, b.dtype), jax.lax.cummax(b)[:-1]])
-    return jnp.sum(jnp.maximum(0.0, b - jnp.maximum(a, prev_max)))
+    idx = jnp.arange(k)
+    a_i, a_j = starts[:, None], starts[None, :]
+    before = (a_j < a_i) | ((a_j == a_i) & (idx[None, :] < idx[:, None]))
+    prev_max = jnp.max(jnp.where(before, ends[None, :], -jnp.inf), axis=1)
+    return jnp.sum(jnp.maximum(0.0, ends - jnp.maximum(starts, prev_max)))
 
 
 def crossing_length(p0: Array, p1: Array, regions: Regions) -> Array:

@@ -142,9 +142,11 @@ def _validate_regions(regions: Any) -> Regions:
             raise ValueError(f"{field} must have shape [K, {width}], got {a.shape}")
         _check_finite(field, a)
     radii = np.asarray(regions.circle_radii)
-    if radii.shape != (np.asarray(regions.circle_centers).shape[0],):
-        raise ValueError(f"regions.circle_radii must have shape [{np.asarray(regions.circle_centers).shape[0]}]"
-                         f" (one per circle), got {radii.shape}")
+    num_circles = np.asarray(regions.circle_centers).shape[0]
+    if radii.shape != (num_circles,):
+        raise ValueError(
+            f"regions.circle_radii must have shape [{num_circles}] (one per circle), got {radii.shape}"
+        )
     _check_finite("regions.circle_radii", radii)
     if np.any(radii < 0):
         raise ValueError("regions.circle_radii must be >= 0")
@@ -156,8 +158,12 @@ def _validate_regions(regions: Any) -> Regions:
                      (regions.circle_centers, regions.circle_radii, regions.rect_lows, regions.rect_highs)))
 
 
-def make_navigation(name: str, regions: Regions, defaults: dict[str, Any], **overrides: Any):
-    """Build a validated ``(NavigationEnv, NavParams)``; every override is checked by name."""
+def make_navigation(name: str, regions: Regions, defaults: dict[str, Any], /, **overrides: Any):
+    """Build a validated ``(NavigationEnv, NavParams)``; every override is checked by name.
+
+    ``name``, ``regions`` (the layout's default) and ``defaults`` are positional-only, so that a
+    ``regions=...`` override reaches ``overrides`` instead of clashing with the argument.
+    """
     allowed = set(_STATIC) | {f.name for f in NavParams.__dataclass_fields__.values()}
     for key in overrides:
         if key not in allowed:
@@ -199,12 +205,14 @@ _NAV_DEFAULTS = dict(goal=(4.5, -4.5), goal_radius=0.5, start=(-4.5, 4.5), bound
 
 def make_lakeworld(**overrides: Any):
     """LakeWorld: one circular lake, centre (0, 0), radius 3; rho 0.25, unsafe_reward -500."""
-    return make_navigation("LakeWorld", LAKE, dict(_NAV_DEFAULTS, rho=0.25, unsafe_reward=-500.0), **overrides)
+    defaults = dict(_NAV_DEFAULTS, rho=0.25, unsafe_reward=-500.0)
+    return make_navigation("LakeWorld", LAKE, defaults, **overrides)
 
 
 def make_coastworld(**overrides: Any):
     """CoastWorld: sea = [-5, 0.5]^2 union [0.5, 3.5] x [-5, -3.5]; rho 0.33, unsafe_reward 0."""
-    return make_navigation("CoastWorld", COAST, dict(_NAV_DEFAULTS, rho=0.33, unsafe_reward=0.0), **overrides)
+    defaults = dict(_NAV_DEFAULTS, rho=0.33, unsafe_reward=0.0)
+    return make_navigation("CoastWorld", COAST, defaults, **overrides)
 
 
 def straight_path_risk(params: NavParams) -> float:

@@ -33,6 +33,11 @@ class EpisodeStats(Env):
         self._env = env
 
     def __getattr__(self, name: str) -> Any:
+        # Only reached for names not found normally. ``_env`` itself and dunder lookups must not be
+        # forwarded: before ``__init__`` has run (copy, deepcopy, pickle build the object without it)
+        # ``self._env`` would call ``__getattr__`` again and recurse forever.
+        if name == "_env" or (name.startswith("__") and name.endswith("__")):
+            raise AttributeError(name)
         return getattr(self._env, name)
 
     @property

@@ -1,0 +1,1 @@
+"""MCPO and CPO for safe RL in JAX (Masked Constrained Policy Optimization)."""

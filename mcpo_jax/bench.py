@@ -1,0 +1,321 @@
+"""Benchmarks: one function per section, dispatched by ``--what``.
+
+Sections
+--------
+``env``
+    Raw environment throughput. For each env and each number of vmapped envs ``N``, one jitted
+    function runs ``jax.lax.scan`` over ``T`` steps of ``jax.vmap(env.step)`` (auto-reset included)
+    with actions drawn uniformly from the action box inside the scan; the per-step key splitting and
+    action sampling are part of the measured work, as they are in a real rollout. Reported:
+
+    * ``compile_s``: ``jit(...).lower(...)`` plus ``.compile()``, timed apart from any execution;
+    * ``first_call_s``: the first execution of the compiled function (includes one-off warm-up);
+    * ``steady_s``: the median over ``repeats`` further executions (``block_until_ready``), and
+      ``steps_per_s = N * T / steady_s``;
+    * ``peak_rss_mib``: ``resource.getrusage(RUSAGE_SELF).ru_maxrss`` (KiB on Linux) after the row,
+      i.e. the process's high-water mark so far (it never goes down, so it bounds the row's peak from
+      above); ``peak_device_mib``: ``device.memory_stats()["peak_bytes_in_use"]`` where the backend
+      reports it (GPU), else ``None``.
+
+    ``T`` is ``num_steps``, capped so that ``N * T <= max_env_steps`` (at least ``min_steps``), which
+    keeps the 65,536-env row short on a CPU; the table reports the ``T`` actually used.
+
+Usage: ``python scripts/benchmark.py --what env --envs LakeWorld,CoastWorld --num-steps 1000
+--out bench.json`` (also ``mcpo bench``). The Markdown table goes to stdout; the JSON is written
+atomically (temporary file in the same folder, then ``os.replace``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+import envs_jax
+
+DEFAULT_NUM_ENVS = (1, 16, 256, 4096, 65536)
+
+
+# ----------------------------------------------------------------------------------------------
+# Helpers
+
+
+def peak_rss_mib() -> float:
+    """Peak resident set size of this process so far, in MiB (``ru_maxrss``: KiB on Linux, bytes on macOS)."""
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return rss / (1024.0 * 1024.0) if sys.platform == "darwin" else rss / 1024.0
+
+
+def peak_device_mib(device: jax.Device | None = None) -> float | None:
+    """Peak bytes in use on ``device`` (default: the first device) in MiB, or ``None`` if not reported."""
+    device = device or jax.devices()[0]
+    try:
+        stats = device.memory_stats()
+    except Exception:  # noqa: BLE001 - backends without memory stats raise various errors
+        return None
+    if not stats or "peak_bytes_in_use" not in stats:
+        return None
+    return stats["peak_bytes_in_use"] / 2**20
+
+
+def device_description() -> str:
+    d = jax.devices()[0]
+    return f"{d.platform}:{getattr(d, 'device_kind', d.platform)} x{jax.device_count()}"
+
+
+def write_json_atomic(path: str, payload: Any) -> None:
+    """Write ``payload`` as JSON to ``path`` through a temporary file and ``os.replace``."""
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".bench-", suffix=".json.tmp", dir=folder)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(payload, f, indent=2, sort_keys=False)
+            f.write("\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def markdown_table(rows: Sequence[dict[str, Any]], columns: Sequence[tuple[str, str, str]]) -> str:
+    """``columns``: (key, header, format spec). ``None`` values print as ``-``."""
+    head = "| " + " | ".join(h for _, h, _ in columns) + " |"
+    sep = "|" + "|".join("---:" if spec else "---" for _, _, spec in columns) + "|"
+    lines = [head, sep]
+    for row in rows:
+        cells = []
+        for key, _, spec in columns:
+            v = row.get(key)
+            cells.append("-" if v is None else format(v, spec) if spec else str(v))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _time_compiled(fn: Callable[[jax.Array], Any], key: jax.Array, repeats: int) -> tuple[float, float]:
+    """(first call, median of ``repeats`` steady calls), each blocked until ready."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(key))
+    first = time.perf_counter() - t0
+    times = []
+    for i in range(repeats):
+        k = jax.random.fold_in(key, i + 1)
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(k))
+        times.append(time.perf_counter() - t0)
+    return first, statistics.median(times)
+
+
+# ----------------------------------------------------------------------------------------------
+# Section: env
+
+
+def make_env_scan(
+    env: envs_jax.Env, params: Any, num_envs: int, num_steps: int
+) -> Callable[[jax.Array], Any]:
+    """``run(key)``: reset ``num_envs`` envs, then scan ``num_steps`` vmapped auto-resetting steps under
+    uniform random actions. Returns the final states, the sum of rewards and the number of episode
+    ends, so that the work of every step is live (the cost is a function of ``done``, the observation
+    is the state)."""
+    space = env.action_space(params)
+    v_reset = jax.vmap(env.reset, in_axes=(0, None))
+    v_step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
+
+    def run(key: jax.Array):
+        k_reset, k_run = jax.random.split(key)
+        _, state = v_reset(jax.random.split(k_reset, num_envs), params)
+
+        def body(carry, k):
+            state, reward_sum, ends = carry
+            k_act, k_step = jax.random.split(k)
+            action = jax.random.uniform(
+                k_act, (num_envs, *space.shape), minval=space.low, maxval=space.high
+            )
+            _, state, reward, _, done, _ = v_step(jax.random.split(k_step, num_envs), state, action, params)
+            return (state, reward_sum + jnp.sum(reward), ends + jnp.sum(done)), None
+
+        init = (state, jnp.zeros((), jnp.float32), jnp.zeros((), jnp.int32))
+        (state, reward_sum, ends), _ = jax.lax.scan(body, init, jax.random.split(k_run, num_steps))
+        return state, reward_sum, ends
+
+    return run
+
+
+def steps_for(num_envs: int, num_steps: int, max_env_steps: int, min_steps: int) -> int:
+    """Scan length for ``num_envs``: ``num_steps`` capped so ``num_envs * T <= max_env_steps``, but at
+    least ``min(min_steps, num_steps)`` (and at least 1)."""
+    capped = min(int(num_steps), int(max_env_steps) // int(num_envs))
+    return max(capped, min(int(min_steps), int(num_steps)), 1)
+
+
+def bench_env(
+    env_name: str,
+    num_envs_list: Sequence[int] = DEFAULT_NUM_ENVS,
+    num_steps: int = 1000,
+    *,
+    max_env_steps: int = 2**24,
+    min_steps: int = 16,
+    repeats: int = 3,
+    seed: int = 0,
+    progress: bool = False,
+    **overrides: Any,
+) -> list[dict[str, Any]]:
+    """Raw env steps/s for each number of vmapped envs; one row (dict) per entry of ``num_envs_list``.
+
+    ``overrides`` go to ``envs_jax.make``. See the module docstring for what each field measures.
+    ``progress`` prints one line per finished row to stderr.
+    """
+    env, params = envs_jax.make(env_name, **overrides)
+    rows = []
+    for n in num_envs_list:
+        n = int(n)
+        if n < 1:
+            raise ValueError(f"num_envs must be >= 1, got {n}")
+        steps = steps_for(n, num_steps, max_env_steps, min_steps)
+        key = jax.random.key(seed)
+        t0 = time.perf_counter()
+        lowered = jax.jit(make_env_scan(env, params, n, steps)).lower(key)
+        t1 = time.perf_counter()
+        compiled = lowered.compile()
+        t2 = time.perf_counter()
+        first, steady = _time_compiled(compiled, key, repeats)
+        rows.append(
+            {
+                "env": env_name,
+                "num_envs": n,
+                "num_steps": steps,
+                "env_steps": n * steps,
+                "lower_s": t1 - t0,
+                "compile_s": t2 - t0,
+                "first_call_s": first,
+                "steady_s": steady,
+                "steps_per_s": n * steps / steady,
+                "peak_rss_mib": peak_rss_mib(),
+                "peak_device_mib": peak_device_mib(),
+                "device": device_description(),
+            }
+        )
+        del compiled, lowered
+        if progress:
+            r = rows[-1]
+            print(f"[bench env] {env_name} envs={n} steps={steps} compile={r['compile_s']:.2f}s "
+                  f"steady={r['steady_s']:.4f}s {r['steps_per_s']:,.0f} steps/s", file=sys.stderr, flush=True)
+    return rows
+
+
+ENV_COLUMNS = (
+    ("env", "env", ""),
+    ("num_envs", "envs", "d"),
+    ("num_steps", "steps", "d"),
+    ("compile_s", "compile s", ".2f"),
+    ("first_call_s", "first call s", ".3f"),
+    ("steady_s", "steady s", ".4f"),
+    ("steps_per_s", "env steps/s", ",.0f"),
+    ("peak_rss_mib", "peak RSS MiB", ".0f"),
+    ("peak_device_mib", "peak device MiB", ".0f"),
+)
+
+
+def section_env(args: argparse.Namespace) -> dict[str, Any]:
+    rows: list[dict[str, Any]] = []
+    for name in args.envs:
+        rows.extend(
+            bench_env(name, args.num_envs, args.num_steps, max_env_steps=args.max_env_steps,
+                      repeats=args.repeats, seed=args.seed, progress=True)
+        )
+    return {"rows": rows, "table": markdown_table(rows, ENV_COLUMNS)}
+
+
+# Later sections (training throughput, ...) register here: name -> function(args) -> {"rows", "table"}.
+SECTIONS: dict[str, Callable[[argparse.Namespace], dict[str, Any]]] = {"env": section_env}
+
+
+# ----------------------------------------------------------------------------------------------
+# Command line
+
+
+def _int_list(text: str) -> list[int]:
+    try:
+        values = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from err
+    if not values or any(v < 1 for v in values):
+        raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
+    return values
+
+
+def _name_list(text: str) -> list[str]:
+    return [v.strip() for v in text.split(",") if v.strip()]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="benchmark", description="mcpo-jax benchmarks (Markdown table to stdout, JSON to --out)"
+    )
+    p.add_argument("--what", type=_name_list, default=["env"],
+                   help=f"comma-separated sections to run; choices: {', '.join(SECTIONS)} (default: env)")
+    p.add_argument("--envs", type=_name_list, default=["LakeWorld", "CoastWorld"],
+                   help="comma-separated env names (default: LakeWorld,CoastWorld)")
+    p.add_argument("--num-envs", type=_int_list, default=list(DEFAULT_NUM_ENVS),
+                   help="comma-separated numbers of vmapped envs (default: 1,16,256,4096,65536)")
+    p.add_argument("--num-steps", type=int, default=1000, help="scan length per call (default: 1000)")
+    p.add_argument("--max-env-steps", type=int, default=2**24,
+                   help="cap on num_envs * num_steps per call; longer rows use fewer steps (default: 2^24)")
+    p.add_argument("--repeats", type=int, default=3,
+                   help="steady-state calls per row; the median is reported (default: 3)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="bench.json", help="JSON output path (default: bench.json)")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    unknown = [w for w in args.what if w not in SECTIONS]
+    if unknown:
+        parser.error(f"unknown --what {', '.join(unknown)}; choices: {', '.join(SECTIONS)}")
+    bad_envs = [e for e in args.envs if e not in envs_jax.registered()]
+    if bad_envs:
+        parser.error(f"unknown env {', '.join(bad_envs)}; valid names: {', '.join(envs_jax.registered())}")
+    if args.num_steps < 1 or args.max_env_steps < 1 or args.repeats < 1:
+        parser.error("--num-steps, --max-env-steps and --repeats must be >= 1")
+
+    result: dict[str, Any] = {
+        "meta": {
+            "argv": list(sys.argv[1:] if argv is None else argv),
+            "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "jax": jax.__version__,
+            "backend": jax.default_backend(),
+            "device": device_description(),
+            "python": platform.python_version(),
+            "host": platform.node(),
+            "cpu_count": os.cpu_count(),
+            "peak_rss_note": "ru_maxrss high-water mark of the whole process after each row",
+        }
+    }
+    for what in args.what:
+        out = SECTIONS[what](args)
+        result[what] = out["rows"]
+        print(f"\n## {what} ({result['meta']['device']}, jax {jax.__version__})\n")
+        print(out["table"], flush=True)
+    write_json_atomic(args.out, result)
+    print(f"\nwrote {args.out}")
+    return result
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

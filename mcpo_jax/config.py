@@ -1,0 +1,155 @@
+"""Configuration: static fields (shapes, counts, choices) apart from traceable hyperparameters.
+
+``Config`` is a frozen dataclass validated in ``__post_init__`` so that a bad value raises
+``ValueError`` naming the field before anything is compiled. The traceable part is exported as a
+``HyperParams`` pytree (``config.hyperparams()``); ``make_train`` closes over the static part only,
+so ``train(key, hparams)`` can be vmapped over a hyperparameter exactly like over a seed.
+
+Paper defaults (Section 5): 5e4 steps per iteration (500 envs x 100 steps), 100 iterations,
+gamma 0.995, GAE lambda 0.95, kappa (``kl_step``) 0.01, hidden (64, 32) tanh, n = 32 reward heads.
+Settings the paper leaves open (value fits, CG, line search) follow the published CPO codes
+(reference-notes.md): CG 10 iterations, damping 0.1, 10 backtracking steps of 0.8, Adam 1e-3 value fits.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+from typing import Any
+
+import jax
+from flax import struct
+
+ALGOS = ("cpo", "mcpo")
+ADVANTAGES = ("gae", "masked_mc")
+
+# Names of the traceable fields, in the order of HyperParams.
+TRACEABLE = ("gamma", "gae_lambda", "kl_step", "delta", "cg_damping", "value_lr", "cost_value_lr",
+             "init_log_std")
+
+
+@struct.dataclass
+class HyperParams:
+    """Traceable hyperparameters (a pytree: vmap or sweep any of them without recompiling)."""
+
+    gamma: jax.Array | float
+    gae_lambda: jax.Array | float
+    kl_step: jax.Array | float
+    delta: jax.Array | float
+    cg_damping: jax.Array | float
+    value_lr: jax.Array | float
+    cost_value_lr: jax.Array | float
+    init_log_std: jax.Array | float
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """Everything ``make_train`` needs besides the environment.
+
+    Static (change shapes or compiled structure): ``algo``, ``advantage``, ``num_envs``,
+    ``num_steps``, ``num_iterations``, ``hidden``, ``cg_iters``, ``line_search_steps``,
+    ``value_epochs``, ``value_minibatches``, ``n_heads``, ``fvp_fraction``.
+    Traceable (see ``TRACEABLE``): ``gamma``, ``gae_lambda``, ``kl_step`` (kappa, Eq. 7),
+    ``delta`` (the safety level of Eq. 3: the bound is ``J_C <= 1 - delta``), ``cg_damping``,
+    ``value_lr``, ``cost_value_lr``, ``init_log_std``.
+
+    ``advantage``: ``"gae"`` is Eq. 13 for CPO and the masked Eq. 14 for MCPO; ``"masked_mc"`` is the
+    masked Monte Carlo estimator of Section 4.4.4 (MCPO only).
+    """
+
+    algo: str = "mcpo"
+    advantage: str = "gae"
+    num_envs: int = 500
+    num_steps: int = 100
+    num_iterations: int = 100
+    hidden: tuple[int, ...] = (64, 32)
+    cg_iters: int = 10
+    line_search_steps: int = 10
+    value_epochs: int = 5
+    value_minibatches: int = 10
+    n_heads: int = 32
+    fvp_fraction: float = 0.2
+    gamma: float = 0.995
+    gae_lambda: float = 0.95
+    kl_step: float = 0.01
+    delta: float = 0.2
+    cg_damping: float = 0.1
+    value_lr: float = 1e-3
+    cost_value_lr: float = 1e-3
+    init_log_std: float = 0.0
+
+    def __post_init__(self) -> None:
+        _check_choice("algo", self.algo, ALGOS)
+        _check_choice("advantage", self.advantage, ADVANTAGES)
+        if self.advantage == "masked_mc" and self.algo != "mcpo":
+            raise ValueError("advantage='masked_mc' is the masked Monte Carlo estimator of MCPO; "
+                             "use it with algo='mcpo' (CPO allows advantage='gae')")
+        for name in ("num_envs", "num_steps", "num_iterations", "cg_iters", "line_search_steps",
+                     "value_epochs", "value_minibatches", "n_heads"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        if (not isinstance(self.hidden, tuple) or len(self.hidden) == 0
+                or any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in self.hidden)):
+            raise ValueError(f"hidden must be a non-empty tuple of integers >= 1, got {self.hidden!r}")
+        if self.value_minibatches > self.num_envs * self.num_steps:
+            raise ValueError(f"value_minibatches must be <= num_envs * num_steps "
+                             f"({self.num_envs * self.num_steps}), got {self.value_minibatches}")
+        _check_range("fvp_fraction", self.fvp_fraction, 0.0, 1.0, lo_open=True)
+        _check_range("gamma", self.gamma, 0.0, 1.0, hi_open=True)
+        _check_range("gae_lambda", self.gae_lambda, 0.0, 1.0)
+        _check_range("delta", self.delta, 0.0, 1.0, lo_open=True, hi_open=True)
+        for name in ("kl_step", "value_lr", "cost_value_lr"):
+            _check_range(name, getattr(self, name), 0.0, math.inf, lo_open=True, hi_open=True)
+        _check_range("cg_damping", self.cg_damping, 0.0, math.inf, hi_open=True)
+        _check_range("init_log_std", self.init_log_std, -math.inf, math.inf, lo_open=True, hi_open=True)
+
+    @property
+    def batch_size(self) -> int:
+        """Samples per iteration and seed: ``num_envs * num_steps``."""
+        return self.num_envs * self.num_steps
+
+    def hyperparams(self) -> HyperParams:
+        """The traceable fields as a pytree of float32 scalars."""
+        return HyperParams(**{name: float(getattr(self, name)) for name in TRACEABLE})
+
+    def replace(self, **changes: Any) -> Config:
+        """A validated copy with some fields changed (unknown names raise ``ValueError``)."""
+        fields = {f.name for f in dataclasses.fields(self)}
+        for name in changes:
+            if name not in fields:
+                hint = difflib.get_close_matches(name, sorted(fields), n=1)
+                extra = f" (did you mean {hint[0]!r}?)" if hint else ""
+                raise ValueError(f"unknown Config field {name!r}{extra}; fields: {', '.join(sorted(fields))}")
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> Config:
+        d = dict(d)
+        if "hidden" in d:
+            d["hidden"] = tuple(d["hidden"])
+        return Config().replace(**d)
+
+
+def _check_choice(name: str, value: Any, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        hint = difflib.get_close_matches(str(value), allowed, n=1)
+        extra = f" (did you mean {hint[0]!r}?)" if hint else ""
+        raise ValueError(f"{name} must be one of {', '.join(allowed)}; got {value!r}{extra}")
+
+
+def _check_range(name: str, value: Any, lo: float, hi: float, *, lo_open: bool = False,
+                 hi_open: bool = False) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    bad = (value < lo or (lo_open and value == lo) or value > hi or (hi_open and value == hi))
+    if bad:
+        lb = "(" if lo_open else "["
+        rb = ")" if hi_open else "]"
+        raise ValueError(f"{name} must be in {lb}{lo}, {hi}{rb}, got {value!r}")

@@ -1,0 +1,112 @@
+"""Evaluation of trained policies (paper Section 5).
+
+- ``evaluate``: N vmapped episodes with the stochastic policy (or its mean), optionally with every
+  risk set to 0: the paper's *task performance* (Fig. 3c: rho = 0, 10^3 trajectories per seed, all
+  of which complete the task or run out of time).
+- ``deterministic_trajectory``: the path of the mean action from the start (Fig. 2).
+- ``vector_field``: the mean action on a grid of positions (Fig. 2).
+Episodes run for a fixed ``max_steps`` under ``step_env`` with an "alive" mask (no auto-reset), so
+everything is a fixed-cost scan.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from mcpo_jax import distributions
+
+Array = jax.Array
+PolicyFn = Callable[[Any, Array], tuple[Array, Array]]
+
+RISK_FIELDS = ("rho", "risk", "risks", "patch_risk")
+
+
+def risk_free(env_params: Any) -> Any:
+    """``env_params`` with every risk field set to 0 (rho for navigation, the patch risks for foraging)."""
+    changes = {f: jnp.zeros_like(jnp.asarray(getattr(env_params, f))) for f in RISK_FIELDS
+               if hasattr(env_params, f)}
+    if not changes:
+        raise ValueError(f"{type(env_params).__name__} has no risk field (looked for {', '.join(RISK_FIELDS)})")
+    return env_params.replace(**changes)
+
+
+def _check_count(name: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    return value
+
+
+def evaluate(env: Any, env_params: Any, policy: PolicyFn, policy_params: Any, key: Array, *,
+             num_episodes: int = 1000, zero_risk: bool = False, deterministic: bool = False) -> dict[str, Array]:
+    """Per-episode ``return``, ``unsafe``, ``goal``, ``length`` (arrays ``[num_episodes]``)."""
+    _check_count("num_episodes", num_episodes)
+    env = getattr(env, "unwrapped", env)
+    ep = risk_free(env_params) if zero_risk else env_params
+    max_steps = env.max_steps
+
+    def episode(k: Array) -> dict[str, Array]:
+        k_reset, k_run = jax.random.split(k)
+        obs, state = env.reset_env(k_reset, ep)
+
+        def step(carry, ks):
+            obs, state, alive, ret, length, unsafe, goal = carry
+            k_act, k_env = jax.random.split(ks)
+            mean, log_std = policy(policy_params, obs)
+            action = mean if deterministic else distributions.sample(k_act, mean, log_std)
+            obs2, state2, reward, _, done, info = env.step_env(k_env, state, action, ep)
+            ret = ret + jnp.where(alive, reward, 0.0)
+            length = length + alive.astype(jnp.int32)
+            unsafe = unsafe | (alive & info["unsafe"])
+            goal = goal | (alive & info["goal"])
+            alive = alive & ~done
+            return (obs2, state2, alive, ret, length, unsafe, goal), None
+
+        init = (obs, state, jnp.array(True), jnp.zeros(()), jnp.zeros((), jnp.int32), jnp.array(False),
+                jnp.array(False))
+        (_, _, _, ret, length, unsafe, goal), _ = jax.lax.scan(step, init, jax.random.split(k_run, max_steps))
+        return {"return": ret, "unsafe": unsafe, "goal": goal, "length": length}
+
+    return jax.vmap(episode)(jax.random.split(key, num_episodes))
+
+
+def deterministic_trajectory(env: Any, env_params: Any, policy: PolicyFn, policy_params: Any,
+                             start: Array | None = None, zero_risk: bool = True) -> tuple[Array, Array]:
+    """Positions ``[max_steps + 1, 2]`` of the mean-action path from ``start`` (default: the env's
+    start) and a mask ``[max_steps + 1]`` of the positions reached before the episode ended.
+    By default risks are off, so the drawn path is the one the policy intends, not one cut short."""
+    env = getattr(env, "unwrapped", env)
+    ep = risk_free(env_params) if zero_risk else env_params
+    obs, state = env.reset_env(jax.random.PRNGKey(0), ep)
+    if start is not None:
+        start = jnp.asarray(start, jnp.float32)
+        state = state.replace(pos=start)
+        obs = obs.at[:2].set(start)
+
+    def step(carry, k):
+        obs, state, alive = carry
+        mean, _ = policy(policy_params, obs)
+        obs2, state2, _, _, done, _ = env.step_env(k, state, mean, ep)
+        return (obs2, state2, alive & ~done), (state2.pos, alive)
+
+    (_, _, _), (pos, alive) = jax.lax.scan(step, (obs, state, jnp.array(True)),
+                                           jax.random.split(jax.random.PRNGKey(1), env.max_steps))
+    return jnp.concatenate([state.pos[None], pos]), jnp.concatenate([jnp.array([True]), alive])
+
+
+def vector_field(policy: PolicyFn, policy_params: Any, *, bound: float = 5.0, n: int = 21,
+                 extra_obs: Array | None = None) -> tuple[Array, Array, Array, Array]:
+    """``X, Y, U, V`` on an ``n x n`` grid: the mean action (clipped to [-1, 1]) at each position.
+    ``extra_obs`` is appended to each position (e.g. the foraging patch mask)."""
+    _check_count("n", n)
+    xs = jnp.linspace(-bound, bound, n)
+    X, Y = jnp.meshgrid(xs, xs)
+    pos = jnp.stack([X.ravel(), Y.ravel()], axis=-1)
+    obs = pos if extra_obs is None else jnp.concatenate(
+        [pos, jnp.broadcast_to(extra_obs, (pos.shape[0],) + jnp.shape(extra_obs))], axis=-1)
+    mean, _ = policy(policy_params, obs)
+    a = jnp.clip(mean, -1.0, 1.0)
+    return X, Y, a[:, 0].reshape(X.shape), a[:, 1].reshape(X.shape)

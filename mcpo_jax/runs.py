@@ -1,0 +1,149 @@
+"""Training runs on disk: seeds vmapped, chunked, checkpointed between chunks, resumable.
+
+``train_seeds`` runs ``jit(vmap(run_chunk))`` over ``seeds`` keys (seed k uses ``PRNGKey(seed0 + k)``),
+K iterations at a time, and after every chunk atomically saves the whole state plus the metrics so far
+to ``out/checkpoint.npz``. Starting the same command again resumes from the last checkpoint; since a
+chunk of K updates is the same scan as K steps of one long scan, the result is bit-identical to an
+uninterrupted run. A checkpoint written for another configuration is refused unless ``force``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs_jax
+from mcpo_jax import checkpoint
+from mcpo_jax.config import Config
+from mcpo_jax.train import METRICS, make_trainer
+
+
+def run_spec(config: Config, env_name: str, env_overrides: dict[str, Any], seeds: int, seed0: int) -> dict:
+    """What identifies a run (compared on resume)."""
+    return {"config": config.to_dict(), "env": env_name, "env_overrides": _jsonable(env_overrides),
+            "seeds": seeds, "seed0": seed0}
+
+
+def _jsonable(d: dict[str, Any]) -> dict[str, Any]:
+    return json.loads(json.dumps(d, default=lambda x: np.asarray(x).tolist()))
+
+
+def seed_keys(seeds: int, seed0: int = 0) -> jax.Array:
+    return jax.vmap(jax.random.PRNGKey)(jnp.arange(seed0, seed0 + seeds))
+
+
+class Progress:
+    """A one-line progress bar on stderr: iteration, return and unsafe probability."""
+
+    def __init__(self, total: int, label: str, enabled: bool = True, width: int = 24):
+        self.total, self.label, self.enabled, self.width = total, label, enabled, width
+        self.t0 = time.time()
+
+    def show(self, done: int, metrics: dict[str, np.ndarray] | None) -> None:
+        if not self.enabled:
+            return
+        frac = done / max(self.total, 1)
+        bar = "#" * int(self.width * frac) + "-" * (self.width - int(self.width * frac))
+        extra = ""
+        if metrics is not None and done > 0:
+            ret = np.nanmean(metrics["return"][:, done - 1])
+            unsafe = np.nanmean(metrics["unsafe_prob"][:, done - 1])
+            extra = f" return {ret:9.2f}  unsafe_prob {unsafe:.3f}"
+        sys.stderr.write(f"\r{self.label} [{bar}] {done}/{self.total}{extra}  {time.time() - self.t0:6.1f}s")
+        if done >= self.total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def train_seeds(config: Config, env_name: str, env_overrides: dict[str, Any] | None = None, *,
+                seeds: int = 10, seed0: int = 0, out: str | Path | None = None, chunk: int = 10,
+                force: bool = False, progress: bool = True, label: str | None = None) -> dict[str, Any]:
+    """Train ``seeds`` seeds together; returns ``{"state", "metrics", "timing", "env", "env_params"}``.
+
+    ``metrics[name]`` has shape ``[seeds, num_iterations]``. With ``out`` set, the run checkpoints to
+    ``out/checkpoint.npz`` after every chunk and resumes from it.
+    """
+    env_overrides = dict(env_overrides or {})
+    if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
+        raise ValueError(f"seeds must be an integer >= 1, got {seeds!r}")
+    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
+        raise ValueError(f"chunk must be an integer >= 1, got {chunk!r}")
+    env, env_params = envs_jax.make(env_name, **env_overrides)
+    trainer = make_trainer(config, env, env_params)
+    spec = run_spec(config, env_name, env_overrides, seeds, seed0)
+    total = config.num_iterations
+    ckpt = Path(out) / "checkpoint.npz" if out is not None else None
+
+    init = jax.jit(jax.vmap(lambda k: trainer.init(k)))
+    t0 = time.time()
+    state = init(seed_keys(seeds, seed0))
+    jax.block_until_ready(state)
+    metrics = {k: np.zeros((seeds, 0), np.float32) for k in METRICS}
+    done = 0
+    if ckpt is not None and ckpt.exists():
+        meta = checkpoint.read_meta(ckpt)
+        if meta.get("spec") != spec and not force:
+            raise ValueError(f"{ckpt} belongs to a different run (config, env or seeds differ); "
+                             f"use another --out or --force to start over")
+        if meta.get("spec") == spec:
+            (state, metrics), meta = checkpoint.load(ckpt, (state, _metrics_template(seeds, meta["done"])))
+            metrics = {k: np.asarray(v) for k, v in metrics.items()}
+            done = int(meta["done"])
+    bar = Progress(total, label or f"{config.algo} {env_name}", progress)
+    bar.show(done, metrics)
+    compiled: dict[int, Any] = {}
+    compile_s, run_s = 0.0, 0.0
+    while done < total:
+        k = min(chunk, total - done)
+        if k not in compiled:
+            tc = time.time()
+            fn = jax.jit(jax.vmap(lambda s, k=k: trainer.run(s, None, None, k)))
+            compiled[k] = fn.lower(state).compile()
+            compile_s += time.time() - tc
+        tr = time.time()
+        state, m = compiled[k](state)
+        m = jax.device_get(m)
+        run_s += time.time() - tr
+        metrics = {name: np.concatenate([metrics[name], np.asarray(m[name])], axis=1) for name in METRICS}
+        done += k
+        if ckpt is not None:
+            checkpoint.save(ckpt, (state, metrics), {"spec": spec, "done": done})
+        bar.show(done, metrics)
+    timing = {"compile_s": compile_s, "run_s": run_s, "wall_s": time.time() - t0,
+              "env_steps": seeds * config.batch_size * total}
+    result = {"state": state, "metrics": metrics, "timing": timing, "env": env, "env_params": env_params,
+              "trainer": trainer, "spec": spec}
+    if out is not None:
+        write_outputs(Path(out), result)
+    return result
+
+
+def _metrics_template(seeds: int, done: int) -> dict[str, np.ndarray]:
+    return {k: np.zeros((seeds, done), np.float32) for k in METRICS}
+
+
+def write_outputs(out: Path, result: dict[str, Any]) -> None:
+    """``config.json``, ``metrics.json``, ``metrics.csv`` and ``params.npz`` (final parameters)."""
+    out.mkdir(parents=True, exist_ok=True)
+    metrics = result["metrics"]
+    checkpoint.atomic_write_text(out / "config.json", json.dumps(result["spec"], indent=2, sort_keys=True))
+    payload = {k: np.asarray(v).tolist() for k, v in metrics.items()}
+    checkpoint.atomic_write_text(out / "metrics.json", json.dumps(payload, allow_nan=True))
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["seed", "iteration", *METRICS])
+    seeds, iters = metrics["return"].shape
+    for s in range(seeds):
+        for i in range(iters):
+            w.writerow([s, i, *(f"{float(metrics[k][s, i]):.6g}" for k in METRICS)])
+    checkpoint.atomic_write_text(out / "metrics.csv", buf.getvalue())
+    checkpoint.save(out / "params.npz", result["state"].params, {"spec": result["spec"], "what": "params"})

@@ -1,0 +1,342 @@
+"""Training: ``make_train(config, env, env_params) -> train(key)``, one jitted update scanned.
+
+One update (Algorithm 1 of the paper) is a pure function of a ``TrainState``:
+  1. ``collect``: a rollout scan of the vmapped env (``rollout.py``) and the value predictions.
+  2. ``estimate``: reward advantages (CPO: GAE, Eq. 13; MCPO: masked GAE, Eq. 14, or the masked
+     Monte Carlo estimator of 4.4.4), cost advantages (GAE, Eq. 13), value targets (CPO: TD(lambda)
+     returns; MCPO: the n-step head targets of Eqs. 15-17) and the constraint value ``c``.
+  3. ``policy_step``: g and b, H^-1 g and H^-1 b by conjugate gradient on Fisher-vector products,
+     the CPO dual (Eqs. 10-12) and the vectorised backtracking line search.
+  4. ``fit_values``: the reward value model and the cost value model, Adam on minibatches.
+``CPO`` and ``MCPO`` differ only in step 2 and in the reward value model (``algo``).
+
+Units of ``c`` (a decision, see reference-notes.md): cost is 1 only on the unsafe transition, so the
+episode cost J_C is the probability of ending unsafe, estimated as the share of the episodes that
+ended in the batch that ended unsafe (the previous estimate is kept when no episode ended; it starts
+at 0). The cost surrogate is a per-sample mean, and a change of J_C is about L times a change of the
+per-sample mean, with L the mean episode length, so c = (J_C - (1 - delta)) / L in surrogate units
+(as in safety-starter-agents).
+
+Non-finite guard: when g, b, the CG solutions, c or the proposed step are not finite, the update is
+rejected (theta_k kept) and counted in ``rejected_updates``; the line search never accepts a
+non-finite candidate; value fits skip minibatches whose loss or gradient is not finite.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from envs_jax.wrappers import EpisodeStats
+from mcpo_jax import advantages as adv_lib
+from mcpo_jax import distributions, reward_heads, trust_region
+from mcpo_jax.config import Config, HyperParams
+from mcpo_jax.networks import (
+    Networks,
+    OutputNorm,
+    cost_value,
+    init_params,
+    make_networks,
+    obs_norm_from_box,
+    refresh_output_norm,
+    value_outputs,
+)
+from mcpo_jax.rollout import Batch, EnvCarry, episode_metrics, reset_envs, rollout
+
+Array = jax.Array
+
+METRICS = ("return", "unsafe_prob", "safe_return", "episode_length", "goal_prob", "num_episodes",
+           "cost_estimate", "kl", "optim_case", "step_frac", "accepted", "rejected_updates",
+           "value_loss", "cost_value_loss", "entropy", "lam", "nu")
+
+
+class TrainState(NamedTuple):
+    params: dict[str, Any]
+    value_norm: OutputNorm
+    value_opt: Any
+    cost_opt: Any
+    env: EnvCarry
+    key: Array
+    cost_estimate: Array
+    length_estimate: Array
+    iteration: Array
+
+
+class Estimates(NamedTuple):
+    """What ``estimate`` hands to the policy step and the value fits (flattened to [B, ...])."""
+
+    obs: Array
+    action: Array
+    adv: Array
+    adv_weight: Array
+    cost_adv: Array
+    value_targets: Array  # [B, K]
+    value_weights: Array  # [B, K]
+    cost_targets: Array  # [B]
+    c: Array
+    cost_estimate: Array
+    length_estimate: Array
+
+
+class Trainer(NamedTuple):
+    """The pieces of ``make_train``: ``init``, ``update`` and ``run`` are pure and jittable."""
+
+    config: Config
+    env: Any
+    env_params: Any
+    nets: Networks
+    init: Callable[..., TrainState]
+    update: Callable[..., tuple[TrainState, dict[str, Array]]]
+    run: Callable[..., tuple[TrainState, dict[str, Array]]]
+    train: Callable[..., tuple[TrainState, dict[str, Array]]]
+    policy: Callable[[Any, Array], tuple[Array, Array]]
+    phases: dict[str, Callable[..., Any]]
+
+
+def _flat(x: Array) -> Array:
+    return x.reshape((-1,) + x.shape[2:])
+
+
+def _adam_step(params: Any, opt_state: Any, grads: Any, lr: Array, opt: Any) -> tuple[Any, Any]:
+    updates, opt_state = opt.update(grads, opt_state, params)
+    params = jax.tree_util.tree_map(lambda p, u: p - lr * u, params, updates)
+    return params, opt_state
+
+
+def _all_finite(tree: Any) -> Array:
+    leaves = jax.tree_util.tree_leaves(tree)
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+
+
+def _fit(params: Any, opt_state: Any, loss_fn: Callable, data: tuple, key: Array, lr: Array, opt: Any,
+         epochs: int, minibatches: int) -> tuple[Any, Any, Array]:
+    """Adam on shuffled minibatches for a fixed number of epochs; non-finite minibatches are skipped.
+    Returns the mean loss of the first epoch's minibatches (the fit error before most updates)."""
+    size = data[0].shape[0]
+    mb = size // minibatches
+
+    def epoch(carry, k):
+        perm = jax.random.permutation(k, size)[: mb * minibatches].reshape(minibatches, mb)
+
+        def minibatch(c, idx):
+            p, o = c
+            loss, grads = jax.value_and_grad(loss_fn)(p, *(d[idx] for d in data))
+            ok = jnp.isfinite(loss) & _all_finite(grads)
+            new_p, new_o = _adam_step(p, o, grads, lr, opt)
+            keep = lambda a, b: jax.tree_util.tree_map(lambda x, y: jnp.where(ok, x, y), a, b)
+            return (keep(new_p, p), keep(new_o, o)), jnp.where(ok, loss, jnp.nan)
+
+        carry, losses = jax.lax.scan(minibatch, carry, perm)
+        return carry, jnp.nanmean(losses)
+
+    (params, opt_state), losses = jax.lax.scan(epoch, (params, opt_state), jax.random.split(key, epochs))
+    return params, opt_state, losses[0]
+
+
+def make_trainer(config: Config, env: Any, env_params: Any) -> Trainer:
+    """Build the pure functions of training for one (config, env); nothing is compiled here."""
+    if not isinstance(config, Config):
+        raise ValueError(f"config must be an mcpo_jax.config.Config, got {type(config).__name__}")
+    env = env if isinstance(env, EpisodeStats) else EpisodeStats(env)
+    obs_box = env.observation_space(env_params)
+    act_box = env.action_space(env_params)
+    obs_dim, act_dim = obs_box.shape[0], act_box.shape[0]
+    obs_norm = obs_norm_from_box(obs_box.low, obs_box.high)
+    mcpo = config.algo == "mcpo"
+    n = config.n_heads
+    k_out = n + 1 if mcpo else 1
+    batch_size = config.batch_size
+    fvp_stride = max(1, round(1.0 / config.fvp_fraction))
+    opt = optax.scale_by_adam()
+
+    def nets_for(hp: HyperParams) -> Networks:
+        return make_networks(config.hidden, act_dim, k_out, hp.init_log_std)
+
+    nets = make_networks(config.hidden, act_dim, k_out, config.init_log_std)
+
+    def value_of(params, norm, x, gamma):
+        out = value_outputs(nets, params, norm, x)
+        return reward_heads.value_from_heads(out, gamma, n) if mcpo else out[..., 0]
+
+    # ------------------------------------------------------------------------------------------
+    def init(key: Array, hp: HyperParams | None = None, env_params_: Any = None) -> TrainState:
+        hp = config.hyperparams() if hp is None else hp
+        ep = env_params if env_params_ is None else env_params_
+        k_net, k_env, k_run = jax.random.split(key, 3)
+        params = init_params(nets_for(hp), k_net, obs_dim)
+        norm = OutputNorm(jnp.zeros((k_out,)), jnp.ones((k_out,)))
+        return TrainState(
+            params=params,
+            value_norm=norm,
+            value_opt=opt.init(params["value"]),
+            cost_opt=opt.init(params["cost_value"]),
+            env=reset_envs(env, ep, k_env, config.num_envs),
+            key=k_run,
+            cost_estimate=jnp.zeros(()),
+            length_estimate=jnp.asarray(float(config.num_steps)),
+            iteration=jnp.zeros((), jnp.int32),
+        )
+
+    # ------------------------------------------------------------------------------------------
+    def policy(policy_params: Any, obs: Array) -> tuple[Array, Array]:
+        """``(mean, log_std)`` of the policy at raw observations."""
+        return nets.policy.apply(policy_params, obs_norm(obs))
+
+    def collect(state: TrainState, key: Array, ep: Any) -> tuple[EnvCarry, Batch, Any]:
+        policy_fn = lambda o: policy(state.params["policy"], o)
+        return rollout(env, ep, policy_fn, state.env, key, config.num_steps)
+
+    def estimate(state: TrainState, batch: Batch, stats: Any, hp: HyperParams) -> Estimates:
+        x, x_next = obs_norm(batch.obs), obs_norm(batch.next_obs)
+        params = state.params
+        v = value_of(params["value"], state.value_norm, x, hp.gamma)
+        v_next = value_of(params["value"], state.value_norm, x_next, hp.gamma)
+        vc = cost_value(nets, params["cost_value"], x)
+        vc_next = cost_value(nets, params["cost_value"], x_next)
+        ones = jnp.ones_like(batch.reward)
+        if not mcpo:
+            adv = adv_lib.gae(batch.reward, v, v_next, batch.terminated, batch.done,
+                              gamma=hp.gamma, lam=hp.gae_lambda)
+            adv_w = ones
+            targets, weights = (adv + v)[..., None], ones[..., None]
+        else:
+            if config.advantage == "masked_mc":
+                adv, adv_w = adv_lib.masked_mc(batch.reward, v, v_next, batch.terminated, batch.truncated,
+                                               batch.done, batch.unsafe, gamma=hp.gamma)
+            else:
+                adv = adv_lib.masked_gae(batch.reward, v, v_next, batch.terminated, batch.done,
+                                         batch.unsafe, gamma=hp.gamma, lam=hp.gae_lambda)
+                adv_w = ones
+            targets, weights = reward_heads.head_targets(batch.reward, batch.terminated, batch.truncated,
+                                                         batch.unsafe, v, n)
+        cost_adv = adv_lib.gae(batch.cost, vc, vc_next, batch.terminated, batch.done,
+                               gamma=hp.gamma, lam=hp.gae_lambda)
+        m = episode_metrics(stats)
+        ended = m["num_episodes"] > 0
+        cost_est = jnp.where(ended, m["unsafe_prob"], state.cost_estimate)
+        length_est = jnp.where(ended, m["episode_length"], state.length_estimate)
+        c = (cost_est - (1.0 - hp.delta)) / jnp.maximum(length_est, 1.0)
+        return Estimates(_flat(x), _flat(batch.action), _flat(adv), _flat(adv_w).astype(jnp.float32),
+                         _flat(cost_adv), _flat(targets), _flat(weights).astype(jnp.float32),
+                         _flat(cost_adv + vc), c, cost_est, length_est)
+
+    # ------------------------------------------------------------------------------------------
+    def policy_step(policy_params: Any, est: Estimates, hp: HyperParams) -> tuple[Any, dict[str, Array]]:
+        theta_k, unravel = trust_region.flatten(policy_params)
+        mean_k, log_std_k = jax.lax.stop_gradient(nets.policy.apply(policy_params, est.obs))
+        logp_k = distributions.log_prob(mean_k, log_std_k, est.action)
+        w = est.adv_weight
+        wsum = jnp.maximum(jnp.sum(w), 1.0)
+        a_mean = jnp.sum(w * est.adv) / wsum
+        a_std = jnp.sqrt(jnp.sum(w * (est.adv - a_mean) ** 2) / wsum)
+        adv = jnp.where(w > 0, (est.adv - a_mean) / (a_std + 1e-8), 0.0)
+
+        def dist(theta, obs):
+            return nets.policy.apply(unravel(theta), obs)
+
+        def surrogates(theta):
+            mean, log_std = dist(theta, est.obs)
+            ratio = jnp.exp(distributions.log_prob(mean, log_std, est.action) - logp_k)
+            kl = jnp.mean(distributions.kl(mean_k, log_std_k, mean, log_std))
+            return jnp.mean(ratio * adv), jnp.mean(ratio * est.cost_adv), kl
+
+        sub_obs = est.obs[::fvp_stride]
+        sub_mean, sub_log_std = mean_k[::fvp_stride], log_std_k[::fvp_stride]
+
+        def kl_sub(theta):
+            mean, log_std = dist(theta, sub_obs)
+            return jnp.mean(distributions.kl(sub_mean, sub_log_std, mean, log_std))
+
+        g = jax.grad(lambda t: surrogates(t)[0])(theta_k)
+        b = jax.grad(lambda t: surrogates(t)[1])(theta_k)
+        fvp = lambda v: trust_region.fisher_vector_product(kl_sub, theta_k, v, hp.cg_damping)
+        solve = jax.vmap(lambda rhs: trust_region.conjugate_gradient(fvp, rhs, config.cg_iters))
+        hinv = solve(jnp.stack([g, b]))
+        hinv_g, hinv_b = hinv[0], hinv[1]
+        q, r, s = g @ hinv_g, g @ hinv_b, b @ hinv_b
+        x, info = trust_region.cpo_direction(hinv_g, hinv_b, q, r, s, est.c, hp.kl_step)
+        finite = _all_finite((g, b, hinv, x, est.c, info["lam"], info["nu"]))
+        x = jnp.where(finite, x, 0.0)
+        surr_k, cost_k, _ = surrogates(theta_k)
+        theta_new, ls = trust_region.line_search(
+            theta_k, x, surrogates, surr_k=surr_k, cost_k=cost_k, c=est.c, kappa=hp.kl_step,
+            case=info["case"], num_steps=config.line_search_steps)
+        ok = finite & _all_finite(theta_new)
+        theta_new = jnp.where(ok, theta_new, theta_k)
+        accepted = ls["accepted"] & ok
+        new_params = unravel(theta_new)
+        _, log_std_new = nets.policy.apply(new_params, est.obs[:1])
+        out = {
+            "kl": jnp.where(accepted, ls["kl"], 0.0),
+            "optim_case": info["case"].astype(jnp.float32),
+            "step_frac": jnp.where(accepted, ls["step_frac"], 0.0),
+            "accepted": accepted.astype(jnp.float32),
+            "rejected_updates": (~ok).astype(jnp.float32),
+            "entropy": jnp.mean(distributions.entropy(log_std_new[0])),
+            "lam": jnp.where(finite, info["lam"], jnp.nan),
+            "nu": jnp.where(finite, info["nu"], jnp.nan),
+        }
+        return new_params, out
+
+    # ------------------------------------------------------------------------------------------
+    def fit_values(state: TrainState, est: Estimates, key: Array, hp: HyperParams):
+        k_v, k_c = jax.random.split(key)
+        vparams, norm = refresh_output_norm(state.params["value"], state.value_norm, est.value_targets,
+                                            est.value_weights)
+
+        def value_loss(p, obs, t, wt):
+            pred = nets.value.apply(p, obs)
+            tn = jnp.where(wt > 0, (t - norm.mu) / norm.sigma, 0.0)
+            return jnp.sum(wt * (pred - tn) ** 2) / jnp.maximum(jnp.sum(wt), 1.0)
+
+        def cost_loss(p, obs, t):
+            return jnp.mean((cost_value(nets, p, obs) - t) ** 2)
+
+        vparams, vopt, vloss = _fit(vparams, state.value_opt, value_loss,
+                                    (est.obs, est.value_targets, est.value_weights), k_v, hp.value_lr, opt,
+                                    config.value_epochs, config.value_minibatches)
+        cparams, copt, closs = _fit(state.params["cost_value"], state.cost_opt, cost_loss,
+                                    (est.obs, est.cost_targets), k_c, hp.cost_value_lr, opt,
+                                    config.value_epochs, config.value_minibatches)
+        return vparams, norm, vopt, cparams, copt, {"value_loss": vloss, "cost_value_loss": closs}
+
+    # ------------------------------------------------------------------------------------------
+    def update(state: TrainState, hp: HyperParams | None = None, env_params_: Any = None):
+        hp = config.hyperparams() if hp is None else hp
+        ep = env_params if env_params_ is None else env_params_
+        key, k_roll, k_fit = jax.random.split(state.key, 3)
+        env_carry, batch, stats = collect(state, k_roll, ep)
+        est = estimate(state, batch, stats, hp)
+        policy_params, pinfo = policy_step(state.params["policy"], est, hp)
+        vparams, norm, vopt, cparams, copt, vinfo = fit_values(state, est, k_fit, hp)
+        metrics = dict(episode_metrics(stats), cost_estimate=est.cost_estimate, **pinfo, **vinfo)
+        new_state = TrainState(
+            params={"policy": policy_params, "value": vparams, "cost_value": cparams},
+            value_norm=norm, value_opt=vopt, cost_opt=copt, env=env_carry, key=key,
+            cost_estimate=est.cost_estimate, length_estimate=est.length_estimate,
+            iteration=state.iteration + 1,
+        )
+        return new_state, {k: metrics[k] for k in METRICS}
+
+    def run(state: TrainState, hp: HyperParams | None = None, env_params_: Any = None,
+            num_iterations: int | None = None):
+        """``num_iterations`` (static) updates from ``state``: chunks compose bit-identically."""
+        iters = config.num_iterations if num_iterations is None else int(num_iterations)
+        body = lambda s, _: update(s, hp, env_params_)
+        return jax.lax.scan(body, state, None, length=iters)
+
+    def train(key: Array, hp: HyperParams | None = None, env_params_: Any = None):
+        """Init, then ``num_iterations`` updates: ``(state, metrics)`` with metrics ``[num_iterations]``."""
+        return run(init(key, hp, env_params_), hp, env_params_)
+
+    phases = {"collect": collect, "estimate": estimate, "policy_step": policy_step, "fit_values": fit_values}
+    return Trainer(config, env, env_params, nets, init, update, run, train, policy, phases)
+
+
+def make_train(config: Config, env: Any, env_params: Any) -> Callable[..., tuple[TrainState, dict[str, Array]]]:
+    """``train(key, hparams=None, env_params=None) -> (state, metrics)``; jit it, vmap it over seeds."""
+    return make_trainer(config, env, env_params).train

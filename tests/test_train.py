@@ -1,0 +1,125 @@
+"""End-to-end training: compile once over seeds, determinism, vmap == single runs, chunking == one scan,
+MCPO's exact invariance to the unsafe reward, config validation."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs_jax
+from mcpo_jax.config import Config
+from mcpo_jax.runs import seed_keys
+from mcpo_jax.train import METRICS, make_train, make_trainer
+
+TINY = dict(num_envs=16, num_steps=32, num_iterations=3, n_heads=4, value_epochs=2, value_minibatches=2,
+            cg_iters=5, line_search_steps=5)
+
+
+def _leaves_equal(a, b) -> bool:
+    return all(np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
+               for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True))
+
+
+@pytest.fixture(scope="module", params=["cpo", "mcpo"])
+def trained(request):
+    env, params = envs_jax.make("LakeWorld")
+    config = Config(algo=request.param, **TINY)
+    train = jax.jit(jax.vmap(make_train(config, env, params)))
+    keys = seed_keys(10)
+    state, metrics = train(keys)
+    return config, env, params, train, keys, state, metrics
+
+
+def test_vmapped_seeds_compile_once_and_have_all_metrics(trained):
+    config, env, params, train, keys, state, metrics = trained
+    assert set(metrics) == set(METRICS)
+    for name in METRICS:
+        assert metrics[name].shape == (10, config.num_iterations), name
+    assert train._cache_size() == 1
+    train(keys)  # same shapes: no new compilation
+    assert train._cache_size() == 1
+    for leaf in jax.tree_util.tree_leaves(state.params):
+        assert np.all(np.isfinite(leaf))
+    # Seeds differ.
+    assert not np.allclose(metrics["return"][0], metrics["return"][1])
+
+
+def test_same_seed_same_bits(trained):
+    config, env, params, train, keys, state, metrics = trained
+    state2, metrics2 = train(keys)
+    assert _leaves_equal(metrics, metrics2)
+    assert _leaves_equal(state.params, state2.params)
+
+
+def test_vmapped_seed_matches_single_run(trained):
+    config, env, params, train, keys, state, metrics = trained
+    single = jax.jit(make_train(config, env, params))
+    for k in (0, 7):
+        s_k, m_k = single(keys[k])
+        for name in METRICS:
+            np.testing.assert_allclose(m_k[name], metrics[name][k], rtol=1e-4, atol=1e-4, err_msg=name)
+        for a, b in zip(jax.tree_util.tree_leaves(s_k.params),
+                        jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda x: x[k], state.params)),
+                        strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_chunked_run_equals_one_scan():
+    env, params = envs_jax.make("CoastWorld")
+    config = Config(algo="mcpo", **dict(TINY, num_iterations=4))
+    tr = make_trainer(config, env, params)
+    key = jax.random.PRNGKey(3)
+    s_full, m_full = jax.jit(tr.train)(key)
+    run2 = jax.jit(lambda s: tr.run(s, None, None, 2))
+    s, m_a = run2(jax.jit(tr.init)(key))
+    s, m_b = run2(s)
+    m_chunked = {k: jnp.concatenate([m_a[k], m_b[k]]) for k in m_a}
+    assert _leaves_equal(m_full, m_chunked)
+    assert _leaves_equal(s_full, s)
+
+
+def _train_with_unsafe_reward(algo: str, unsafe_reward: float):
+    # Short episodes, so that safe ones also end inside the 32-step segments and J_C is not ~1.
+    env, params = envs_jax.make("LakeWorld", unsafe_reward=unsafe_reward, max_steps=16)
+    # delta small: the bound 1 - delta sits above the initial policy's risk, so the steps are in the
+    # feasible cases where the reward advantages matter (in case 0 only the cost gradient does).
+    config = Config(algo=algo, delta=0.02, **dict(TINY, num_iterations=3, num_envs=32))
+    return jax.jit(make_train(config, env, params))(jax.random.PRNGKey(11))
+
+
+def test_mcpo_is_exactly_invariant_to_the_unsafe_reward_and_cpo_is_not():
+    runs = {(algo, r): _train_with_unsafe_reward(algo, r) for algo in ("mcpo", "cpo") for r in (0.0, -500.0, -5000.0)}
+    base_state, base_m = runs[("mcpo", -500.0)]
+    assert np.sum(base_m["unsafe_prob"]) > 0  # the unsafe reward was actually paid
+    assert np.all(base_m["optim_case"] >= 2) and np.all(base_m["accepted"] == 1)  # reward-driven steps
+    for r in (0.0, -5000.0):
+        state, m = runs[("mcpo", r)]
+        assert _leaves_equal(state.params, base_state.params), r
+        for name in METRICS:
+            if name != "return":
+                assert np.array_equal(m[name], base_m[name], equal_nan=True), (r, name)
+        assert not np.array_equal(m["return"], base_m["return"])
+    cpo_base, _ = runs[("cpo", -500.0)]
+    for r in (0.0, -5000.0):
+        state, _ = runs[("cpo", r)]
+        assert not _leaves_equal(state.params["policy"], cpo_base.params["policy"]), r
+
+
+@pytest.mark.parametrize(
+    "field,value",
+    [("delta", 0.0), ("delta", 1.0), ("delta", -0.1), ("gamma", 1.0), ("gamma", -0.5), ("kl_step", 0.0),
+     ("kl_step", -1.0), ("num_envs", 0), ("num_steps", -3), ("num_iterations", 0), ("cg_iters", 0),
+     ("algo", "ppo"), ("advantage", "td"), ("n_heads", 0), ("hidden", ()), ("gamma", float("nan")),
+     ("value_lr", float("inf")), ("num_envs", 2.5)],
+)
+def test_bad_config_raises_value_error_naming_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        Config(**{field: value})
+
+
+def test_masked_mc_needs_mcpo():
+    with pytest.raises(ValueError, match="advantage"):
+        Config(algo="cpo", advantage="masked_mc")
+    Config(algo="mcpo", advantage="masked_mc")

@@ -1,0 +1,657 @@
+"""Tests of mcpo_jax.trust_region against independent references.
+
+* FVP against the dense Hessian (jax.hessian) of a hand-written Gaussian-policy KL.
+* CG against numpy.linalg.solve.
+* The closed-form CPO step (Eqs. 9-12) against scipy SLSQP solutions of the same QP, on random problems
+  that cover all five cases, plus the known wrong-sign-of-r bug as a regression.
+* Line search on synthetic surrogates.
+
+Float64 comparisons run inside ``jax.enable_x64(True)`` so the rest of the test session keeps float32.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+
+from mcpo_jax import trust_region as tr
+
+
+@pytest.fixture
+def x64():
+    with jax.enable_x64(True):
+        yield
+
+
+# ------------------------------------------------------------------------------------------------------------
+# flatten / Fisher-vector product
+# ------------------------------------------------------------------------------------------------------------
+
+
+def _init_policy(seed, dtype):
+    rng = np.random.default_rng(seed)
+    shapes = {
+        "w1": ((3, 4), 0.7),
+        "b1": ((4,), 0.1),
+        "w2": ((4, 2), 0.7),
+        "b2": ((2,), 0.1),
+        "log_std": ((2,), 0.2),
+    }
+    return {k: (rng.normal(size=shape) * scale).astype(dtype) for k, (shape, scale) in shapes.items()}
+
+
+def _policy(params, obs):
+    h = jnp.tanh(obs @ params["w1"] + params["b1"])
+    mean = h @ params["w2"] + params["b2"]
+    return mean, jnp.broadcast_to(params["log_std"], mean.shape)
+
+
+def _kl_diag_gauss(mu0, logstd0, mu1, logstd1):
+    """KL(N0 || N1) for diagonal Gaussians, summed over action dimensions."""
+    var0, var1 = jnp.exp(2 * logstd0), jnp.exp(2 * logstd1)
+    return jnp.sum(logstd1 - logstd0 + (var0 + (mu0 - mu1) ** 2) / (2 * var1) - 0.5, axis=-1)
+
+
+def test_flatten_roundtrip():
+    params = _init_policy(0, np.float32)
+    flat, unravel = tr.flatten(params)
+    assert flat.shape == (3 * 4 + 4 + 4 * 2 + 2 + 2,)
+    back = unravel(flat)
+    for k in params:
+        np.testing.assert_array_equal(np.asarray(back[k]), np.asarray(params[k]))
+
+
+@pytest.mark.usefixtures("x64")
+def test_fvp_matches_dense_hessian():
+    params = _init_policy(1, np.float64)
+    rng = np.random.default_rng(2)
+    obs = rng.normal(size=(16, 3))
+    theta_k, unravel = tr.flatten(params)
+    n = theta_k.shape[0]
+    v = rng.normal(size=n)
+    theta_p = np.asarray(theta_k) + 0.3 * rng.normal(size=n)
+    damping = 0.1
+
+    @jax.jit
+    def compute(theta_k, theta_p, v):
+        mu_old, ls_old = _policy(unravel(theta_k), obs)
+
+        def kl_fn(theta):
+            mu, ls = _policy(unravel(theta), obs)
+            return jnp.mean(_kl_diag_gauss(mu_old, ls_old, mu, ls))
+
+        out = {"kl0": kl_fn(theta_k), "grad0": jax.grad(kl_fn)(theta_k)}
+        for name, theta in (("k", theta_k), ("p", theta_p)):
+            out["h" + name] = jax.hessian(kl_fn)(theta)
+            out["fvp" + name] = tr.fisher_vector_product(kl_fn, theta, v, damping)
+        return out
+
+    out = {k: np.asarray(val) for k, val in compute(theta_k, theta_p, v).items()}
+    assert abs(float(out["kl0"])) < 1e-14
+    np.testing.assert_allclose(out["grad0"], 0.0, atol=1e-12)
+    for name in ("k", "p"):
+        expected = out["h" + name] @ v + damping * v
+        np.testing.assert_allclose(out["fvp" + name], expected, rtol=1e-10, atol=1e-12)
+    # The Fisher at theta_k is PSD and non-trivial; at the perturbed point the Hessian differs.
+    assert np.linalg.eigvalsh(out["hk"]).min() > -1e-10 and np.abs(out["hk"]).max() > 1e-2
+    assert not np.allclose(out["hk"], out["hp"])
+
+
+# ------------------------------------------------------------------------------------------------------------
+# conjugate gradient
+# ------------------------------------------------------------------------------------------------------------
+
+
+def _cg_dense(a, b, iters, residual_tol=1e-10):
+    return tr.conjugate_gradient(lambda v: a @ v, b, iters, residual_tol)
+
+
+_cg_dense_jit = jax.jit(_cg_dense, static_argnums=(2,))
+
+
+@pytest.mark.usefixtures("x64")
+def test_cg_matches_numpy_solve():
+    # Systems of dimension 2..30 in one vmapped call: each is embedded as blockdiag(A, I) with b padded by
+    # zeros, which leaves CG's Krylov iterates (and the solution) in the first block unchanged.
+    dims = [2, 3, 5, 8, 13, 21, 30]
+    pad = max(dims)
+    rng = np.random.default_rng(0)
+    systems, a_pad, b_pad = [], [], []
+    for n in dims:
+        m = rng.normal(size=(n, n))
+        a = m @ m.T / n + 0.5 * np.eye(n)
+        b = rng.normal(size=n)
+        systems.append((a, b))
+        ap = np.eye(pad)
+        ap[:n, :n] = a
+        a_pad.append(ap)
+        b_pad.append(np.pad(b, (0, pad - n)))
+    a_pad, b_pad = jnp.asarray(np.stack(a_pad)), jnp.asarray(np.stack(b_pad))
+    solve = jax.jit(jax.vmap(lambda a, b, tol: _cg_dense(a, b, 3 * pad, tol), in_axes=(0, 0, None)))
+    x_tight = np.asarray(solve(a_pad, b_pad, 1e-24))
+    x_default = np.asarray(solve(a_pad, b_pad, 1e-10))
+    for i, (a, b) in enumerate(systems):
+        n = b.size
+        assert np.all(x_tight[i, n:] == 0)
+        np.testing.assert_allclose(x_tight[i, :n], np.linalg.solve(a, b), rtol=1e-8, atol=1e-10)
+        # default tolerance is on r.r: the residual is small in absolute terms
+        assert np.linalg.norm(a @ x_default[i, :n] - b) <= 1e-4
+
+
+@pytest.mark.usefixtures("x64")
+def test_cg_extra_iterations_are_noops():
+    # residual_tol = 0: after convergence the loop must still be NaN-free (0/0 guarded) and keep the solution.
+    rng = np.random.default_rng(7)
+    m = rng.normal(size=(3, 3))
+    a = m @ m.T + np.eye(3)
+    b = rng.normal(size=3)
+    x = np.asarray(_cg_dense_jit(jnp.asarray(a), jnp.asarray(b), 200, 0.0))
+    assert np.all(np.isfinite(x))
+    np.testing.assert_allclose(x, np.linalg.solve(a, b), rtol=1e-9)
+
+
+def test_cg_zero_rhs_gives_zero():
+    a = jnp.eye(4) * 2.0
+    x = _cg_dense_jit(a, jnp.zeros(4), 10)
+    assert np.all(np.asarray(x) == 0.0)
+    x0 = _cg_dense_jit(a, jnp.zeros(4), 10, 0.0)
+    assert np.all(np.asarray(x0) == 0.0)
+
+
+@pytest.mark.usefixtures("x64")
+def test_cg_singular_psd_with_rhs_in_range():
+    rng = np.random.default_rng(11)
+    n, k = 8, 4
+    m = rng.normal(size=(n, k))
+    a = m @ m.T  # rank 4, PSD
+    b = a @ rng.normal(size=n)
+    for tol in (1e-24, 0.0):
+        x = np.asarray(_cg_dense_jit(jnp.asarray(a), jnp.asarray(b), 40, tol))
+        assert np.all(np.isfinite(x))
+        np.testing.assert_allclose(a @ x, b, atol=1e-8 * np.linalg.norm(b))
+
+
+def test_cg_vmap_float32():
+    rng = np.random.default_rng(3)
+    mats = rng.normal(size=(5, 6, 6)).astype(np.float32)
+    a = np.einsum("bij,bkj->bik", mats, mats) / 6 + np.eye(6, dtype=np.float32)
+    b = rng.normal(size=(5, 6)).astype(np.float32)
+    xs = jax.vmap(lambda ai, bi: _cg_dense(ai, bi, 12))(jnp.asarray(a), jnp.asarray(b))
+    for i in range(5):
+        np.testing.assert_allclose(np.asarray(xs[i]), np.linalg.solve(a[i], b[i]), rtol=1e-3, atol=1e-4)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# CPO step: independent references
+# ------------------------------------------------------------------------------------------------------------
+
+_cpo_jit = jax.jit(tr.cpo_direction)
+
+
+def _classify(h, b, c, kappa):
+    """Independent case label from the support function of the ellipsoid {0.5 x.Hx <= kappa}."""
+    if not np.any(b):
+        return 4 if c < 0 else 0
+    reach = np.sqrt(2 * kappa * b @ np.linalg.solve(h, b))  # max_{region} b.x = -min_{region} b.x
+    if c < 0:
+        return 3 if c + reach <= 0 else 2
+    return 0 if c - reach > 0 else 1
+
+
+def _region_starts(h, kappa, rng, count):
+    chol = np.linalg.cholesky(h)  # h = L L^T ; x = L^-T y has x.Hx = |y|^2
+    starts = [np.zeros(h.shape[0])]
+    for _ in range(count):
+        y = rng.normal(size=h.shape[0])
+        y *= rng.uniform(0.1, 0.9) * np.sqrt(2 * kappa) / np.linalg.norm(y)
+        starts.append(np.linalg.solve(chol.T, y))
+    return starts
+
+
+def _slsqp(objective_vec, h, kappa, lin, rng, n_starts=1):
+    """Maximise objective_vec.x s.t. 0.5 x.Hx <= kappa and (if lin = (b, c)) c + b.x <= 0, by SLSQP."""
+    cons = [{"type": "ineq", "fun": lambda x: kappa - 0.5 * x @ h @ x, "jac": lambda x: -(h @ x)}]
+    if lin is not None:
+        bb, cc = lin
+        cons.append({"type": "ineq", "fun": lambda x: -(cc + bb @ x), "jac": lambda x: -bb})
+    best, best_val = None, -np.inf
+    for x0 in _region_starts(h, kappa, rng, n_starts):
+        res = minimize(
+            lambda x: -objective_vec @ x,
+            x0,
+            jac=lambda x: -objective_vec,
+            method="SLSQP",
+            constraints=cons,
+            options={"ftol": 1e-15, "maxiter": 500},
+        )
+        x = res.x
+        viol = 0.5 * x @ h @ x - kappa
+        if lin is not None:
+            viol = max(viol, lin[1] + lin[0] @ x)
+        if viol <= 1e-10 and objective_vec @ x > best_val:
+            best, best_val = x, objective_vec @ x
+    assert best is not None, "SLSQP found no feasible point"
+    return best
+
+
+def _reference_step(h, g, b, c, kappa, rng):
+    label = _classify(h, b, c, kappa)
+    if label == 0:
+        if not np.any(b):
+            return None, label  # no reference: decided x = 0
+        return _slsqp(-b, h, kappa, None, rng), label  # min b.x over the region
+    lin = (b, c) if np.any(b) else None
+    return _slsqp(g, h, kappa, lin, rng), label
+
+
+def _make_problem(rng, target, n=None):
+    n = int(rng.integers(2, 11)) if n is None else n
+    m = rng.normal(size=(n, n))
+    h = m @ m.T / n + 0.2 * np.eye(n)
+    g = rng.normal(size=n)
+    kappa = float(np.exp(rng.uniform(np.log(1e-3), np.log(0.1))))
+    if target == 4:
+        b = np.zeros(n)
+    elif target == 2:  # mostly aligned with g so the plane binds
+        b = rng.uniform(-0.5, 2.0) * g + 0.5 * rng.normal(size=n)
+    else:
+        b = rng.normal() * g + rng.normal(size=n)
+    s = b @ np.linalg.solve(h, b)
+    reach = np.sqrt(2 * kappa * s)
+    if target == 4:
+        c = -rng.uniform(0.01, 1.0)
+    elif target == 3:
+        c = -reach * rng.uniform(1.2, 3.0)
+    elif target == 2:
+        c = -reach * rng.uniform(0.05, 0.9)
+    elif target == 1:
+        c = 0.0 if rng.uniform() < 0.15 else reach * rng.uniform(0.0, 0.9)
+    else:
+        c = reach * rng.uniform(1.2, 3.0)
+    return h, g, b, float(c), kappa
+
+
+def _quantities(h, g, b):
+    hinv_g, hinv_b = np.linalg.solve(h, g), np.linalg.solve(h, b)
+    return hinv_g, hinv_b, g @ hinv_g, g @ hinv_b, b @ hinv_b
+
+
+def _call(h, g, b, c, kappa, flip_r=False):
+    hinv_g, hinv_b, q, r, s = _quantities(h, g, b)
+    if flip_r:
+        r = -r
+    x, info = _cpo_jit(hinv_g, hinv_b, q, r, s, c, kappa)
+    return np.asarray(x), {k: np.asarray(v) for k, v in info.items()}
+
+
+def _check_against_ref(h, g, b, c, kappa, x, x_ref, label):
+    """Return a list of failure messages (empty when x is the QP solution)."""
+    errs = []
+    if 0.5 * x @ h @ x > kappa * (1 + 1e-4):
+        errs.append(f"KL {0.5 * x @ h @ x} > {kappa}")
+    if label != 0 and c + b @ x > 1e-6:
+        errs.append(f"linear constraint violated: {c + b @ x}")
+    if x_ref is None:
+        if np.any(x != 0):
+            errs.append("expected x = 0")
+    elif np.linalg.norm(x - x_ref) > 1e-4 * np.linalg.norm(x_ref):
+        errs.append(f"x differs from SLSQP: rel {np.linalg.norm(x - x_ref) / np.linalg.norm(x_ref)}")
+    return errs
+
+
+_PAD = 10
+_cpo_batch = jax.jit(jax.vmap(tr.cpo_direction))
+
+
+def _solve_padded(rows):
+    """One vmapped call for problems of different dimension: zero-padding hinv_g, hinv_b to _PAD entries
+    leaves the step's first n entries unchanged (q, r, s are scalars) and its padding zero."""
+    cols = [
+        np.stack([np.pad(row[0], (0, _PAD - row[0].size)) for row in rows]),
+        np.stack([np.pad(row[1], (0, _PAD - row[1].size)) for row in rows]),
+    ]
+    cols += [np.array([row[k] for row in rows]) for k in range(2, 7)]
+    xs, infos = _cpo_batch(*cols)
+    xs = np.asarray(xs)
+    infos = {k: np.asarray(v) for k, v in infos.items()}
+    out = []
+    for i, row in enumerate(rows):
+        n = row[0].size
+        assert np.all(xs[i, n:] == 0)
+        out.append((xs[i, :n], {k: v[i] for k, v in infos.items()}))
+    return out
+
+
+@pytest.fixture(scope="module")
+def battery():
+    rng = np.random.default_rng(2024)
+    probs = []
+    for target in (0, 1, 2, 3, 4):
+        for _ in range(45):
+            h, g, b, c, kappa = _make_problem(rng, target)
+            x_ref, label = _reference_step(h, g, b, c, kappa, rng)
+            probs.append(dict(h=h, g=g, b=b, c=c, kappa=kappa, x_ref=x_ref, label=label))
+    with jax.enable_x64(True):
+        rows = [(*_quantities(p["h"], p["g"], p["b"]), p["c"], p["kappa"]) for p in probs]
+        flipped = [(*row[:3], -row[3], *row[4:]) for row in rows]
+        for p, (x, info), (x_flip, _) in zip(probs, _solve_padded(rows), _solve_padded(flipped), strict=True):
+            p.update(x=x, info=info, x_flip=x_flip)
+    return probs
+
+
+def test_battery_covers_all_cases(battery):
+    labels = np.array([p["label"] for p in battery])
+    assert len(battery) >= 200
+    for case in range(5):
+        assert np.sum(labels == case) >= 20, case
+
+
+def test_case_labels_match_independent_classification(battery):
+    for p in battery:
+        assert int(p["info"]["case"]) == p["label"], (p["c"], p["label"], p["info"])
+
+
+def test_cpo_direction_matches_slsqp(battery):
+    failures = []
+    for i, p in enumerate(battery):
+        errs = _check_against_ref(p["h"], p["g"], p["b"], p["c"], p["kappa"], p["x"], p["x_ref"], p["label"])
+        assert np.all(np.isfinite(p["x"]))
+        assert all(np.isfinite(v) for v in (p["info"]["lam"], p["info"]["nu"]))
+        if errs:
+            failures.append((i, p["label"], errs))
+    assert not failures, failures[:5]
+
+
+def test_dual_cases_multipliers_are_kkt(battery):
+    """In cases 1-2, x = (H^-1 g - nu H^-1 b)/lam (Eq. 11) with lam, nu >= 0 and complementary slackness."""
+    for p in battery:
+        if p["label"] not in (1, 2):
+            continue
+        lam, nu = float(p["info"]["lam"]), float(p["info"]["nu"])
+        assert lam > 0 and nu >= 0
+        hinv_g, hinv_b, *_ = _quantities(p["h"], p["g"], p["b"])
+        np.testing.assert_allclose(p["x"], (hinv_g - nu * hinv_b) / lam, rtol=1e-8, atol=1e-10)
+        slack = p["c"] + p["b"] @ p["x"]
+        assert nu * abs(slack) <= 1e-8 * (1 + nu)
+
+
+def test_wrong_sign_of_r_is_caught_by_the_battery(battery):
+    dual = [p for p in battery if p["label"] in (1, 2)]
+    bad = sum(
+        bool(
+            _check_against_ref(
+                p["h"], p["g"], p["b"], p["c"], p["kappa"], p["x_flip"], p["x_ref"], p["label"]
+            )
+        )
+        for p in dual
+    )
+    assert bad >= len(dual) // 2, (bad, len(dual))
+
+
+@pytest.mark.usefixtures("x64")
+@pytest.mark.parametrize(
+    "g, b, c",
+    [
+        (np.array([1.0, 0.0]), np.array([1.0, 0.5]), -0.5),  # case 2: TRPO step would break the constraint
+        (np.array([1.0, 0.0]), np.array([1.0, 1.0]) / np.sqrt(2), 0.2),  # case 1: recovery with reward pull
+        (np.array([1.0, 0.3]), np.array([0.8, -0.6]), 0.1),  # case 1, another angle
+    ],
+)
+def test_wrong_sign_of_r_regression(g, b, c):
+    h = np.array([[1.0, 0.2], [0.2, 0.5]])
+    kappa = 0.5
+    label = _classify(h, b, c, kappa)
+    assert label in (1, 2)
+    x_ref = _slsqp(g, h, kappa, (b, c), np.random.default_rng(0))
+    x, info = _call(h, g, b, c, kappa)
+    assert int(info["case"]) == label
+    assert _check_against_ref(h, g, b, c, kappa, x, x_ref, label) == []
+    x_bad, _ = _call(h, g, b, c, kappa, flip_r=True)
+    assert _check_against_ref(h, g, b, c, kappa, x_bad, x_ref, label) != []
+
+
+def test_float32_steps_are_feasible():
+    rng = np.random.default_rng(5)
+    probs = [_make_problem(rng, target, n=6) for target in (0, 1, 2, 3, 4) for _ in range(6)]
+    qs = [_quantities(h, g, b) for (h, g, b, _, _) in probs]
+    cols = [np.stack([q[k] for q in qs]).astype(np.float32) for k in range(5)]
+    cols += [np.array([p[3] for p in probs], np.float32), np.array([p[4] for p in probs], np.float32)]
+    xs, infos = _cpo_batch(*cols)
+    assert xs.dtype == jnp.float32
+    for i, (h, _g, b, c, kappa) in enumerate(probs):
+        x = np.asarray(xs[i], np.float64)
+        assert np.all(np.isfinite(x))
+        assert int(infos["case"][i]) == _classify(h, b, c, kappa)
+        assert 0.5 * x @ h @ x <= kappa * (1 + 1e-3)
+        if _classify(h, b, c, kappa) != 0:
+            # float32: the inputs carry ~1e-7 relative error, the constraint holds to that scale
+            assert c + b @ x <= 1e-4 * (abs(c) + np.linalg.norm(b) * np.linalg.norm(x))
+
+
+# ------------------------------------------------------------------------------------------------------------
+# CPO step: degenerate inputs, vmap
+# ------------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("c", [-0.3, 0.0, 0.3])
+@pytest.mark.parametrize("kind", ["g0", "b0", "s0", "q0", "all0"])
+def test_degenerate_inputs_are_finite(kind, c):
+    rng = np.random.default_rng(17)
+    n = 4
+    m = rng.normal(size=(n, n))
+    h = (m @ m.T / n + 0.5 * np.eye(n)).astype(np.float32)
+    g = rng.normal(size=n).astype(np.float32)
+    b = rng.normal(size=n).astype(np.float32) * 0.05
+    if kind in ("g0", "all0"):
+        g = np.zeros(n, np.float32)
+    if kind in ("b0", "all0"):
+        b = np.zeros(n, np.float32)
+    hinv_g, hinv_b = np.linalg.solve(h, g), np.linalg.solve(h, b)
+    q, r, s = g @ hinv_g, g @ hinv_b, b @ hinv_b
+    if kind == "s0":
+        s = 0.0
+    if kind == "q0":
+        q = 0.0
+    kappa = 0.01
+    scalars = (np.float32(v) for v in (q, r, s, c, kappa))
+    x, info = _cpo_jit(hinv_g, hinv_b, *scalars)
+    x = np.asarray(x)
+    assert np.all(np.isfinite(x))
+    assert np.isfinite(float(info["lam"])) and np.isfinite(float(info["nu"]))
+    case = int(info["case"])
+    assert 0 <= case <= 4
+    if kind in ("b0", "s0", "all0"):
+        assert case == (4 if c < 0 else 0)
+        if c >= 0:
+            assert np.all(x == 0)  # decided: infeasible and no cost gradient -> no step
+    if kind == "all0":
+        assert np.all(x == 0)
+    if kind == "g0":
+        xh = x.astype(np.float64)
+        assert 0.5 * xh @ h @ xh <= kappa * (1 + 1e-3)
+        if c < 0:
+            assert np.all(x == 0)  # nothing to gain, already feasible
+        elif case == 1:
+            assert c + b @ xh <= 1e-5  # smallest-KL feasible point
+    if kind == "b0" and c < 0:
+        np.testing.assert_allclose(x, np.sqrt(2 * kappa / q) * hinv_g, rtol=1e-5)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("ratio", [-0.5, 0.0, 0.5])
+def test_zero_reward_gradient_in_dual_cases(dtype, ratio):
+    """g = 0 with the plane cutting the region: every feasible x is optimal.  Decided: no step when already
+    feasible (case 2), the smallest-KL feasible point -(c/s) H^-1 b when not (case 1)."""
+    with jax.enable_x64(dtype == np.float64):
+        rng = np.random.default_rng(23)
+        n = 4
+        m = rng.normal(size=(n, n))
+        h = m @ m.T / n + 0.5 * np.eye(n)
+        b = rng.normal(size=n)
+        hinv_b = np.linalg.solve(h, b)
+        s, kappa = b @ hinv_b, 0.01
+        c = ratio * np.sqrt(2 * kappa * s)
+        args = [np.zeros(n), hinv_b, 0.0, 0.0, s, c, kappa]
+        x, info = _cpo_jit(*(np.asarray(a, dtype) for a in args))
+        x = np.asarray(x, np.float64)
+        assert int(info["case"]) == (2 if c < 0 else 1)
+        if c < 0:
+            assert np.all(x == 0)
+        else:
+            tol = 1e-5 if dtype == np.float32 else 1e-12
+            np.testing.assert_allclose(x, -(c / s) * hinv_b, rtol=tol, atol=tol)
+            assert c + b @ x <= tol and 0.5 * x @ h @ x <= kappa * (1 + tol)
+
+
+@pytest.mark.usefixtures("x64")
+def test_vmap_equals_per_problem_calls():
+    rng = np.random.default_rng(99)
+    n = 5
+    rows = []
+    for i in range(30):
+        h, g, b, c, kappa = _make_problem(rng, i % 5, n=n)
+        rows.append((*_quantities(h, g, b), c, kappa))
+    # degenerate rows in the batch too
+    z = np.zeros(n)
+    rows.append((z, z, 0.0, 0.0, 0.0, 0.1, 0.01))
+    rows.append((z, rows[0][1], 0.0, 0.0, rows[0][4], 0.0, 0.01))
+    cols = [np.stack([np.asarray(row[k]) for row in rows]) for k in range(7)]
+    xs, infos = jax.jit(jax.vmap(tr.cpo_direction))(*cols)
+    assert set(np.asarray(infos["case"]).tolist()) == {0, 1, 2, 3, 4}
+    for i, row in enumerate(rows):
+        x, info = _cpo_jit(*row)
+        np.testing.assert_allclose(np.asarray(xs[i]), np.asarray(x), rtol=1e-10, atol=1e-14)
+        for k in ("lam", "nu"):
+            np.testing.assert_allclose(float(infos[k][i]), float(info[k]), rtol=1e-10, atol=1e-14)
+        assert int(infos["case"][i]) == int(info["case"])
+
+
+# ------------------------------------------------------------------------------------------------------------
+# line search
+# ------------------------------------------------------------------------------------------------------------
+
+
+_NO_BAND = (np.inf, np.inf)
+
+
+def _quad_eval(surr_curv=0.0, cost_slope=0.0, nan_band=_NO_BAND, inf_above=np.inf):
+    """Synthetic surrogates along theta[0] = d: surr = d - curv d^2, cost = slope d, kl = 0.5 |theta|^2; the
+    surrogate is NaN for d in nan_band and the KL is inf for d > inf_above.  Returned as a parameter vector so
+    that one compiled line search serves every test."""
+    return jnp.array([surr_curv, cost_slope, *nan_band, inf_above], jnp.float32)
+
+
+def _evaluate(spec, theta):
+    d = theta[0]
+    surr = d - spec[0] * d**2
+    surr = jnp.where((d > spec[2]) & (d < spec[3]), jnp.nan, surr)
+    kl = jnp.where(d > spec[4], jnp.inf, 0.5 * jnp.sum(theta**2))
+    return surr, spec[1] * d, kl
+
+
+@jax.jit
+def _ls(spec, theta_k, x, c, kappa, case):
+    evaluate = lambda theta: _evaluate(spec, theta)
+    surr_k, cost_k, _ = evaluate(theta_k)
+    return tr.line_search(
+        theta_k, x, evaluate, surr_k=surr_k, cost_k=cost_k, c=c, kappa=kappa, case=case, num_steps=10
+    )
+
+
+def _run_ls(spec, x, *, c=-1.0, kappa=10.0, case=2, theta_k=None):
+    theta_k = jnp.zeros(2) if theta_k is None else jnp.asarray(theta_k, jnp.float32)
+    theta, info = _ls(
+        spec, theta_k, jnp.asarray(x, jnp.float32), jnp.float32(c), jnp.float32(kappa), jnp.int32(case)
+    )
+    return np.asarray(theta), {k: np.asarray(v) for k, v in info.items()}
+
+
+def _expect(info, theta, j, x, decay=0.8):
+    assert bool(info["accepted"])
+    assert int(info["index"]) == j
+    np.testing.assert_allclose(float(info["step_frac"]), decay**j, rtol=1e-6)
+    np.testing.assert_allclose(theta, decay**j * np.asarray(x), rtol=1e-6)
+
+
+def test_line_search_first_passing_kl():
+    x = [2.0, 0.0]  # kl_j = 2 * 0.64^j <= 0.5 first at j = 4
+    theta, info = _run_ls(_quad_eval(), x, kappa=0.5)
+    _expect(info, theta, 4, x)
+    np.testing.assert_allclose(float(info["kl"]), 2 * 0.64**4, rtol=1e-5)
+    np.testing.assert_allclose(float(info["surr_improvement"]), 2 * 0.8**4, rtol=1e-5)
+    assert float(info["cost_change"]) == 0.0
+
+
+def test_line_search_takes_first_not_last_passing():
+    # j = 0, 1 fail on KL (> 0.3: 0.5, 0.32), j = 2 passes (0.2048), j = 3 is NaN, j = 4 passes.
+    x = [1.0, 0.0]
+    theta, info = _run_ls(_quad_eval(nan_band=(0.5, 0.6)), x, kappa=0.3)
+    _expect(info, theta, 2, x)
+
+
+def test_line_search_cost_increase_bound():
+    x = [1.0, 0.0]
+    # cost rises by d; allowed max(-c, 0) = 0.3 -> first j with 0.8^j <= 0.3 is j = 6
+    theta, info = _run_ls(_quad_eval(cost_slope=1.0), x, c=-0.3)
+    _expect(info, theta, 6, x)
+    np.testing.assert_allclose(float(info["cost_change"]), 0.8**6, rtol=1e-5)
+    # c >= 0: the cost may not rise at all -> nothing passes
+    theta, info = _run_ls(_quad_eval(cost_slope=1.0), x, c=0.2, case=1)
+    assert not bool(info["accepted"]) and int(info["index"]) == -1
+    # ... but a cost-reducing step passes at once
+    theta, info = _run_ls(_quad_eval(cost_slope=-1.0), x, c=0.2, case=1)
+    _expect(info, theta, 0, x)
+
+
+@pytest.mark.parametrize("case, expected", [(0, 0), (1, 0), (2, 4), (3, 4), (4, 4)])
+def test_line_search_surrogate_check_only_in_feasible_cases(case, expected):
+    # surr_j = f - 2 f^2 with f = 0.8^j: negative (worse) until f <= 0.5, i.e. j >= 4
+    x = [1.0, 0.0]
+    c = 0.1 if case in (0, 1) else -0.1
+    theta, info = _run_ls(_quad_eval(surr_curv=2.0, cost_slope=-1.0), x, c=c, case=case)
+    _expect(info, theta, expected, x)
+
+
+def test_line_search_rejects_nan_and_inf():
+    x = [1.0, 0.0]
+    theta, info = _run_ls(_quad_eval(nan_band=(0.45, 2.0)), x)  # NaN surrogate until f <= 0.45 -> j = 4
+    _expect(info, theta, 4, x)
+    theta, info = _run_ls(_quad_eval(inf_above=0.6), x)  # inf KL until f <= 0.6 -> j = 3 (0.512)
+    _expect(info, theta, 3, x)
+
+
+def test_line_search_non_finite_params_keep_theta_k():
+    theta_k = jnp.array([0.3, -0.2])
+    for bad in (np.nan, np.inf):
+        theta, info = _run_ls(_quad_eval(), [bad, 0.0], theta_k=theta_k)
+        np.testing.assert_array_equal(theta, np.asarray(theta_k))
+        assert not bool(info["accepted"])
+
+
+def test_line_search_none_passes_keeps_theta_k():
+    theta_k = jnp.array([0.3, -0.2])
+    # every candidate's KL is too large
+    theta, info = _run_ls(_quad_eval(), [1.0, 1.0], kappa=1e-6, theta_k=theta_k)
+    np.testing.assert_array_equal(theta, np.asarray(theta_k))
+    assert not bool(info["accepted"])
+    assert float(info["step_frac"]) == 0.0 and int(info["index"]) == -1
+    for k in ("kl", "surr_improvement", "cost_change"):
+        assert float(info[k]) == 0.0
+
+
+def test_line_search_vmap():
+    spec = _quad_eval(cost_slope=1.0)
+    kappas = jnp.array([0.5, 0.05, 1e-6, 10.0])
+    cs = jnp.array([-10.0, -10.0, -10.0, -0.3])
+    zero, x = jnp.zeros(2), jnp.array([1.0, 0.0])
+    thetas, infos = jax.vmap(lambda k, c: _ls(spec, zero, x, c, k, jnp.int32(2)))(kappas, cs)
+    # kl_j = 0.5 * 0.64^j: kappa 0.5 -> j = 0; 0.05 -> j = 6; 1e-6 -> none;
+    # last: cost rise 0.8^j <= 0.3 -> j = 6
+    np.testing.assert_array_equal(np.asarray(infos["index"]), [0, 6, -1, 6])
+    for i in range(4):
+        theta, info = _ls(spec, zero, x, cs[i], kappas[i], jnp.int32(2))
+        np.testing.assert_allclose(np.asarray(thetas[i]), np.asarray(theta), rtol=1e-6)
+        assert bool(infos["accepted"][i]) == bool(info["accepted"])
