@@ -149,7 +149,6 @@ def make_trainer(config: Config, env: Any, env_params: Any) -> Trainer:
     mcpo = config.algo == "mcpo"
     n = config.n_heads
     k_out = n + 1 if mcpo else 1
-    batch_size = config.batch_size
     fvp_stride = max(1, round(1.0 / config.fvp_fraction))
     opt = optax.scale_by_adam()
 

@@ -61,7 +61,7 @@ def test_vmapped_seed_matches_single_run(trained):
         for name in METRICS:
             np.testing.assert_allclose(m_k[name], metrics[name][k], rtol=1e-4, atol=1e-4, err_msg=name)
         for a, b in zip(jax.tree_util.tree_leaves(s_k.params),
-                        jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda x: x[k], state.params)),
+                        jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda x, k=k: x[k], state.params)),
                         strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
