@@ -250,8 +250,14 @@ def make_trainer(config: Config, env: Any, env_params: Any) -> Trainer:
             mean, log_std = dist(theta, sub_obs)
             return jnp.mean(distributions.kl(sub_mean, sub_log_std, mean, log_std))
 
-        g = jax.grad(lambda t: surrogates(t)[0])(theta_k)
-        b = jax.grad(lambda t: surrogates(t)[1])(theta_k)
+        def surrogate_pair(theta):
+            mean, log_std = dist(theta, est.obs)
+            ratio = jnp.exp(distributions.log_prob(mean, log_std, est.action) - logp_k)
+            return jnp.stack([jnp.mean(ratio * adv), jnp.mean(ratio * est.cost_adv)])
+
+        # g and b from one forward pass: two cotangents through one vjp.
+        (surr_k, cost_k), pullback = jax.vjp(surrogate_pair, theta_k)
+        g, b = jax.vmap(lambda ct: pullback(ct)[0])(jnp.eye(2, dtype=theta_k.dtype))
         fvp = lambda v: trust_region.fisher_vector_product(kl_sub, theta_k, v, hp.cg_damping)
         solve = jax.vmap(lambda rhs: trust_region.conjugate_gradient(fvp, rhs, config.cg_iters))
         hinv = solve(jnp.stack([g, b]))
@@ -260,7 +266,6 @@ def make_trainer(config: Config, env: Any, env_params: Any) -> Trainer:
         x, info = trust_region.cpo_direction(hinv_g, hinv_b, q, r, s, est.c, hp.kl_step)
         finite = _all_finite((g, b, hinv, x, est.c, info["lam"], info["nu"]))
         x = jnp.where(finite, x, 0.0)
-        surr_k, cost_k, _ = surrogates(theta_k)
         theta_new, ls = trust_region.line_search(
             theta_k, x, surrogates, surr_k=surr_k, cost_k=cost_k, c=est.c, kappa=hp.kl_step,
             case=info["case"], num_steps=config.line_search_steps)
