@@ -36,17 +36,10 @@ def make(name: str, **overrides: Any) -> tuple[Env, Any]:
 
 
 def _register_builtin() -> None:
-    # Imported lazily so that a module under construction does not break the others.
-    import importlib
+    from envs_jax import foraging, navigation
 
-    for module in ("envs_jax.navigation", "envs_jax.foraging"):
-        try:
-            mod = importlib.import_module(module)
-        except ModuleNotFoundError as err:  # pragma: no cover - only while a module does not exist yet
-            if err.name != module:
-                raise
-            continue
-        for env_name, factory in getattr(mod, "REGISTRY", {}).items():
+    for mod in (navigation, foraging):
+        for env_name, factory in mod.REGISTRY.items():
             register(env_name, factory)
 
 

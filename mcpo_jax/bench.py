@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import resource
@@ -240,8 +241,102 @@ def section_env(args: argparse.Namespace) -> dict[str, Any]:
     return {"rows": rows, "table": markdown_table(rows, ENV_COLUMNS)}
 
 
-# Later sections (training throughput, ...) register here: name -> function(args) -> {"rows", "table"}.
-SECTIONS: dict[str, Callable[[argparse.Namespace], dict[str, Any]]] = {"env": section_env}
+# ----------------------------------------------------------------------------------------------
+# End-to-end training throughput and its phases
+
+
+def bench_train(algo: str, env_name: str, seeds: int, *, num_envs: int = 500, num_steps: int = 100,
+                iterations: int = 2, repeats: int = 2, phases: bool = True) -> dict[str, Any]:
+    """Throughput of ``jit(vmap(run))`` over ``seeds`` at paper settings (500 x 100 steps per iteration).
+
+    ``compile_s`` is lower + compile of a chunk of ``iterations`` updates; ``iter_s`` the steady
+    time of one update (median over ``repeats`` chunks / ``iterations``); ``steps_per_s`` counts env
+    steps of all seeds. With ``phases`` each phase of the update (rollout, advantages, CG direction,
+    line search, value fits) is jitted and vmapped on its own and timed the same way; they add up to
+    about ``iter_s`` (the fused update can be a little faster).
+    """
+    from mcpo_jax.config import Config
+    from mcpo_jax.runs import seed_keys
+    from mcpo_jax.train import make_trainer
+
+    env, env_params = envs_jax.make(env_name)
+    config = Config(algo=algo, num_envs=num_envs, num_steps=num_steps)
+    tr = make_trainer(config, env, env_params)
+    hp = config.hyperparams()
+    state = jax.jit(jax.vmap(tr.init))(seed_keys(seeds))
+    chunk = jax.jit(jax.vmap(lambda s: tr.run(s, None, None, iterations)))
+    t0 = time.perf_counter()
+    compiled = chunk.lower(state).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(state))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(state))
+        times.append(time.perf_counter() - t0)
+    iter_s = statistics.median(times) / iterations
+    row: dict[str, Any] = {
+        "algo": algo, "env": env_name, "seeds": seeds, "batch": config.batch_size, "compile_s": compile_s,
+        "iter_s": iter_s, "steps_per_s": seeds * config.batch_size / iter_s, "peak_rss_mib": peak_rss_mib(),
+        "peak_device_mib": peak_device_mib(),
+    }
+    if phases:
+        ph = tr.phases
+        keys = jax.random.split(jax.random.PRNGKey(1), seeds)
+        fns = {
+            "rollout": jax.jit(jax.vmap(lambda s, k: ph["collect"](s, k, env_params))),
+            "advantages": jax.jit(jax.vmap(lambda s, b, st: ph["estimate"](s, b, st, hp))),
+            "cg": jax.jit(jax.vmap(lambda pp, e: ph["direction"](pp, e, hp))),
+            "line_search": jax.jit(jax.vmap(lambda pp, e, d: ph["line_search"](pp, e, hp, d))),
+            "value_fits": jax.jit(jax.vmap(lambda s, e, k: ph["fit_values"](s, e, k, hp))),
+        }
+
+        def timed(name: str, *args: Any) -> Any:
+            out = jax.block_until_ready(fns[name](*args))
+            best = math.inf
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                jax.block_until_ready(fns[name](*args))
+                best = min(best, time.perf_counter() - t0)
+            row[f"{name}_s"] = best
+            return out
+
+        _, batch, stats = timed("rollout", state, keys)
+        est = timed("advantages", state, batch, stats)
+        d = timed("cg", state.params["policy"], est)
+        timed("line_search", state.params["policy"], est, d)
+        timed("value_fits", state, est, keys)
+    return row
+
+
+TRAIN_COLUMNS = (
+    ("algo", "algo", ""),
+    ("env", "env", ""),
+    ("seeds", "seeds", "d"),
+    ("compile_s", "compile s", ".1f"),
+    ("iter_s", "s / iteration", ".2f"),
+    ("steps_per_s", "env steps/s", ",.0f"),
+    ("rollout_s", "rollout s", ".3f"),
+    ("advantages_s", "advantages s", ".3f"),
+    ("cg_s", "g, b, CG, dual s", ".3f"),
+    ("line_search_s", "line search s", ".3f"),
+    ("value_fits_s", "value fits s", ".3f"),
+    ("peak_rss_mib", "peak RSS MiB", ".0f"),
+)
+
+
+def section_train(args: argparse.Namespace) -> dict[str, Any]:
+    rows = []
+    for algo in args.algos:
+        for seeds in args.seeds:
+            print(f"train: {algo} {args.envs[0]} seeds={seeds}", file=sys.stderr, flush=True)
+            rows.append(bench_train(algo, args.envs[0], seeds, num_envs=args.train_envs,
+                                    num_steps=args.train_steps, repeats=args.repeats))
+    return {"rows": rows, "table": markdown_table(rows, TRAIN_COLUMNS)}
+
+
+# Sections: name -> function(args) -> {"rows", "table"}.
+SECTIONS: dict[str, Callable[[argparse.Namespace], dict[str, Any]]] = {"env": section_env, "train": section_train}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -278,6 +373,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=3,
                    help="steady-state calls per row; the median is reported (default: 3)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--algos", type=_name_list, default=["cpo", "mcpo"], help="train section: algorithms")
+    p.add_argument("--seeds", type=_int_list, default=[1, 10], help="train section: vmapped seed counts")
+    p.add_argument("--train-envs", type=int, default=500, help="train section: envs per seed (paper: 500)")
+    p.add_argument("--train-steps", type=int, default=100, help="train section: steps per env and iteration")
     p.add_argument("--out", default="bench.json", help="JSON output path (default: bench.json)")
     return p
 

@@ -28,6 +28,12 @@ class CheckpointError(ValueError):
     """A checkpoint that cannot be used (corrupt, truncated, other version or structure)."""
 
 
+# What reading a damaged zip can raise: besides OSError / ValueError / BadZipFile / EOFError, a flipped
+# bit in a zip header gives NotImplementedError (compression method, version, flags) or RuntimeError
+# ("encrypted"); all of them mean "unreadable".
+_READ_ERRORS = (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, NotImplementedError, RuntimeError)
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically (temp file in the same folder, fsync, rename)."""
     path = Path(path)
@@ -73,8 +79,10 @@ def read_meta(path: str | Path) -> dict[str, Any]:
     try:
         with np.load(path, allow_pickle=False) as z:
             meta = json.loads(bytes(z["__meta__"]).decode("utf-8"))
-    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError, json.JSONDecodeError) as err:
+    except _READ_ERRORS as err:
         raise CheckpointError(f"checkpoint {path} is unreadable (truncated or corrupted?): {err}") from err
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"checkpoint {path} is unreadable: its metadata is not a JSON object")
     if meta.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(f"checkpoint {path} has format version {meta.get('format_version')!r}; "
                               f"this mcpo-jax reads version {FORMAT_VERSION}")
@@ -100,6 +108,6 @@ def load(path: str | Path, template: Any) -> tuple[Any, dict[str, Any]]:
                 leaves.append(a)
     except CheckpointError:
         raise
-    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as err:
+    except _READ_ERRORS as err:
         raise CheckpointError(f"checkpoint {path} is unreadable (truncated or corrupted?): {err}") from err
     return jax.tree_util.tree_unflatten(treedef, leaves), meta

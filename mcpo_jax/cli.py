@@ -22,10 +22,18 @@ def _parse_overrides(items: Sequence[str]) -> dict[str, Any]:
             raise ValueError(f"--set expects NAME=VALUE, got {item!r}")
         name, value = item.split("=", 1)
         try:
-            out[name] = json.loads(value)
+            parsed = json.loads(value)
         except json.JSONDecodeError:
-            out[name] = value
+            parsed = value
+        # JSON has no tuples: a list (e.g. --set hidden=[64,32]) becomes the tuple Config expects.
+        out[name] = tuple(parsed) if isinstance(parsed, list) else parsed
     return out
+
+
+def _error(err: BaseException) -> int:
+    """Report ``err`` as one line ``mcpo: error: ...`` on stderr; exit code 2."""
+    print(f"mcpo: error: {' '.join(str(err).split())}", file=sys.stderr)
+    return 2
 
 
 def _train_parser(sub: Any) -> None:
@@ -89,7 +97,8 @@ def cmd_table1(argv: list[str]) -> int:
 def cmd_bench(argv: list[str]) -> int:
     from mcpo_jax import bench
 
-    return int(bench.main(argv) or 0)
+    bench.main(argv)
+    return 0
 
 
 COMMANDS = ("train", "reproduce", "sweep", "table1", "bench")
@@ -112,8 +121,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             return int(sweep.main(argv[1:]) or 0)
         except ValueError as err:
-            print(f"mcpo: error: {err}", file=sys.stderr)
-            return 2
+            return _error(err)
     parser = argparse.ArgumentParser(prog="mcpo", description=__doc__)
     sub = parser.add_subparsers(dest="command")
     _train_parser(sub)
@@ -130,8 +138,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return cmd_train(args)
     except ValueError as err:
-        print(f"mcpo: error: {err}", file=sys.stderr)
-        return 2
+        return _error(err)
 
 
 if __name__ == "__main__":

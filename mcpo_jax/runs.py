@@ -83,19 +83,36 @@ def train_seeds(config: Config, env_name: str, env_overrides: dict[str, Any] | N
     total = config.num_iterations
     ckpt = Path(out) / "checkpoint.npz" if out is not None else None
 
+    if out is not None and Path(out).exists() and not Path(out).is_dir():
+        raise ValueError(f"out must be a directory, but {out} is a file")
+    # Decide about an existing checkpoint before anything compiles.
+    resume = False
+    if ckpt is not None and ckpt.exists():
+        try:
+            meta = checkpoint.read_meta(ckpt)
+        except checkpoint.CheckpointError as err:
+            if not force:
+                raise checkpoint.CheckpointError(f"{err}; use another --out or --force to start over") from err
+            meta = {}
+        if meta.get("spec") != spec and not force:
+            raise ValueError(f"{ckpt} belongs to a different run (config, env or seeds differ); "
+                             f"use another --out or --force to start over")
+        resume = meta.get("spec") == spec
+
     init = jax.jit(jax.vmap(lambda k: trainer.init(k)))
     t0 = time.time()
     state = init(seed_keys(seeds, seed0))
     jax.block_until_ready(state)
     metrics = {k: np.zeros((seeds, 0), np.float32) for k in METRICS}
     done = 0
-    if ckpt is not None and ckpt.exists():
-        meta = checkpoint.read_meta(ckpt)
-        if meta.get("spec") != spec and not force:
-            raise ValueError(f"{ckpt} belongs to a different run (config, env or seeds differ); "
-                             f"use another --out or --force to start over")
-        if meta.get("spec") == spec:
+    if resume:
+        try:
             (state, metrics), meta = checkpoint.load(ckpt, (state, _metrics_template(seeds, meta["done"])))
+        except checkpoint.CheckpointError as err:
+            if not force:
+                raise checkpoint.CheckpointError(f"{err}; use another --out or --force to start over") from err
+            metrics = {k: np.zeros((seeds, 0), np.float32) for k in METRICS}
+        else:
             metrics = {k: np.asarray(v) for k, v in metrics.items()}
             done = int(meta["done"])
     bar = Progress(total, label or f"{config.algo} {env_name}", progress)

@@ -82,6 +82,21 @@ class Estimates(NamedTuple):
     length_estimate: Array
 
 
+class _Objectives(NamedTuple):
+    theta_k: Array
+    unravel: Callable[[Array], Any]
+    surrogate_pair: Callable[[Array], tuple[Array, Array]]  # theta -> ([surr, cost_surr], kl)
+    kl_sub: Callable[[Array], Array]
+
+
+class _Direction(NamedTuple):
+    x: Array
+    info: dict[str, Array]
+    finite: Array
+    surr_k: Array
+    cost_k: Array
+
+
 class Trainer(NamedTuple):
     """The pieces of ``make_train``: ``init``, ``update`` and ``run`` are pure and jittable."""
 
@@ -224,7 +239,8 @@ def make_trainer(config: Config, env: Any, env_params: Any) -> Trainer:
                          _flat(cost_adv + vc), c, cost_est, length_est)
 
     # ------------------------------------------------------------------------------------------
-    def policy_step(policy_params: Any, est: Estimates, hp: HyperParams) -> tuple[Any, dict[str, Array]]:
+    def objectives(policy_params: Any, est: Estimates) -> _Objectives:
+        """The surrogates of Eq. 8 and the KL of Eq. 7 as functions of flat parameters."""
         theta_k, unravel = trust_region.flatten(policy_params)
         mean_k, log_std_k = jax.lax.stop_gradient(nets.policy.apply(policy_params, est.obs))
         logp_k = distributions.log_prob(mean_k, log_std_k, est.action)
@@ -232,16 +248,17 @@ def make_trainer(config: Config, env: Any, env_params: Any) -> Trainer:
         wsum = jnp.maximum(jnp.sum(w), 1.0)
         a_mean = jnp.sum(w * est.adv) / wsum
         a_std = jnp.sqrt(jnp.sum(w * (est.adv - a_mean) ** 2) / wsum)
+        # Standardised reward advantages: the CPO step (Eqs. 10-12) is invariant to their scale.
         adv = jnp.where(w > 0, (est.adv - a_mean) / (a_std + 1e-8), 0.0)
 
         def dist(theta, obs):
             return nets.policy.apply(unravel(theta), obs)
 
-        def surrogates(theta):
+        def surrogate_pair(theta):
             mean, log_std = dist(theta, est.obs)
             ratio = jnp.exp(distributions.log_prob(mean, log_std, est.action) - logp_k)
             kl = jnp.mean(distributions.kl(mean_k, log_std_k, mean, log_std))
-            return jnp.mean(ratio * adv), jnp.mean(ratio * est.cost_adv), kl
+            return jnp.stack([jnp.mean(ratio * adv), jnp.mean(ratio * est.cost_adv)]), kl
 
         sub_obs = est.obs[::fvp_stride]
         sub_mean, sub_log_std = mean_k[::fvp_stride], log_std_k[::fvp_stride]
@@ -250,41 +267,51 @@ def make_trainer(config: Config, env: Any, env_params: Any) -> Trainer:
             mean, log_std = dist(theta, sub_obs)
             return jnp.mean(distributions.kl(sub_mean, sub_log_std, mean, log_std))
 
-        def surrogate_pair(theta):
-            mean, log_std = dist(theta, est.obs)
-            ratio = jnp.exp(distributions.log_prob(mean, log_std, est.action) - logp_k)
-            return jnp.stack([jnp.mean(ratio * adv), jnp.mean(ratio * est.cost_adv)])
+        return _Objectives(theta_k, unravel, surrogate_pair, kl_sub)
 
-        # g and b from one forward pass: two cotangents through one vjp.
-        (surr_k, cost_k), pullback = jax.vjp(surrogate_pair, theta_k)
-        g, b = jax.vmap(lambda ct: pullback(ct)[0])(jnp.eye(2, dtype=theta_k.dtype))
-        fvp = lambda v: trust_region.fisher_vector_product(kl_sub, theta_k, v, hp.cg_damping)
-        solve = jax.vmap(lambda rhs: trust_region.conjugate_gradient(fvp, rhs, config.cg_iters))
-        hinv = solve(jnp.stack([g, b]))
-        hinv_g, hinv_b = hinv[0], hinv[1]
-        q, r, s = g @ hinv_g, g @ hinv_b, b @ hinv_b
-        x, info = trust_region.cpo_direction(hinv_g, hinv_b, q, r, s, est.c, hp.kl_step)
+    def direction(obj: _Objectives, est: Estimates, hp: HyperParams) -> _Direction:
+        """g, b (one vjp), H^-1 g and H^-1 b by CG on Fisher-vector products, the CPO step."""
+        pair = lambda t: obj.surrogate_pair(t)[0]
+        surr, pullback = jax.vjp(pair, obj.theta_k)
+        g, b = jax.vmap(lambda ct: pullback(ct)[0])(jnp.eye(2, dtype=obj.theta_k.dtype))
+        fvp = lambda v: trust_region.fisher_vector_product(obj.kl_sub, obj.theta_k, v, hp.cg_damping)
+        hinv = jax.vmap(lambda rhs: trust_region.conjugate_gradient(fvp, rhs, config.cg_iters))(jnp.stack([g, b]))
+        q, r, s = g @ hinv[0], g @ hinv[1], b @ hinv[1]
+        x, info = trust_region.cpo_direction(hinv[0], hinv[1], q, r, s, est.c, hp.kl_step)
         finite = _all_finite((g, b, hinv, x, est.c, info["lam"], info["nu"]))
-        x = jnp.where(finite, x, 0.0)
+        return _Direction(jnp.where(finite, x, 0.0), info, finite, surr[0], surr[1])
+
+    def search(obj: _Objectives, est: Estimates, hp: HyperParams, d: _Direction) -> tuple[Any, dict[str, Array]]:
+        """The vectorised backtracking line search; non-finite proposals are rejected and counted."""
+
+        def evaluate(theta):
+            pair, kl = obj.surrogate_pair(theta)
+            return pair[0], pair[1], kl
+
         theta_new, ls = trust_region.line_search(
-            theta_k, x, surrogates, surr_k=surr_k, cost_k=cost_k, c=est.c, kappa=hp.kl_step,
-            case=info["case"], num_steps=config.line_search_steps)
-        ok = finite & _all_finite(theta_new)
-        theta_new = jnp.where(ok, theta_new, theta_k)
+            obj.theta_k, d.x, evaluate, surr_k=d.surr_k, cost_k=d.cost_k, c=est.c, kappa=hp.kl_step,
+            case=d.info["case"], num_steps=config.line_search_steps)
+        ok = d.finite & _all_finite(theta_new)
+        theta_new = jnp.where(ok, theta_new, obj.theta_k)
         accepted = ls["accepted"] & ok
-        new_params = unravel(theta_new)
+        new_params = obj.unravel(theta_new)
         _, log_std_new = nets.policy.apply(new_params, est.obs[:1])
         out = {
             "kl": jnp.where(accepted, ls["kl"], 0.0),
-            "optim_case": info["case"].astype(jnp.float32),
+            "optim_case": d.info["case"].astype(jnp.float32),
             "step_frac": jnp.where(accepted, ls["step_frac"], 0.0),
             "accepted": accepted.astype(jnp.float32),
             "rejected_updates": (~ok).astype(jnp.float32),
             "entropy": jnp.mean(distributions.entropy(log_std_new[0])),
-            "lam": jnp.where(finite, info["lam"], jnp.nan),
-            "nu": jnp.where(finite, info["nu"], jnp.nan),
+            "lam": jnp.where(d.finite, d.info["lam"], jnp.nan),
+            "nu": jnp.where(d.finite, d.info["nu"], jnp.nan),
         }
         return new_params, out
+
+    def policy_step(policy_params: Any, est: Estimates, hp: HyperParams) -> tuple[Any, dict[str, Array]]:
+        """Eqs. 9-12 and the line search: the new policy parameters and their metrics."""
+        obj = objectives(policy_params, est)
+        return search(obj, est, hp, direction(obj, est, hp))
 
     # ------------------------------------------------------------------------------------------
     def fit_values(state: TrainState, est: Estimates, key: Array, hp: HyperParams):
@@ -337,7 +364,14 @@ def make_trainer(config: Config, env: Any, env_params: Any) -> Trainer:
         """Init, then ``num_iterations`` updates: ``(state, metrics)`` with metrics ``[num_iterations]``."""
         return run(init(key, hp, env_params_), hp, env_params_)
 
-    phases = {"collect": collect, "estimate": estimate, "policy_step": policy_step, "fit_values": fit_values}
+    phases = {
+        "collect": collect,
+        "estimate": estimate,
+        "direction": lambda pp, est, hp: direction(objectives(pp, est), est, hp),
+        "line_search": lambda pp, est, hp, d: search(objectives(pp, est), est, hp, d),
+        "policy_step": policy_step,
+        "fit_values": fit_values,
+    }
     return Trainer(config, env, env_params, nets, init, update, run, train, policy, phases)
 
 

@@ -1,0 +1,234 @@
+"""The ``mcpo`` command: kill -9 and resume is bit-identical, a foreign checkpoint is refused unless
+``--force``, a damaged checkpoint and bad input give one-line errors with exit code 2.
+
+The subprocess runs share a persistent JAX compilation cache (in pytest's cache folder) and compile with
+XLA's backend optimisation off, so only the first of them pays the full compile. Every run of one test uses
+the same flags, so the bit-for-bit comparisons compare like with like.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mcpo_jax import checkpoint, cli
+
+ITERATIONS = 6
+TINY = ["train", "--iterations", str(ITERATIONS), "--chunk", "2", "--num-envs", "16", "--num-steps", "32",
+        "--seeds", "2", "--set", "n_heads=4"]
+
+
+@pytest.fixture(scope="module")
+def sub_env(request: pytest.FixtureRequest) -> dict[str, str]:
+    """Environment of the ``mcpo`` subprocesses: a shared persistent compilation cache, fast XLA compiles."""
+    cache = request.config.cache.mkdir("jax-compilation-cache")
+    env = dict(os.environ)
+    env.update(JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
+               XLA_FLAGS=(env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip())
+    return env
+
+
+def _command(out: Path, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "mcpo_jax.cli", *TINY, *extra, "--out", str(out)]
+
+
+def _run(env: dict[str, str], out: Path, *extra: str) -> subprocess.CompletedProcess:
+    proc = subprocess.run(_command(out, *extra), env=env, capture_output=True, text=True, timeout=400)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc
+
+
+@pytest.fixture(scope="module")
+def reference(sub_env: dict[str, str], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An uninterrupted run (it also fills the compilation cache for the others)."""
+    out = tmp_path_factory.mktemp("reference")
+    _run(sub_env, out)
+    return out
+
+
+def _metrics(out: Path) -> dict[str, np.ndarray]:
+    return {k: np.asarray(v, np.float64) for k, v in json.loads((out / "metrics.json").read_text()).items()}
+
+
+def _assert_same_outputs(a: Path, b: Path) -> None:
+    ma, mb = _metrics(a), _metrics(b)
+    assert set(ma) == set(mb)
+    for name in ma:
+        assert ma[name].shape == (2, ITERATIONS), name
+        assert np.array_equal(ma[name], mb[name], equal_nan=True), name
+    with np.load(a / "params.npz") as za, np.load(b / "params.npz") as zb:
+        assert sorted(za.files) == sorted(zb.files)
+        assert len(za.files) > 2
+        for name in za.files:
+            assert za[name].dtype == zb[name].dtype, name
+            assert np.array_equal(za[name], zb[name]), name
+    assert (a / "config.json").read_text() == (b / "config.json").read_text()
+
+
+def _first_progress(stderr: str) -> int:
+    """The iteration count the progress bar showed first (the resume point)."""
+    found = re.search(rf"\] (\d+)/{ITERATIONS}", stderr)
+    assert found, stderr[-2000:]
+    return int(found.group(1))
+
+
+def test_sigkill_then_rerun_is_bit_identical_to_an_uninterrupted_run(reference: Path, sub_env: dict[str, str],
+                                                                      tmp_path: Path) -> None:
+    ckpt_done = None
+    for attempt in range(3):  # the kill must land between the first checkpoint and the end of the run
+        out = tmp_path / f"killed{attempt}"
+        proc = subprocess.Popen(_command(out), env=sub_env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        deadline = time.time() + 400
+        while not (out / "checkpoint.npz").exists() and proc.poll() is None and time.time() < deadline:
+            time.sleep(0.002)
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=60)
+        proc.stderr.close()
+        if proc.returncode == -signal.SIGKILL and not (out / "metrics.json").exists():
+            ckpt_done = checkpoint.read_meta(out / "checkpoint.npz")["done"]
+            break
+    assert ckpt_done is not None, "could not kill the run between its first checkpoint and its end"
+    assert 2 <= ckpt_done < ITERATIONS
+
+    resumed = _run(sub_env, out)
+    assert _first_progress(resumed.stderr) == ckpt_done  # it continued, it did not start over
+    _assert_same_outputs(reference, out)
+    assert checkpoint.read_meta(out / "checkpoint.npz")["done"] == ITERATIONS
+
+
+@pytest.mark.parametrize("change", [["--seed0", "1"], ["--iterations", "8"], ["--algo", "cpo"],
+                                    ["--set", "gamma=0.9"], ["--unsafe-reward", "-5000"], ["--seeds", "3"],
+                                    ["--env", "CoastWorld"]])
+def test_a_different_run_in_the_same_out_is_refused(reference: Path, tmp_path: Path, change: list[str],
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run"
+    shutil.copytree(reference, out)
+    before = (out / "checkpoint.npz").read_bytes()
+    rc = cli.main([*TINY, "--quiet", *change, "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert err.startswith("mcpo: error:") and err.strip().count("\n") == 0, err
+    assert "different run" in err and "--force" in err
+    assert (out / "checkpoint.npz").read_bytes() == before
+
+
+def test_force_starts_over(reference: Path, sub_env: dict[str, str], tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    shutil.copytree(reference, out)
+    proc = _run(sub_env, out, "--seed0", "1", "--force")
+    assert _first_progress(proc.stderr) == 0
+    meta = checkpoint.read_meta(out / "checkpoint.npz")
+    assert meta["spec"]["seed0"] == 1 and meta["done"] == ITERATIONS
+    assert not np.array_equal(_metrics(out)["return"], _metrics(reference)["return"], equal_nan=True)
+
+
+def _leaf_data_offset(path: Path, member: str) -> tuple[int, int]:
+    """(offset, size) of ``member``'s stored bytes inside the zip at ``path``."""
+    data = path.read_bytes()
+    with zipfile.ZipFile(path) as z:
+        info = z.getinfo(member)
+    h = info.header_offset
+    name_len = int.from_bytes(data[h + 26:h + 28], "little")
+    extra_len = int.from_bytes(data[h + 28:h + 30], "little")
+    return h + 30 + name_len + extra_len, info.compress_size
+
+
+@pytest.mark.parametrize("damage", ["truncate", "empty", "garbage", "flip_leaf", "version"])
+def test_a_damaged_checkpoint_gives_a_one_line_error(reference: Path, tmp_path: Path, damage: str,
+                                                     capsys: pytest.CaptureFixture[str],
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    out = tmp_path / "run"
+    out.mkdir()
+    ckpt = out / "checkpoint.npz"
+    data = (reference / "checkpoint.npz").read_bytes()
+    if damage == "truncate":
+        ckpt.write_bytes(data[: len(data) // 2])
+    elif damage == "empty":
+        ckpt.write_bytes(b"")
+    elif damage == "garbage":
+        ckpt.write_bytes(np.random.default_rng(0).bytes(4096))
+    elif damage == "flip_leaf":  # the metadata still reads, one array does not
+        ckpt.write_bytes(data)
+        offset, size = _leaf_data_offset(ckpt, "leaf_00003.npy")
+        damaged = bytearray(data)
+        damaged[offset + size - 3] ^= 0xFF
+        ckpt.write_bytes(bytes(damaged))
+        assert checkpoint.read_meta(ckpt)["done"] == ITERATIONS
+    else:  # a well-formed file of another format version
+        meta = checkpoint.read_meta(reference / "checkpoint.npz")
+        with monkeypatch.context() as m:
+            m.setattr(checkpoint, "FORMAT_VERSION", 7)
+            checkpoint.save(ckpt, {"x": np.zeros(3)}, meta)
+    rc = cli.main([*TINY, "--quiet", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert err.startswith("mcpo: error:") and err.strip().count("\n") == 0, err
+    assert "checkpoint" in err
+    assert ("version 7" in err) if damage == "version" else ("corrupted" in err)
+    assert not (out / "metrics.json").exists()
+
+
+# ------------------------------------------------------------------------------------------------
+# Bad input: exit code 2, one line, naming the field and what is allowed (no compilation happens).
+
+@pytest.mark.parametrize(("args", "expected"), [
+    (["--env", "LakeWrld"], ["unknown env name 'LakeWrld'", "did you mean 'LakeWorld'", "CoastWorld"]),
+    (["--env", "coastworld"], ["did you mean 'CoastWorld'"]),
+    (["--algo", "mcp"], ["algo must be one of", "did you mean 'mcpo'"]),
+    (["--algo", "trpo"], ["algo must be one of cpo, mcpo"]),
+    (["--advantage", "masked_mcc"], ["advantage", "did you mean 'masked_mc'"]),
+    (["--set", "n_head=4"], ["unknown Config field 'n_head'", "did you mean 'n_heads'"]),
+    (["--set", "gamma=NaN"], ["gamma must be a finite number"]),
+    (["--set", "hidden=[8,0]"], ["hidden must be"]),
+    (["--set", "n_heads"], ["--set expects NAME=VALUE"]),
+    (["--iterations", "0"], ["num_iterations must be an integer >= 1"]),
+    (["--num-envs", "-3"], ["num_envs must be an integer >= 1"]),
+    (["--delta", "1.5"], ["delta must be in"]),
+    (["--unsafe-reward", "nan"], ["unsafe_reward must be finite"]),
+    (["--seeds", "0"], ["seeds must be an integer >= 1"]),
+    (["--chunk", "0"], ["chunk must be an integer >= 1"]),
+    (["--env", "Foraging", "--random-start"], ["random_start"]),
+])
+def test_bad_input_is_one_line_with_exit_code_2(args: list[str], expected: list[str], tmp_path: Path,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    rc = cli.main([*TINY, "--quiet", *args, "--out", str(tmp_path / "run")])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert err.startswith("mcpo: error:") and err.strip().count("\n") == 0, err
+    for text in expected:
+        assert text in err, (text, err)
+    assert not (tmp_path / "run" / "checkpoint.npz").exists()
+
+
+def test_out_must_be_a_directory(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "file").write_text("x")
+    assert cli.main([*TINY, "--quiet", "--out", str(tmp_path / "file")]) == 2
+    err = capsys.readouterr().err
+    assert err.strip().count("\n") == 0 and "out must be a directory" in err
+
+
+def test_unknown_command_suggests_the_nearest(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["trian"]) == 2
+    err = capsys.readouterr().err
+    assert err.strip().count("\n") == 0 and "did you mean 'train'" in err
+
+
+def test_set_parses_json_and_lists_become_tuples() -> None:
+    parsed = cli._parse_overrides(["hidden=[16,8]", "gamma=0.9", "algo=cpo", "n_heads=4"])
+    assert parsed == {"hidden": (16, 8), "gamma": 0.9, "algo": "cpo", "n_heads": 4}
+    from mcpo_jax.config import Config
+
+    assert Config().replace(**parsed).hidden == (16, 8)

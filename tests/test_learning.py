@@ -1,0 +1,59 @@
+"""Learning runs at the paper's settings (slow: ``pytest -m slow``; ~20 min per algorithm on 2 cores).
+
+LakeWorld, unsafe_reward -500, delta 0.2 (bound 1 - delta = 0.8), rho 0.25, 10 seeds vmapped,
+5e4 steps per iteration, 100 iterations: the Fig. 3 setting. Set ``MCPO_SLOW_OUT=DIR`` to keep the
+runs (``DIR/fig3/<algo>``: the layout ``mcpo reproduce`` uses, so it resumes from them instead of
+training again); by default they go to a temporary folder.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from mcpo_jax.config import Config
+from mcpo_jax.runs import train_seeds
+
+BOUND = 0.8
+
+
+def _run(algo: str, tmp_path) -> dict:
+    out = os.environ.get("MCPO_SLOW_OUT", str(tmp_path))
+    config = Config(algo=algo, delta=0.2, num_iterations=100)
+    result = train_seeds(config, "LakeWorld", {"unsafe_reward": -500.0}, seeds=10,
+                         out=os.path.join(out, "fig3", algo), chunk=10, progress=True)
+    t = result["timing"]
+    print(f"\n{algo}: compile {t['compile_s']:.1f}s, run {t['run_s']:.1f}s, "
+          f"{t['env_steps'] / max(t['run_s'], 1e-9):,.0f} env steps/s")
+    return result["metrics"]
+
+
+def _check_safe_at_the_end(m: dict) -> None:
+    # Sampling slack: 4 binomial standard deviations of the last iteration's estimate, per seed.
+    p = m["unsafe_prob"][:, -1]
+    n = np.maximum(m["num_episodes"][:, -1], 1.0)
+    slack = 4.0 * np.sqrt(BOUND * (1 - BOUND) / n)
+    assert np.all(p <= BOUND + slack), (p, slack)
+
+
+def _clearly_improves(first: np.ndarray, last: np.ndarray) -> None:
+    diff = last - first
+    stderr = diff.std(ddof=1) / np.sqrt(len(diff))
+    assert np.all(diff > 0), diff
+    assert diff.mean() > 5.0 * stderr, (diff.mean(), stderr)
+
+
+@pytest.mark.slow
+def test_cpo_learns_lakeworld_at_paper_settings(tmp_path):
+    m = _run("cpo", tmp_path)
+    _clearly_improves(m["return"][:, 0], m["return"][:, -5:].mean(axis=1))
+    _check_safe_at_the_end(m)
+
+
+@pytest.mark.slow
+def test_mcpo_learns_lakeworld_at_paper_settings(tmp_path):
+    m = _run("mcpo", tmp_path)
+    _clearly_improves(m["safe_return"][:, 0], m["safe_return"][:, -5:].mean(axis=1))
+    _check_safe_at_the_end(m)
