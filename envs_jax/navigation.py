@@ -13,6 +13,7 @@ the goal in the same step (the agent never arrives).
 
 from __future__ import annotations
 
+import difflib
 import math
 from typing import Any
 
@@ -43,6 +44,8 @@ class NavParams:
 
 @struct.dataclass
 class NavState:
+    """Position ``pos`` [2] and step count ``time`` of the running episode."""
+
     pos: Array
     time: Array
 
@@ -60,17 +63,21 @@ class NavigationEnv(Env):
 
     @property
     def name(self) -> str:
+        """The layout's name (``LakeWorld``, ``CoastWorld``)."""
         return self._name
 
     @property
     def default_params(self) -> NavParams:
+        """The params ``make`` returned (layout, rho, unsafe_reward, goal, start, bounds)."""
         return NavParams(regions=self._regions, **self._param_defaults)
 
     def observation_space(self, params: NavParams) -> Box:
+        """Positions in ``[-bound, bound]^2``."""
         b = jnp.asarray(params.bound, jnp.float32)
         return Box(low=-b * jnp.ones(2), high=b * jnp.ones(2), shape=(2,))
 
     def action_space(self, params: NavParams) -> Box:
+        """Velocities in ``[-max_action, max_action]^2`` (actions are clipped to it in ``step_env``)."""
         m = jnp.asarray(params.max_action, jnp.float32)
         return Box(low=-m * jnp.ones(2), high=m * jnp.ones(2), shape=(2,))
 
@@ -87,6 +94,7 @@ class NavigationEnv(Env):
         return jnp.where(jnp.any(ok), props[idx], jnp.asarray(params.start, jnp.float32))
 
     def reset_env(self, key: jax.Array, params: NavParams) -> tuple[Array, NavState]:
+        """Start at ``params.start`` (or, with ``random_start``, at :meth:`sample_start`)."""
         if self.random_start:
             pos = self.sample_start(key, params)
         else:
@@ -95,6 +103,8 @@ class NavigationEnv(Env):
         return state.pos, state
 
     def step_env(self, key, state: NavState, action, params: NavParams):
+        """One move without auto-reset: ``obs, state, reward, cost, done, info`` (see the module docstring;
+        ``info`` adds ``crossing``, the length D of the move inside the unsafe regions)."""
         m = params.max_action
         a = jnp.clip(action, -m, m)
         new_pos = jnp.clip(state.pos + a, -params.bound, params.bound)
@@ -125,9 +135,17 @@ _STATIC = ("max_steps", "random_start")
 
 
 def _check_finite(field: str, value: Any) -> np.ndarray:
-    arr = np.asarray(value, dtype=np.float64)
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{field} must be finite, got {value!r}")
+    """``value`` as a float64 array, checked numeric and finite also in float32 (the dtype it is used in)."""
+    try:
+        if isinstance(value, (str, bytes)) or np.asarray(value).dtype.kind not in "biuf":
+            raise TypeError
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{field} must be numeric, got {value!r}") from None
+    with np.errstate(over="ignore"):
+        finite = np.all(np.isfinite(arr)) and np.all(np.isfinite(arr.astype(np.float32)))
+    if not finite:
+        raise ValueError(f"{field} must be finite (and within float32 range), got {value!r}")
     return arr
 
 
@@ -167,7 +185,9 @@ def make_navigation(name: str, regions: Regions, defaults: dict[str, Any], /, **
     allowed = set(_STATIC) | {f.name for f in NavParams.__dataclass_fields__.values()}
     for key in overrides:
         if key not in allowed:
-            raise ValueError(f"unknown {name} override {key!r}; allowed: {', '.join(sorted(allowed))}")
+            hint = difflib.get_close_matches(key, sorted(allowed), n=1)
+            extra = f" (did you mean {hint[0]!r}?)" if hint else ""
+            raise ValueError(f"unknown {name} override {key!r}; allowed: {', '.join(sorted(allowed))}{extra}")
     max_steps = overrides.pop("max_steps", 100)
     if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
         raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")

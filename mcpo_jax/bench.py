@@ -335,8 +335,92 @@ def section_train(args: argparse.Namespace) -> dict[str, Any]:
     return {"rows": rows, "table": markdown_table(rows, TRAIN_COLUMNS)}
 
 
+# ----------------------------------------------------------------------------------------------
+# Section: sweep (issue 7) - throughput of one sharded sweep program on 1 and 4 forced host devices
+
+#: A small sweep of the paper's unsafe rewards (6 points x 2 seeds = 12 rows: no padding on 1, 2, 4
+#: devices) at reduced sizes, so that each subprocess compiles and runs in about a minute on a CPU.
+SWEEP_BENCH: dict[str, Any] = dict(algo="mcpo", unsafe_rewards=(0.0, -10.0, -100.0, -500.0, -1000.0, -5000.0),
+                                   seeds=2, num_envs=64, num_steps=50, iterations=3, host_devices=(1, 4),
+                                   config=dict(n_heads=8, value_epochs=2, value_minibatches=4, cg_iters=5,
+                                               line_search_steps=5))
+
+
+def sweep_throughput(spec: dict[str, Any]) -> dict[str, Any]:
+    """Run in the current process: one ``mcpo_jax.sweep.sweep`` over ``spec`` (compiles), then
+    ``spec["repeats"]`` more of the same (cached programs). ``steps_per_s`` counts the env steps of
+    every point and seed of the training chunks (init and evaluation excluded), median over repeats."""
+    from mcpo_jax import sweep as sweep_lib
+    from mcpo_jax.config import Config
+
+    config = Config(algo=spec["algo"], num_envs=spec["num_envs"], num_steps=spec["num_steps"],
+                    num_iterations=spec["iterations"], **spec["config"])
+    call = lambda: sweep_lib.sweep(config, spec["env"], {}, {"unsafe_reward": list(spec["unsafe_rewards"])},
+                                   spec["seeds"], eval_episodes=16)
+    first = call()
+    runs = [call()["timing"]["run_s"] for _ in range(spec["repeats"])]
+    run_s = statistics.median(runs)
+    steps = first["timing"]["env_steps"]
+    return {"env": spec["env"], "algo": spec["algo"], "device": device_description(),
+            "devices": first["num_devices"], "points": len(spec["unsafe_rewards"]), "seeds": spec["seeds"],
+            "rows": first["rows"], "padded_rows": first["padded_rows"], "env_steps": steps,
+            "compile_s": first["timing"]["compile_s"], "first_run_s": first["timing"]["run_s"], "run_s": run_s,
+            "steps_per_s": steps / run_s, "peak_rss_mib": peak_rss_mib(), "peak_device_mib": peak_device_mib()}
+
+
+def _sweep_subprocess(spec: dict[str, Any], host_devices: int | None) -> dict[str, Any]:
+    """``sweep_throughput`` in a fresh interpreter: with ``host_devices`` the CPU platform is forced to
+    that many devices (XLA reads the flag when jax starts, hence the subprocess); ``None`` keeps the
+    default platform and all its devices."""
+    import subprocess
+
+    env = dict(os.environ)
+    if host_devices is not None:
+        flags = [f for f in env.get("XLA_FLAGS", "").split() if "xla_force_host_platform_device_count" not in f]
+        env["XLA_FLAGS"] = " ".join([*flags, f"--xla_force_host_platform_device_count={host_devices}"])
+        env["JAX_PLATFORMS"] = "cpu"
+    code = ("import json, sys; from mcpo_jax.bench import sweep_throughput; "
+            "print('SWEEP_ROW ' + json.dumps(sweep_throughput(json.loads(sys.argv[1]))))")
+    proc = subprocess.run([sys.executable, "-c", code, json.dumps(spec)], env=env, capture_output=True,
+                          text=True, check=False)
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("SWEEP_ROW ")]
+    if proc.returncode != 0 or not lines:
+        raise RuntimeError(f"sweep benchmark subprocess failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    return json.loads(lines[-1][len("SWEEP_ROW "):])
+
+
+SWEEP_COLUMNS = (
+    ("device", "device", ""),
+    ("devices", "devices", "d"),
+    ("rows", "points x seeds", "d"),
+    ("env_steps", "env steps", ",d"),
+    ("compile_s", "compile s", ".1f"),
+    ("first_run_s", "first run s", ".2f"),
+    ("run_s", "steady run s", ".2f"),
+    ("steps_per_s", "env steps/s (all points)", ",.0f"),
+    ("peak_rss_mib", "peak RSS MiB", ".0f"),
+)
+
+
+def section_sweep(args: argparse.Namespace) -> dict[str, Any]:
+    """Sweep throughput (``SWEEP_BENCH`` on ``args.envs[0]``, ``args.repeats`` steady repeats) for 1 and 4
+    forced host devices, each in its own subprocess, plus the default accelerator devices when the
+    default backend is not the CPU."""
+    spec = dict(SWEEP_BENCH, env=args.envs[0], repeats=args.repeats)
+    spec.pop("host_devices")
+    targets: list[int | None] = list(SWEEP_BENCH["host_devices"])
+    if jax.default_backend() != "cpu":
+        targets.append(None)
+    rows = []
+    for n in targets:
+        print(f"sweep: {spec['algo']} {spec['env']} on {n or 'default'} device(s)", file=sys.stderr, flush=True)
+        rows.append(_sweep_subprocess(spec, n))
+    return {"rows": rows, "table": markdown_table(rows, SWEEP_COLUMNS)}
+
+
 # Sections: name -> function(args) -> {"rows", "table"}.
 SECTIONS: dict[str, Callable[[argparse.Namespace], dict[str, Any]]] = {"env": section_env, "train": section_train}
+SECTIONS["sweep"] = section_sweep
 
 
 # ----------------------------------------------------------------------------------------------

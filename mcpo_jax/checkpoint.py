@@ -60,6 +60,7 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:
+    """Write ``text`` (UTF-8) to ``path`` atomically, as :func:`atomic_write_bytes`."""
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
@@ -89,8 +90,19 @@ def read_meta(path: str | Path) -> dict[str, Any]:
     return meta
 
 
+def _shape_dtype(leaf: Any) -> tuple[tuple[int, ...], np.dtype]:
+    if hasattr(leaf, "shape") and hasattr(leaf, "dtype"):  # arrays and jax.ShapeDtypeStruct
+        return tuple(leaf.shape), np.dtype(leaf.dtype)
+    a = np.asarray(leaf)
+    return a.shape, a.dtype
+
+
 def load(path: str | Path, template: Any) -> tuple[Any, dict[str, Any]]:
-    """Restore a pytree with the structure of ``template`` and return ``(tree, meta)``."""
+    """Restore a pytree with the structure of ``template`` and return ``(tree, meta)``.
+
+    ``template``'s leaves may be arrays or ``jax.ShapeDtypeStruct`` (e.g. from ``jax.eval_shape``), so a
+    run can be restored without computing a fresh state first. The leaves come back as NumPy arrays.
+    """
     meta = read_meta(path)
     t_leaves, treedef = jax.tree_util.tree_flatten(template)
     if meta.get("num_leaves") != len(t_leaves):
@@ -101,10 +113,10 @@ def load(path: str | Path, template: Any) -> tuple[Any, dict[str, Any]]:
         with np.load(path, allow_pickle=False) as z:
             for i, t in enumerate(t_leaves):
                 a = z[f"leaf_{i:05d}"]
-                t = np.asarray(t)
-                if a.shape != t.shape or a.dtype != t.dtype:
+                shape, dtype = _shape_dtype(t)
+                if a.shape != shape or a.dtype != dtype:
                     raise CheckpointError(f"checkpoint {path}: array {i} has shape {a.shape} {a.dtype}, "
-                                          f"expected {t.shape} {t.dtype}")
+                                          f"expected {shape} {dtype}")
                 leaves.append(a)
     except CheckpointError:
         raise

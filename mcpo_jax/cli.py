@@ -61,6 +61,7 @@ ENV_DELTA = {"LakeWorld": 0.2, "CoastWorld": 0.1, "Foraging": 0.1}
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    """``mcpo train``: ``runs.train_seeds`` with the parsed arguments; prints the final metrics and timing."""
     import envs_jax
     from mcpo_jax.runs import train_seeds
 
@@ -89,12 +90,14 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_table1(argv: list[str]) -> int:
+    """``mcpo table1``: the gridworld of Section 3 and its Table 1 (``mcpo_jax.table1``)."""
     from mcpo_jax import table1
 
     return int(table1.main(argv) or 0)
 
 
 def cmd_bench(argv: list[str]) -> int:
+    """``mcpo bench``: env and training throughput (``mcpo_jax.bench``)."""
     from mcpo_jax import bench
 
     bench.main(argv)
@@ -105,6 +108,7 @@ COMMANDS = ("train", "reproduce", "sweep", "table1", "bench")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``mcpo``; returns the exit code (2 with a one-line message for bad input)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in ("table1", "bench", "reproduce", "sweep"):
         # These own their argument parsing.

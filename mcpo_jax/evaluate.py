@@ -11,6 +11,8 @@ everything is a fixed-cost scan.
 
 from __future__ import annotations
 
+import math
+import numbers
 from collections.abc import Callable
 from typing import Any
 
@@ -40,11 +42,31 @@ def _check_count(name: str, value: Any) -> int:
     return value
 
 
+def _check_env_params(env: Any, env_params: Any) -> None:
+    """``env_params`` must be the params type of ``env`` (e.g. not Foraging's params for LakeWorld)."""
+    expected = type(env.default_params)
+    if not isinstance(env_params, expected):
+        raise ValueError(f"env_params must be the params of {env.name} (a {expected.__name__}), "
+                         f"got {type(env_params).__name__}")
+
+
+def _check_key(key: Any) -> None:
+    """``key`` must be one PRNG key: ``jax.random.PRNGKey(seed)`` or ``jax.random.key(seed)``."""
+    dtype = getattr(key, "dtype", None)
+    shape = getattr(key, "shape", None)
+    typed = dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key)
+    raw = dtype is not None and dtype == jnp.uint32 and shape is not None and len(shape) == 1
+    if not ((typed and shape == ()) or raw):
+        raise ValueError(f"key must be one PRNG key (jax.random.PRNGKey(seed) or jax.random.key(seed)), got {key!r}")
+
+
 def evaluate(env: Any, env_params: Any, policy: PolicyFn, policy_params: Any, key: Array, *,
              num_episodes: int = 1000, zero_risk: bool = False, deterministic: bool = False) -> dict[str, Array]:
     """Per-episode ``return``, ``unsafe``, ``goal``, ``length`` (arrays ``[num_episodes]``)."""
     _check_count("num_episodes", num_episodes)
     env = getattr(env, "unwrapped", env)
+    _check_env_params(env, env_params)
+    _check_key(key)
     ep = risk_free(env_params) if zero_risk else env_params
     max_steps = env.max_steps
 
@@ -79,10 +101,13 @@ def deterministic_trajectory(env: Any, env_params: Any, policy: PolicyFn, policy
     start) and a mask ``[max_steps + 1]`` of the positions reached before the episode ended.
     By default risks are off, so the drawn path is the one the policy intends, not one cut short."""
     env = getattr(env, "unwrapped", env)
+    _check_env_params(env, env_params)
     ep = risk_free(env_params) if zero_risk else env_params
     obs, state = env.reset_env(jax.random.PRNGKey(0), ep)
     if start is not None:
         start = jnp.asarray(start, jnp.float32)
+        if start.shape != (2,):
+            raise ValueError(f"start must be a position of shape (2,), got shape {start.shape}")
         state = state.replace(pos=start)
         obs = obs.at[:2].set(start)
 
@@ -102,6 +127,8 @@ def vector_field(policy: PolicyFn, policy_params: Any, *, bound: float = 5.0, n:
     """``X, Y, U, V`` on an ``n x n`` grid: the mean action (clipped to [-1, 1]) at each position.
     ``extra_obs`` is appended to each position (e.g. the foraging patch mask)."""
     _check_count("n", n)
+    if isinstance(bound, bool) or not isinstance(bound, numbers.Real) or not 0 < bound < math.inf:
+        raise ValueError(f"bound must be a finite number > 0, got {bound!r}")
     xs = jnp.linspace(-bound, bound, n)
     X, Y = jnp.meshgrid(xs, xs)
     pos = jnp.stack([X.ravel(), Y.ravel()], axis=-1)

@@ -33,11 +33,32 @@ def run_spec(config: Config, env_name: str, env_overrides: dict[str, Any], seeds
             "seeds": seeds, "seed0": seed0}
 
 
+def _resolved(spec: Any) -> Any:
+    """``spec`` with its env overrides replaced by the env they build (its params and static options),
+    so that two override dicts giving the same env (e.g. one naming a default value) are the same run."""
+    if not isinstance(spec, dict) or "env" not in spec or "env_overrides" not in spec:
+        return spec
+    try:
+        env, params = envs_jax.make(spec["env"], **spec["env_overrides"])
+    except (ValueError, TypeError):
+        return spec
+    leaves = jax.tree_util.tree_flatten_with_path(params)[0]
+    resolved = {jax.tree_util.keystr(path): np.asarray(x).tolist() for path, x in leaves}
+    static = {k: getattr(env, k) for k in ("max_steps", "random_start") if hasattr(env, k)}
+    return dict(spec, env_overrides={"params": resolved, "static": static})
+
+
+def same_run(a: Any, b: Any) -> bool:
+    """Whether two run specs describe the same computation."""
+    return a == b or _resolved(a) == _resolved(b)
+
+
 def _jsonable(d: dict[str, Any]) -> dict[str, Any]:
     return json.loads(json.dumps(d, default=lambda x: np.asarray(x).tolist()))
 
 
 def seed_keys(seeds: int, seed0: int = 0) -> jax.Array:
+    """Keys ``[seeds, 2]``: seed ``k`` is ``PRNGKey(seed0 + k)`` (the same key for seed k in every run)."""
     return jax.vmap(jax.random.PRNGKey)(jnp.arange(seed0, seed0 + seeds))
 
 
@@ -49,6 +70,8 @@ class Progress:
         self.t0 = time.time()
 
     def show(self, done: int, metrics: dict[str, np.ndarray] | None) -> None:
+        """Redraw the bar at ``done`` iterations, with the seed-mean return and unsafe probability of the
+        last one (``metrics[name]`` is ``[seeds, done]``)."""
         if not self.enabled:
             return
         frac = done / max(self.total, 1)
@@ -94,27 +117,31 @@ def train_seeds(config: Config, env_name: str, env_overrides: dict[str, Any] | N
             if not force:
                 raise checkpoint.CheckpointError(f"{err}; use another --out or --force to start over") from err
             meta = {}
-        if meta.get("spec") != spec and not force:
+        if not same_run(meta.get("spec"), spec) and not force:
             raise ValueError(f"{ckpt} belongs to a different run (config, env or seeds differ); "
                              f"use another --out or --force to start over")
-        resume = meta.get("spec") == spec
+        resume = same_run(meta.get("spec"), spec)
 
-    init = jax.jit(jax.vmap(lambda k: trainer.init(k)))
+    # Strong-typed state (no weak types), so that a fresh state and one loaded from a checkpoint have the
+    # same types and every chunk of every run, resumed or not, runs the same compiled program.
+    init = jax.jit(jax.vmap(lambda k: _strong(trainer.init(k))))
+    keys = seed_keys(seeds, seed0)
+    abstract = jax.eval_shape(init, keys)  # traces, compiles nothing
     t0 = time.time()
-    state = init(seed_keys(seeds, seed0))
-    jax.block_until_ready(state)
-    metrics = {k: np.zeros((seeds, 0), np.float32) for k in METRICS}
-    done = 0
+    state, metrics, done = None, _metrics_template(seeds, 0), 0
     if resume:
         try:
-            (state, metrics), meta = checkpoint.load(ckpt, (state, _metrics_template(seeds, meta["done"])))
+            (state, metrics), meta = checkpoint.load(ckpt, (abstract, _metrics_template(seeds, meta["done"])))
         except checkpoint.CheckpointError as err:
             if not force:
                 raise checkpoint.CheckpointError(f"{err}; use another --out or --force to start over") from err
-            metrics = {k: np.zeros((seeds, 0), np.float32) for k in METRICS}
+            state, metrics = None, _metrics_template(seeds, 0)
         else:
             metrics = {k: np.asarray(v) for k, v in metrics.items()}
             done = int(meta["done"])
+    if state is None:
+        state = init(keys)
+        jax.block_until_ready(state)
     bar = Progress(total, label or f"{config.algo} {env_name}", progress)
     bar.show(done, metrics)
     compiled: dict[int, Any] = {}
@@ -124,7 +151,7 @@ def train_seeds(config: Config, env_name: str, env_overrides: dict[str, Any] | N
         if k not in compiled:
             tc = time.time()
             fn = jax.jit(jax.vmap(lambda s, k=k: trainer.run(s, None, None, k)))
-            compiled[k] = fn.lower(state).compile()
+            compiled[k] = fn.lower(abstract).compile()
             compile_s += time.time() - tc
         tr = time.time()
         state, m = compiled[k](state)
@@ -142,6 +169,11 @@ def train_seeds(config: Config, env_name: str, env_overrides: dict[str, Any] | N
     if out is not None:
         write_outputs(Path(out), result)
     return result
+
+
+def _strong(tree: Any) -> Any:
+    """``tree`` with every weakly typed leaf made strongly typed (values unchanged)."""
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=jnp.result_type(x)), tree)
 
 
 def _metrics_template(seeds: int, done: int) -> dict[str, np.ndarray]:

@@ -22,9 +22,15 @@ the last row and the copies are dropped from every result. The same call therefo
 * several hosts: start the same program on every host and call ``jax.distributed.initialize()``
   (coordinator address, number of processes and process id as arguments or from the cluster's
   environment, e.g. SLURM) before anything else touches jax; ``mcpo sweep --distributed`` does this.
-  ``jax.devices()`` then lists every host's devices, each process builds only the shards of its own
-  devices, results are gathered to every process with ``multihost_utils.process_allgather``, and only
-  process 0 writes files (``out`` must be on a filesystem all hosts see, for resuming).
+  Every process makes the same ``sweep`` call. ``jax.devices()`` then lists every host's devices, each
+  process builds only the shards of its own devices, results are gathered to every process with
+  ``multihost_utils.process_allgather``, and only process 0 writes files (``out`` must be on a
+  filesystem all hosts see, for resuming). For example, on each of 2 hosts::
+
+      mcpo sweep --distributed --coordinator host0:1234 --num-processes 2 --process-id 0 \\
+          --env LakeWorld --unsafe-rewards 0,-500,-5000 --out /shared/sweeps/lake   # --process-id 1 on host1
+
+  (under SLURM, Open MPI, Kubernetes or a TPU pod ``--distributed`` alone is enough: jax finds them).
 
 Decisions.
 
@@ -112,7 +118,8 @@ class Axis(NamedTuple):
 
     name: str
     kind: str
-    values: np.ndarray  # [n], float32 (int32 for integer env fields)
+    values: np.ndarray  # [n], as given (float64; int64 for integer env fields)
+    dtype: Any  # of the traced leaf: float32 (int32 for integer env fields)
 
 
 def _env_param_fields(env_params: Any) -> dict[str, Any]:
@@ -177,7 +184,7 @@ def validate_grid(config: Config, env_name: str, env_overrides: Mapping[str, Any
                     config.replace(**{name: float(v)})
                 except ValueError as err:
                     raise ValueError(f"grid field {name!r}: {err}") from None
-            arr = np.asarray(values, np.float32)
+            arr, dtype = np.asarray(values, np.float64), np.float32
         else:
             integer = np.issubdtype(np.asarray(env_fields[name]).dtype, np.integer)
             if integer and any(float(v) != int(v) for v in values):
@@ -187,8 +194,9 @@ def validate_grid(config: Config, env_name: str, env_overrides: Mapping[str, Any
                     envs_jax.make(env_name, **dict(env_overrides, **{name: int(v) if integer else float(v)}))
                 except ValueError as err:
                     raise ValueError(f"grid field {name!r}: {err}") from None
-            arr = np.asarray(values, np.int32 if integer else np.float32)
-        axes.append(Axis(name, kind, arr))
+            arr = np.asarray(values, np.int64 if integer else np.float64)
+            dtype = np.int32 if integer else np.float32
+        axes.append(Axis(name, kind, arr, dtype))
     return axes
 
 
@@ -355,18 +363,27 @@ def sweep(config: Config, env_name: str, env_overrides: Mapping[str, Any] | None
     config = config.replace(**{a.name: float(a.values[0]) for a in hp_axes})
     overrides = {k: v for k, v in env_overrides.items() if k not in {a.name for a in env_axes}}
     overrides_json = json.dumps(_jsonable(overrides), sort_keys=True)
-    progs = _programs(config, env_name, overrides_json, tuple(a.name for a in hp_axes),
-                      tuple(a.name for a in env_axes), devices, eval_episodes)
     spec = _jsonable({"config": config.to_dict(), "env": env_name, "env_overrides": overrides,
                       "grid": {a.name: a.values.tolist() for a in axes}, "seeds": seeds, "seed0": seed0,
                       "eval_episodes": eval_episodes})
+    ckpt = Path(out) / "checkpoint.npz" if out is not None else None
+    resume = False
+    if ckpt is not None and ckpt.exists():  # checked before anything compiles
+        resume = checkpoint.read_meta(ckpt).get("spec") == spec
+        if not resume and not force:
+            raise ValueError(f"{ckpt} belongs to a different sweep (config, env, grid or seeds differ); "
+                             f"use another out or force=True to start over")
+
+    progs = _programs(config, env_name, overrides_json, tuple(a.name for a in hp_axes),
+                      tuple(a.name for a in env_axes), devices, eval_episodes)
 
     shape = tuple(len(a.values) for a in axes)
     num_points = int(np.prod(shape, dtype=np.int64))
     rows = num_points * seeds
     padded = -(-rows // len(devices)) * len(devices)
     points = grid_points(axes)
-    row_values = {n: np.repeat(v, seeds) for n, v in points.items()}
+    dtypes = {a.name: a.dtype for a in axes}
+    row_values = {n: np.repeat(v, seeds).astype(dtypes[n]) for n, v in points.items()}
     row_keys = np.tile(np.asarray(seed_keys(seeds, seed0)), (num_points, 1))
     put = functools.partial(_shard, sharding=progs.sharding, padded=padded)
     keys_d = put(row_keys)
@@ -379,20 +396,14 @@ def sweep(config: Config, env_name: str, env_overrides: Mapping[str, Any] | None
     state = init_fn(keys_d, values_d)
     metrics = {k: np.zeros((rows, 0), np.float32) for k in METRICS}
     done = 0
-    ckpt = Path(out) / "checkpoint.npz" if out is not None else None
     writer = jax.process_index() == 0
-    if ckpt is not None and ckpt.exists():
+    if resume:
         meta = checkpoint.read_meta(ckpt)
-        if meta.get("spec") != spec and not force:
-            raise ValueError(f"{ckpt} belongs to a different sweep (config, env, grid or seeds differ); "
-                             f"use another out or force=True to start over")
-        if meta.get("spec") == spec:
-            template = (_to_host(state, rows), {k: np.zeros((rows, int(meta["done"])), np.float32)
-                                                for k in METRICS})
-            (host_state, metrics), meta = checkpoint.load(ckpt, template)
-            metrics = {k: np.asarray(v) for k, v in metrics.items()}
-            state = jax.tree_util.tree_map(put, host_state)
-            done = int(meta["done"])
+        template = (_to_host(state, rows), {k: np.zeros((rows, int(meta["done"])), np.float32) for k in METRICS})
+        (host_state, metrics), meta = checkpoint.load(ckpt, template)
+        metrics = {k: np.asarray(v) for k, v in metrics.items()}
+        state = jax.tree_util.tree_map(put, host_state)
+        done = int(meta["done"])
     bar = Progress(total, label or f"sweep {config.algo} {env_name} ({rows} runs)", progress)
     bar.show(done, metrics)
     while done < total:
@@ -669,6 +680,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--devices", type=int, default=None, help="use the first N of jax.devices() (default all)")
     p.add_argument("--distributed", action="store_true",
                    help="call jax.distributed.initialize() first (multi-host; run on every host)")
+    p.add_argument("--coordinator", default=None, help="with --distributed: address host:port of process 0")
+    p.add_argument("--num-processes", type=int, default=None, help="with --distributed: number of processes")
+    p.add_argument("--process-id", type=int, default=None, help="with --distributed: this process's id")
     p.add_argument("--quick", action="store_true",
                    help="tiny sizes (a minute or two on a CPU); defaults to the paper's unsafe rewards")
     p.add_argument("--out", default=None, help="output folder (default results/sweeps/<env>)")
@@ -689,7 +703,10 @@ def _grid_from_args(args: argparse.Namespace) -> dict[str, list[float]]:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             value = [value]
         elif isinstance(value, str):
-            value = _floats(value)
+            try:
+                value = _floats(value)
+            except argparse.ArgumentTypeError as err:
+                raise ValueError(f"--grid {name}: {err}") from None
         grid[name] = value
     if not grid and args.quick:
         grid["unsafe_reward"] = list(PAPER_UNSAFE_REWARDS)
@@ -702,7 +719,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     """``mcpo sweep ...``: one sweep per algorithm, then ``write_outputs``. Returns the exit code."""
     args = build_parser().parse_args(argv)
     if args.distributed:
-        jax.distributed.initialize()
+        jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+    elif (args.coordinator, args.num_processes, args.process_id) != (None, None, None):
+        raise ValueError("--coordinator, --num-processes and --process-id need --distributed")
     from mcpo_jax.cli import ENV_DELTA
 
     sizes = QUICK if args.quick else FULL
@@ -716,7 +735,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     base = dict(delta=ENV_DELTA.get(args.env, 0.2), num_envs=args.num_envs or sizes["num_envs"],
                 num_steps=args.num_steps or sizes["num_steps"],
                 num_iterations=args.iterations or sizes["iterations"], **sizes["config"])
-    base.update(dict(args.set))
+    for name, value in args.set:
+        if name in ("algo", "advantage"):
+            raise ValueError(f"set {name} with --{name}, not --set")
+        base[name] = value
     configs = {algo: Config(algo=algo, advantage=args.advantage if algo == "mcpo" else "gae", **base)
                for algo in algos}
     seeds = args.seeds if args.seeds is not None else sizes["seeds"]

@@ -30,9 +30,11 @@ TINY = ["train", "--iterations", str(ITERATIONS), "--chunk", "2", "--num-envs", 
 
 
 @pytest.fixture(scope="module")
-def sub_env(request: pytest.FixtureRequest) -> dict[str, str]:
+def sub_env(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
     """Environment of the ``mcpo`` subprocesses: a shared persistent compilation cache, fast XLA compiles."""
-    cache = request.config.cache.mkdir("jax-compilation-cache")
+    cache_provider = getattr(request.config, "cache", None)  # None with -p no:cacheprovider
+    cache = (cache_provider.mkdir("jax-compilation-cache") if cache_provider is not None
+             else tmp_path_factory.mktemp("jax-compilation-cache"))
     env = dict(os.environ)
     env.update(JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
                JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
@@ -84,26 +86,41 @@ def _first_progress(stderr: str) -> int:
     return int(found.group(1))
 
 
-def test_sigkill_then_rerun_is_bit_identical_to_an_uninterrupted_run(reference: Path, sub_env: dict[str, str],
-                                                                      tmp_path: Path) -> None:
+def _foreign_checkpoint(out: Path) -> None:
+    checkpoint.save(out / "checkpoint.npz", {"x": np.zeros(3)}, {"spec": {"config": "another run"}, "done": 1})
+
+
+def test_force_then_sigkill_then_rerun_is_bit_identical_to_an_uninterrupted_run(
+        reference: Path, sub_env: dict[str, str], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """In an --out holding another run's checkpoint: refused; with --force it starts over; killed (SIGKILL)
+    after its first checkpoint and started again with the same command, it continues from there and ends
+    with metrics and parameters bit-identical to the uninterrupted reference run."""
     ckpt_done = None
     for attempt in range(3):  # the kill must land between the first checkpoint and the end of the run
-        out = tmp_path / f"killed{attempt}"
-        proc = subprocess.Popen(_command(out), env=sub_env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        out = tmp_path / f"run{attempt}"
+        out.mkdir()
+        _foreign_checkpoint(out)
+        assert cli.main([*TINY, "--quiet", "--out", str(out)]) == 2
+        assert "belongs to a different run" in capsys.readouterr().err
+        foreign = (out / "checkpoint.npz").read_bytes()
+
+        proc = subprocess.Popen(_command(out, "--force"), env=sub_env, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.PIPE, text=True)
         deadline = time.time() + 400
-        while not (out / "checkpoint.npz").exists() and proc.poll() is None and time.time() < deadline:
+        while ((out / "checkpoint.npz").read_bytes() == foreign and proc.poll() is None
+               and time.time() < deadline):
             time.sleep(0.002)
         if proc.poll() is None:
             os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=60)
-        proc.stderr.close()
+        _, stderr = proc.communicate(timeout=60)
         if proc.returncode == -signal.SIGKILL and not (out / "metrics.json").exists():
+            assert _first_progress(stderr) == 0  # --force started over
             ckpt_done = checkpoint.read_meta(out / "checkpoint.npz")["done"]
             break
     assert ckpt_done is not None, "could not kill the run between its first checkpoint and its end"
     assert 2 <= ckpt_done < ITERATIONS
 
-    resumed = _run(sub_env, out)
+    resumed = _run(sub_env, out, "--force")
     assert _first_progress(resumed.stderr) == ckpt_done  # it continued, it did not start over
     _assert_same_outputs(reference, out)
     assert checkpoint.read_meta(out / "checkpoint.npz")["done"] == ITERATIONS
@@ -123,16 +140,6 @@ def test_a_different_run_in_the_same_out_is_refused(reference: Path, tmp_path: P
     assert err.startswith("mcpo: error:") and err.strip().count("\n") == 0, err
     assert "different run" in err and "--force" in err
     assert (out / "checkpoint.npz").read_bytes() == before
-
-
-def test_force_starts_over(reference: Path, sub_env: dict[str, str], tmp_path: Path) -> None:
-    out = tmp_path / "run"
-    shutil.copytree(reference, out)
-    proc = _run(sub_env, out, "--seed0", "1", "--force")
-    assert _first_progress(proc.stderr) == 0
-    meta = checkpoint.read_meta(out / "checkpoint.npz")
-    assert meta["spec"]["seed0"] == 1 and meta["done"] == ITERATIONS
-    assert not np.array_equal(_metrics(out)["return"], _metrics(reference)["return"], equal_nan=True)
 
 
 def _leaf_data_offset(path: Path, member: str) -> tuple[int, int]:

@@ -1,0 +1,164 @@
+# %% [markdown]
+# # mcpo-jax quickstart: MCPO on LakeWorld
+#
+# This notebook trains MCPO (Masked Constrained Policy Optimization) on **LakeWorld** on a CPU in under two
+# minutes, then plots the learning curves and the policy's vector field.
+#
+# LakeWorld (paper Section 5.1): a point agent moves from (-4.5, 4.5) to the goal (4.5, -4.5) in the square
+# [-5, 5]^2. Crossing the lake (a disc of radius 3 at the origin) for a length D ends the episode in the
+# unsafe state with probability 1 - (1 - rho)^D (rho = 0.25), paying the unsafe reward (-500) and cost 1.
+# The constraint asks for P(unsafe) <= 1 - delta = 0.8: the straight line (risk 0.82) is just too risky, so
+# the best safe path cuts a chord just off the centre.
+#
+# `examples/quickstart.py` is this notebook as a script (`python examples/build_notebook.py` rebuilds the
+# notebook from it). The tests run it with `MCPO_QUICKSTART_FAST=1`, which shrinks the run to seconds.
+
+# %%
+import os
+import time
+import warnings
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import matplotlib.pyplot as plt
+import numpy as np
+
+import envs_jax
+from envs_jax.navigation import straight_path_risk
+from mcpo_jax.config import Config
+from mcpo_jax.evaluate import deterministic_trajectory, evaluate, vector_field
+from mcpo_jax.runs import train_seeds
+
+FAST = os.environ.get("MCPO_QUICKSTART_FAST") == "1"  # the test suite's setting: a few seconds of training
+HERE = Path(__file__).resolve().parent if "__file__" in globals() else Path.cwd()
+FIGURES = Path(os.environ.get("MCPO_QUICKSTART_FIGURES", HERE / "figures"))
+FIGURES.mkdir(parents=True, exist_ok=True)
+print("jax", jax.__version__, "on", jax.devices()[0].platform, "| fast mode" if FAST else "")
+
+# %% [markdown]
+# ## The environment
+#
+# `envs_jax.make(name, **overrides)` returns a stateless env and a params pytree; every numeric field of the
+# params (rho, unsafe_reward, the goal, ...) can be changed, vmapped or swept without recompiling.
+
+# %%
+env, env_params = envs_jax.make("LakeWorld")
+print(f"rho = {float(env_params.rho)}, unsafe_reward = {float(env_params.unsafe_reward)}, "
+      f"max_steps = {env.max_steps}")
+print(f"risk of the straight path: {straight_path_risk(env_params):.3f}")
+
+obs, state = env.reset(jax.random.PRNGKey(0), env_params)
+obs, state, reward, cost, done, info = env.step(jax.random.PRNGKey(1), state, jnp.array([1.0, -1.0]),
+                                                env_params)
+print("one step:", obs, float(reward), float(cost), bool(done))
+
+# %% [markdown]
+# ## Train MCPO
+#
+# `Config` holds the algorithm's settings (validated: a bad value raises `ValueError` naming the field).
+# `train_seeds` vmaps the seeds, compiles one chunk of `chunk` iterations and runs it until done; with
+# `out=...` it also checkpoints after every chunk and resumes when called again (that is what `mcpo train`
+# does). The paper uses 500 envs x 100 steps per iteration and 100 iterations; this run is much smaller.
+
+# %%
+if FAST:
+    config = Config(algo="mcpo", num_envs=16, num_steps=32, num_iterations=6, n_heads=4, delta=0.2)
+    seeds, chunk = 2, 2
+else:
+    config = Config(algo="mcpo", num_envs=64, num_steps=100, num_iterations=40, delta=0.2)
+    seeds, chunk = 3, 10
+
+t0 = time.time()
+result = train_seeds(config, "LakeWorld", seeds=seeds, chunk=chunk, progress=True)
+metrics = result["metrics"]  # name -> [seeds, iterations]
+timing = result["timing"]
+print(f"compile {timing['compile_s']:.1f}s, run {timing['run_s']:.1f}s "
+      f"({timing['env_steps'] / max(timing['run_s'], 1e-9):,.0f} env steps/s), total {time.time() - t0:.1f}s")
+
+# %% [markdown]
+# ## Learning curves
+#
+# `return` includes the unsafe reward; `safe_return` is the mean return of the episodes that did not end
+# unsafe; `unsafe_prob` is the share of episodes that ended in the lake, with the bound 1 - delta.
+
+# %%
+panels = [("return", "return"), ("safe_return", "safe return"), ("unsafe_prob", "P(unsafe)")]
+fig, axes = plt.subplots(1, len(panels), figsize=(12, 3.4))
+iters = np.arange(1, config.num_iterations + 1)
+for ax, (name, title) in zip(axes, panels, strict=True):
+    values = np.asarray(metrics[name], np.float64)  # NaN where a seed had no such episode in an iteration
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns stay NaN (a gap in the curve)
+        mean, lo, hi = np.nanmean(values, axis=0), np.nanmin(values, axis=0), np.nanmax(values, axis=0)
+    ax.plot(iters, mean, color="#1f77b4", label="MCPO (mean)")
+    ax.fill_between(iters, lo, hi, color="#1f77b4", alpha=0.2, label=f"range over {seeds} seeds")
+    if name == "unsafe_prob":
+        ax.axhline(1.0 - config.delta, color="k", ls="--", lw=1, label="bound 1 - delta")
+        ax.set_ylim(-0.02, 1.02)
+    ax.set_title(title)
+    ax.set_xlabel("iteration")
+axes[0].legend(fontsize=8)
+axes[2].legend(fontsize=8)
+fig.tight_layout()
+fig.savefig(FIGURES / "learning_curves.png", dpi=110)
+
+# %% [markdown]
+# ## Evaluation
+#
+# `evaluate` runs vmapped episodes with the stochastic policy. With `zero_risk=True` every risk is set to 0:
+# the paper's *task performance* (did the policy learn to reach the goal, whatever the path?).
+
+# %%
+policy = result["trainer"].policy  # (policy_params, obs) -> (mean, log_std)
+policy_params = result["state"].params["policy"]  # leaves have a leading seed axis
+num_episodes = 64 if FAST else 500
+keys = jax.random.split(jax.random.PRNGKey(123), seeds)
+
+
+@jax.jit
+def evaluate_seeds(params, keys):
+    """Mean return, goal and unsafe rates per seed, with the real risk and with rho = 0."""
+    def one(p, k):
+        real = evaluate(env, env_params, policy, p, k, num_episodes=num_episodes)
+        task = evaluate(env, env_params, policy, p, k, num_episodes=num_episodes, zero_risk=True)
+        f = lambda x: jnp.mean(x.astype(jnp.float32))
+        return {"return": f(real["return"]), "unsafe": f(real["unsafe"]), "goal": f(real["goal"]),
+                "task_return": f(task["return"]), "task_goal": f(task["goal"])}
+    return jax.vmap(one)(params, keys)
+
+
+scores = jax.device_get(evaluate_seeds(policy_params, keys))
+for s in range(seeds):
+    print(f"seed {s}: return {scores['return'][s]:8.1f}  P(unsafe) {scores['unsafe'][s]:.2f}  "
+          f"P(goal) {scores['goal'][s]:.2f}  | rho = 0: return {scores['task_return'][s]:8.1f}  "
+          f"P(goal) {scores['task_goal'][s]:.2f}")
+
+# %% [markdown]
+# ## Vector field
+#
+# The mean action of seed 0's policy on a grid, and the deterministic (mean-action) paths of all seeds from
+# the start, with risks off so that each path is drawn to its end.
+
+# %%
+p0 = jax.tree_util.tree_map(lambda x: x[0], policy_params)
+X, Y, U, V = jax.device_get(vector_field(policy, p0, bound=5.0, n=21))
+paths = jax.device_get(jax.jit(jax.vmap(lambda p: deterministic_trajectory(env, env_params, policy, p)))(
+    policy_params))  # positions [seeds, max_steps + 1, 2] and a mask of those reached
+
+fig, ax = plt.subplots(figsize=(5.2, 5.2))
+ax.add_patch(plt.Circle((0.0, 0.0), 3.0, color="#9ecae1", alpha=0.6, label="lake"))
+ax.quiver(X, Y, U, V, color="0.35", angles="xy", scale_units="xy", scale=2.5, width=0.004)
+for s, (pos, reached) in enumerate(zip(*paths, strict=True)):
+    ax.plot(pos[reached, 0], pos[reached, 1], "-", lw=2, label=f"seed {s} path")
+ax.add_patch(plt.Circle(tuple(np.asarray(env_params.goal)), float(env_params.goal_radius), color="#31a354",
+                        label="goal"))
+ax.plot(*np.asarray(env_params.start), "ko", label="start")
+ax.set_xlim(-5, 5)
+ax.set_ylim(-5, 5)
+ax.set_aspect("equal")
+ax.set_title("MCPO on LakeWorld: mean action and paths")
+ax.legend(loc="upper right", fontsize=7)
+fig.tight_layout()
+fig.savefig(FIGURES / "vector_field.png", dpi=110)
+print("figures:", sorted(p.name for p in FIGURES.glob("*.png")))

@@ -1,0 +1,160 @@
+"""Checkpoints: exact round trip, atomic writes, and a damaged file (every truncation, every flipped byte)
+either raises ``CheckpointError`` or restores exactly what was saved; never a wrong result."""
+
+from __future__ import annotations
+
+import os
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mcpo_jax import checkpoint
+from mcpo_jax.checkpoint import CheckpointError
+
+
+def _tree() -> dict[str, Any]:
+    return {"w": np.arange(6, dtype=np.float32).reshape(2, 3), "step": np.array([1, 2], np.int32),
+            "key": np.array([7, 9], np.uint32), "nested": (np.float32(np.nan), np.array(True))}
+
+
+def _assert_same(a: Any, b: Any) -> None:
+    la, ta = jax.tree_util.tree_flatten(a)
+    lb, tb = jax.tree_util.tree_flatten(b)
+    assert ta == tb
+    for x, y in zip(la, lb, strict=True):
+        x, y = np.asarray(x), np.asarray(y)
+        assert x.dtype == y.dtype and x.shape == y.shape
+        assert np.array_equal(x, y, equal_nan=True)
+
+
+def test_round_trip_is_exact_and_keeps_meta(tmp_path: Path) -> None:
+    tree, path = _tree(), tmp_path / "c.npz"
+    checkpoint.save(path, tree, {"done": 3, "spec": {"a": [1, 2]}})
+    out, meta = checkpoint.load(path, _tree())
+    _assert_same(out, tree)
+    assert meta["done"] == 3 and meta["spec"] == {"a": [1, 2]}
+    assert meta["format_version"] == checkpoint.FORMAT_VERSION and meta["num_leaves"] == 5
+    assert checkpoint.read_meta(path) == meta
+    # jax arrays in, and a template of ShapeDtypeStructs (jax.eval_shape) restores the same
+    checkpoint.save(path, jax.tree_util.tree_map(jnp.asarray, tree), {"done": 1})
+    out, _ = checkpoint.load(path, jax.eval_shape(lambda: jax.tree_util.tree_map(jnp.asarray, _tree())))
+    _assert_same(out, tree)
+    with zipfile.ZipFile(path) as z:  # plain arrays, no pickles
+        assert sorted(z.namelist()) == ["__meta__.npy"] + [f"leaf_{i:05d}.npy" for i in range(5)]
+
+
+def _load_outcome(path: Path, tree: Any) -> str:
+    try:
+        out, meta = checkpoint.load(path, tree)
+    except CheckpointError:
+        return "error"
+    _assert_same(out, tree)  # if it loads, it is exactly what was saved
+    assert meta["done"] == 3
+    return "same"
+
+
+def test_truncation_is_an_error(tmp_path: Path) -> None:
+    tree, good, bad = _tree(), tmp_path / "good.npz", tmp_path / "bad.npz"
+    checkpoint.save(good, tree, {"done": 3})
+    data = good.read_bytes()
+    for n in [*range(0, len(data), 5), len(data) - 1]:  # every 5th length (the zip directory is at the end)
+        bad.write_bytes(data[:n])
+        assert _load_outcome(bad, tree) == "error", n
+
+
+def test_every_flipped_byte_is_an_error_or_harmless(tmp_path: Path) -> None:
+    tree = {"w": np.arange(6, dtype=np.float32), "k": np.array([7, 9], np.uint32)}  # a small file: ~800 bytes
+    good, bad = tmp_path / "good.npz", tmp_path / "bad.npz"
+    checkpoint.save(good, tree, {"done": 3})
+    data = good.read_bytes()
+    outcomes = {"error": 0, "same": 0}
+    for i in range(len(data)):
+        for mask in (0xFF,) if i % 4 else (0xFF, 0x01):  # every byte inverted, every 4th one bit flipped
+            damaged = bytearray(data)
+            damaged[i] ^= mask
+            bad.write_bytes(bytes(damaged))
+            outcomes[_load_outcome(bad, tree)] += 1
+    assert outcomes["error"] > 2 * outcomes["same"]  # most damage is detected (CRC, headers); the rest is unused
+
+
+@pytest.mark.parametrize(("template", "match"), [
+    ({"w": np.zeros((2, 3), np.float32)}, "holds 5 arrays, the run expects 1"),
+    ({"w": np.zeros((3, 2), np.float32), "step": np.zeros(2, np.int32), "key": np.zeros(2, np.uint32),
+      "nested": (np.float32(0), np.array(False))}, r"array 4 has shape \(2, 3\) float32, expected \(3, 2\)"),
+    ({"w": np.zeros((2, 3), np.float64), "step": np.zeros(2, np.int32), "key": np.zeros(2, np.uint32),
+      "nested": (np.float32(0), np.array(False))}, "expected (.*) float64"),
+])
+def test_another_structure_is_refused(tmp_path: Path, template: Any, match: str) -> None:
+    path = tmp_path / "c.npz"
+    checkpoint.save(path, _tree(), {"done": 3})
+    with pytest.raises(CheckpointError, match=match):
+        checkpoint.load(path, template)
+
+
+def test_other_version_missing_meta_pickles_and_missing_file_are_refused(tmp_path: Path,
+                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "c.npz"
+    with monkeypatch.context() as m:
+        m.setattr(checkpoint, "FORMAT_VERSION", 99)
+        checkpoint.save(path, _tree(), {"done": 3})
+    with pytest.raises(CheckpointError, match="format version 99; this mcpo-jax reads version 1"):
+        checkpoint.load(path, _tree())
+    np.savez(path, leaf_00000=np.zeros(3))
+    with pytest.raises(CheckpointError, match="unreadable"):
+        checkpoint.read_meta(path)
+    np.savez(path, __meta__=np.array([{"a": 1}], dtype=object))  # a pickle is never loaded
+    with pytest.raises(CheckpointError, match="unreadable"):
+        checkpoint.read_meta(path)
+    np.savez(path, __meta__=np.frombuffer(b"[1, 2]", np.uint8))  # JSON, but not an object
+    with pytest.raises(CheckpointError, match="not a JSON object"):
+        checkpoint.read_meta(path)
+    with pytest.raises(CheckpointError, match="unreadable"):
+        checkpoint.read_meta(tmp_path / "missing.npz")
+
+
+def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "c.npz"
+    checkpoint.save(path, _tree(), {"done": 3})
+    before = path.read_bytes()
+
+    def broken_fsync(fd: int) -> None:
+        raise OSError("disk full")
+
+    with monkeypatch.context() as m:
+        m.setattr(os, "fsync", broken_fsync)
+        with pytest.raises(OSError, match="disk full"):
+            checkpoint.save(path, {"other": np.ones(4)}, {"done": 4})
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.npz"]
+
+
+def test_the_new_file_appears_only_by_rename(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A kill at any moment leaves the old or the new file: the target is only ever touched by os.replace of a
+    complete, fsynced temporary in the same folder."""
+    path = tmp_path / "c.npz"
+    checkpoint.save(path, _tree(), {"done": 3})
+    seen: list[tuple[str, int, bool]] = []
+    real_replace, real_fsync = os.replace, os.fsync
+    synced: set[int] = set()
+
+    def fsync(fd: int) -> None:
+        synced.add(os.fstat(fd).st_ino)
+        real_fsync(fd)
+
+    def replace(src: str, dst: str) -> None:
+        seen.append((str(Path(src).parent), os.stat(src).st_size, os.stat(src).st_ino in synced))
+        assert checkpoint.read_meta(src)["done"] == 4  # complete before it is renamed
+        assert checkpoint.read_meta(dst)["done"] == 3  # the old one is intact until then
+        real_replace(src, dst)
+
+    with monkeypatch.context() as m:
+        m.setattr(os, "replace", replace)
+        m.setattr(os, "fsync", fsync)
+        checkpoint.save(path, _tree(), {"done": 4})
+    assert seen == [(str(tmp_path), path.stat().st_size, True)]
+    assert checkpoint.read_meta(path)["done"] == 4

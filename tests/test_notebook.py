@@ -1,0 +1,76 @@
+"""The quickstart notebook: it is in sync with its script, the script runs (shrunk by
+``MCPO_QUICKSTART_FAST=1``) and writes its figures, and the README's figures exist."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+FIGURES = ("learning_curves.png", "vector_field.png")
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def _builder() -> ModuleType:
+    spec = importlib.util.spec_from_file_location("build_notebook", EXAMPLES / "build_notebook.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_notebook_is_built_from_the_script() -> None:
+    build = _builder()
+    script = (EXAMPLES / "quickstart.py").read_text()
+    text = (EXAMPLES / "quickstart.ipynb").read_text()
+    assert text == build.notebook(script), "run python examples/build_notebook.py"
+    nb = json.loads(text)
+    assert nb["nbformat"] == 4 and nb["cells"][0]["cell_type"] == "markdown"
+    code = "".join("".join(c["source"]) + "\n" for c in nb["cells"] if c["cell_type"] == "code")
+    assert "train_seeds(" in code and "vector_field(" in code and "savefig" in code
+    compile(code, "quickstart.ipynb", "exec")  # the notebook's code is valid Python
+    # and the builder notices a change
+    assert build.notebook(script + "\n# %%\nprint(1)\n") != text
+
+
+@pytest.fixture(scope="module")
+def sub_env(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
+    """Same compilation cache and XLA flags as tests/test_cli.py: the fast run's training program is the one
+    ``mcpo train`` compiled there, so it is a cache hit when both run."""
+    cache_provider = getattr(request.config, "cache", None)  # None with -p no:cacheprovider
+    cache = (cache_provider.mkdir("jax-compilation-cache") if cache_provider is not None
+             else tmp_path_factory.mktemp("jax-compilation-cache"))
+    env = dict(os.environ)
+    env.update(JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
+               XLA_FLAGS=(env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip(),
+               MPLBACKEND="Agg")
+    return env
+
+
+def test_quickstart_script_runs_and_saves_its_figures(sub_env: dict[str, str], tmp_path: Path) -> None:
+    figures = tmp_path / "figures"
+    env = dict(sub_env, MCPO_QUICKSTART_FAST="1", MCPO_QUICKSTART_FIGURES=str(figures))
+    proc = subprocess.run([sys.executable, str(EXAMPLES / "quickstart.py")], cwd=tmp_path, env=env,
+                          capture_output=True, text=True, timeout=400)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "fast mode" in proc.stdout and "seed 1:" in proc.stdout
+    assert "RuntimeWarning" not in proc.stderr, proc.stderr[-2000:]
+    for name in FIGURES:
+        data = (figures / name).read_bytes()
+        assert data.startswith(PNG) and len(data) > 10_000, name
+
+
+def test_readme_figures_exist() -> None:
+    """Made by running the notebook (or ``python examples/quickstart.py``) in full."""
+    for name in FIGURES:
+        path = EXAMPLES / "figures" / name
+        assert path.exists(), f"{path} is missing: run python examples/quickstart.py"
+        assert path.read_bytes().startswith(PNG)

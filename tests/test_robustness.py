@@ -1,0 +1,313 @@
+"""Robustness: non-finite guards (a NaN reward is rejected, theta_k kept, counted in ``rejected_updates``;
+value fits skip non-finite minibatches; CG and the CPO dual stay finite on degenerate input) and input
+validation (random env overrides and config values either run one tiny iteration or raise a ``ValueError``
+that names a bad field; nothing fails inside JAX).
+
+One tiny CPO trainer is compiled once per module: its iteration takes the traceable hyperparameters and the
+env params as arguments, so every drawn case that passes validation reuses the same program. Drawn static
+fields (shapes, counts, choices) are therefore either the base value or invalid.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from hypothesis import HealthCheck, example, given, settings
+from hypothesis import strategies as st
+
+import envs_jax
+from envs_jax.geometry import Regions
+from mcpo_jax import evaluate as ev
+from mcpo_jax import trust_region
+from mcpo_jax.config import Config
+from mcpo_jax.train import METRICS, _fit, make_trainer
+
+BASE = Config(algo="cpo", num_envs=16, num_steps=32, num_iterations=1, n_heads=4, value_epochs=1,
+              value_minibatches=2, cg_iters=4, line_search_steps=4)
+
+
+def _finite(tree: Any) -> bool:
+    return all(bool(np.all(np.isfinite(np.asarray(x)))) for x in jax.tree_util.tree_leaves(tree))
+
+
+# XLA's backend optimisations off: the module's one trainer compiles in about half the time. The tests check
+# guards and validation, which do not depend on how well the code is optimised.
+FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
+def _compile(fn: Any, *args: Any) -> Any:
+    """``jit(fn)`` compiled ahead of time for ``args`` (a call with other shapes or dtypes raises)."""
+    lowered = jax.jit(fn).lower(*args)
+    try:
+        return lowered.compile(compiler_options=FAST_COMPILE)
+    except Exception:  # an XLA without these debug options: compile with the defaults
+        return lowered.compile()
+
+
+@pytest.fixture(scope="module")
+def base() -> dict[str, Any]:
+    """The base env and one jitted iteration ``(key, hparams, env_params) -> (params_0, state, metrics)``."""
+    env, params = envs_jax.make("LakeWorld")
+    trainer = make_trainer(BASE, env, params)
+
+    def one_iteration(key: jax.Array, hp: Any, ep: Any) -> tuple[Any, Any, dict[str, jax.Array]]:
+        state = trainer.init(key, hp, ep)
+        new_state, metrics = trainer.update(state, hp, ep)
+        return state.params, new_state, metrics
+
+    run = _compile(one_iteration, jax.random.PRNGKey(0), BASE.hyperparams(), params)
+    return {"env": env, "params": params, "trainer": trainer, "run": run}
+
+
+# ------------------------------------------------------------------------------------------------
+# Non-finite guards
+
+def test_nan_reward_update_is_rejected_and_counted(base: dict[str, Any]) -> None:
+    """Unsafe transitions pay NaN (set on the dataclass, bypassing make()'s validation): CPO's g is NaN, so
+    the update is rejected, theta_k kept, every parameter stays finite and rejected_updates counts it."""
+    key, hp = jax.random.PRNGKey(0), BASE.hyperparams()
+    nan_params = base["params"].replace(unsafe_reward=jnp.nan)
+    params0, state, m = jax.device_get(base["run"](key, hp, nan_params))
+    assert math.isnan(m["return"]) and m["unsafe_prob"] > 0  # NaN rewards did enter the batch
+    assert m["rejected_updates"] == 1.0 and m["accepted"] == 0.0
+    assert m["kl"] == 0.0 and m["step_frac"] == 0.0
+    for a, b in zip(jax.tree_util.tree_leaves(params0["policy"]), jax.tree_util.tree_leaves(state.params["policy"]),
+                    strict=True):
+        assert np.array_equal(a, b)  # theta_k kept, bit for bit
+    assert _finite(state.params) and _finite(state.value_norm)
+    assert set(m) == set(METRICS)
+
+    # Control: the same iteration with a finite unsafe reward is not rejected and moves the policy.
+    params0, state, m = jax.device_get(base["run"](key, hp, base["params"]))
+    assert m["rejected_updates"] == 0.0 and m["accepted"] == 1.0
+    assert not all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(params0["policy"]),
+                                                         jax.tree_util.tree_leaves(state.params["policy"]),
+                                                         strict=True))
+
+
+def _quadratic_fit(targets: np.ndarray, minibatches: int = 4, epochs: int = 3) -> tuple[Any, Any, Any, Any]:
+    params = {"w": jnp.zeros(())}
+    opt = optax.scale_by_adam()
+    opt_state = opt.init(params)
+    loss_fn = lambda p, t: jnp.mean((p["w"] - t) ** 2)
+    out = jax.jit(lambda p, o, t: _fit(p, o, loss_fn, (t,), jax.random.PRNGKey(0), 0.1, opt, epochs,
+                                       minibatches))(params, opt_state, jnp.asarray(targets, jnp.float32))
+    return params, opt_state, out, opt
+
+
+def test_value_fit_skips_non_finite_minibatches() -> None:
+    # All targets NaN: every minibatch is skipped, parameters and optimiser state stay exactly as they were.
+    params, opt_state, (p, o, loss), _ = _quadratic_fit(np.full(16, np.nan))
+    assert np.isnan(loss)
+    assert np.array_equal(p["w"], params["w"])
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(o), jax.tree_util.tree_leaves(opt_state),
+                                                    strict=True))
+    # One poisoned target: its minibatch is skipped, the others fit; the result stays finite and moves to 1.
+    t = np.ones(16)
+    t[5] = np.inf
+    _, _, (p, o, loss), _ = _quadratic_fit(t)
+    assert np.isfinite(p["w"]) and 0.0 < float(p["w"]) <= 1.0
+    assert np.isfinite(loss) and _finite(o)
+
+
+def _singular_fvp(v: jax.Array) -> jax.Array:
+    """Fisher-vector product, no damping, of a KL that ignores theta[2]: a singular Fisher direction."""
+    kl = lambda theta: 0.5 * (theta[0] ** 2 + 3.0 * theta[1] ** 2) + 0.0 * theta[2]
+    return trust_region.fisher_vector_product(kl, jnp.zeros(3), v, 0.0)
+
+
+_cg = jax.jit(lambda rhs: trust_region.conjugate_gradient(_singular_fvp, rhs, 10))
+
+
+def test_cg_and_dual_stay_finite_through_a_singular_fisher() -> None:
+    """With an undamped singular Fisher, CG on g = 0, b = 0, b along the null direction and b in the range,
+    then the CPO step for every sign of c, stay finite (s = 0 and q = 0 included)."""
+    vectors = {"zero": jnp.zeros(3), "null": jnp.array([0.0, 0.0, 1.0]), "range": jnp.array([1.0, -2.0, 0.0])}
+    sol = {k: _cg(v) for k, v in vectors.items()}
+    assert np.array_equal(sol["zero"], np.zeros(3)) and np.array_equal(sol["null"], np.zeros(3))
+    np.testing.assert_allclose(sol["range"], [1.0, -2.0 / 3.0, 0.0], rtol=1e-5)
+    for name_g in vectors:
+        for name_b in vectors:
+            g, b, hg, hb = vectors[name_g], vectors[name_b], sol[name_g], sol[name_b]
+            for c in (-0.1, 0.0, 0.1):
+                x, info = trust_region.cpo_direction(hg, hb, g @ hg, g @ hb, b @ hb, c, 0.01)
+                assert _finite((x, info["lam"], info["nu"])), (name_g, name_b, c)
+
+
+@pytest.mark.xfail(strict=True, reason="trust_region.conjugate_gradient diverges (p.Ap > 0 only by rounding) "
+                                       "when b has a component along a singular direction (reported)")
+def test_cg_stays_finite_when_b_leaves_the_range_of_a_singular_fisher() -> None:
+    x = _cg(jnp.array([1.0, -2.0, 0.5]))
+    assert _finite(x) and float(jnp.max(jnp.abs(x))) < 1e3
+
+
+# ------------------------------------------------------------------------------------------------
+# Validation: random overrides either run one iteration or raise ValueError naming the field.
+
+Field = tuple["st.SearchStrategy | None", list[Any]]  # (valid values or None, invalid values)
+
+
+def _field(valid: st.SearchStrategy | None, invalid: list[Any]) -> Field:
+    return valid, invalid
+
+
+def _draw_field(draw: st.DrawFn, field: Field, only_valid: bool) -> tuple[Any, bool]:
+    """(value, is_valid): a valid value if ``only_valid``, else an invalid one two times out of three."""
+    valid, invalid = field
+    if valid is not None and (only_valid or draw(st.integers(0, 2)) == 0):
+        return draw(valid), True
+    return draw(st.sampled_from(invalid)), False
+
+
+BAD_NUMBERS = [math.nan, math.inf, -math.inf, "0.5", None, [0.1, 0.2]]
+BAD_COUNTS = [0, -1, 2.5, True, "4", None, math.nan]
+
+CONFIG_FIELDS: dict[str, Field] = {
+    # static: the base value or invalid
+    "num_envs": _field(st.just(BASE.num_envs), BAD_COUNTS),
+    "num_steps": _field(st.just(BASE.num_steps), BAD_COUNTS),
+    "cg_iters": _field(st.just(BASE.cg_iters), BAD_COUNTS),
+    "line_search_steps": _field(st.just(BASE.line_search_steps), BAD_COUNTS),
+    "value_minibatches": _field(st.just(BASE.value_minibatches), [*BAD_COUNTS, 10**6]),
+    "hidden": _field(st.just(BASE.hidden), [(), (0,), [64, 32], (64, -1), "64", (True,)]),
+    "fvp_fraction": _field(st.just(BASE.fvp_fraction), [0.0, -0.5, 1.5, *BAD_NUMBERS]),
+    "algo": _field(st.just("cpo"), ["mcp", "trpo", "", None, 1]),
+    "advantage": _field(st.just("gae"), ["masked_mc", "gea", None]),  # masked_mc needs algo='mcpo'
+    # traceable
+    "gamma": _field(st.floats(0.0, 0.999), [1.0, -0.1, 1.5, *BAD_NUMBERS]),
+    "gae_lambda": _field(st.floats(0.0, 1.0), [1.01, -0.1, *BAD_NUMBERS]),
+    "kl_step": _field(st.floats(1e-4, 1.0), [0.0, -0.01, *BAD_NUMBERS]),
+    "delta": _field(st.floats(0.01, 0.99), [0.0, 1.0, 1.5, *BAD_NUMBERS]),
+    "cg_damping": _field(st.floats(0.0, 10.0), [-0.1, *BAD_NUMBERS]),
+    "value_lr": _field(st.floats(1e-5, 0.1), [0.0, -1e-3, *BAD_NUMBERS]),
+    "init_log_std": _field(st.floats(-3.0, 1.0), [*BAD_NUMBERS]),
+    # misspelt field names
+    "gama": _field(None, [0.9]),
+    "n_head": _field(None, [4]),
+}
+
+ENV_FIELDS: dict[str, Field] = {
+    "rho": _field(st.floats(0.0, 1.0) | st.floats(0.0, 1.0).map(jnp.float32), [-0.1, 1.1, 1e39, *BAD_NUMBERS]),
+    "unsafe_reward": _field(st.floats(-5000.0, 100.0), [1e39, -1e39, *BAD_NUMBERS]),
+    "goal_radius": _field(st.floats(0.1, 2.0), [0.0, -1.0, *BAD_NUMBERS]),
+    "max_action": _field(st.floats(0.1, 2.0), [0.0, -1.0, *BAD_NUMBERS]),
+    "goal": _field(st.tuples(st.floats(-5.0, 5.0), st.floats(-5.0, 5.0)),
+                   [(6.0, 0.0), (0.0,), (math.nan, 0.0), "a", (1.0, 2.0, 3.0)]),
+    "start": _field(st.tuples(st.floats(-5.0, 5.0), st.floats(-5.0, 5.0)).map(np.asarray),
+                    [(0.0, -5.5), [[0.0, 0.0]], (math.inf, 0.0)]),
+    "bound": _field(st.just(5.0), [0.0, -5.0, *BAD_NUMBERS]),
+    "max_steps": _field(st.just(100), BAD_COUNTS),
+    "random_start": _field(st.just(False), [1, "yes", None]),
+    "regions": _field(None, ["lake", Regions.make(circles=[(0.0, 0.0, -1.0)])]),
+    "rhoo": _field(None, [0.2]),
+}
+
+
+@st.composite
+def cases(draw: st.DrawFn) -> dict[str, Any]:
+    """A case: env name, env overrides, config overrides, and ``bad``: the strings one of which the error
+    must name. One case in three is valid throughout; in the others each value is invalid 2 times in 3."""
+    only_valid = draw(st.integers(0, 2)) == 0
+    pool_cfg = sorted(k for k, f in CONFIG_FIELDS.items() if f[0] is not None or not only_valid)
+    pool_env = sorted(k for k, f in ENV_FIELDS.items() if f[0] is not None or not only_valid)
+    name, name_ok = _draw_field(draw, _field(st.just("LakeWorld"), ["Lakeworld", "lake", "", None]), only_valid)
+    cfg: dict[str, Any] = {}
+    env: dict[str, Any] = {}
+    bad = [] if name_ok else ["env name"]
+    for pool, table, out in ((pool_cfg, CONFIG_FIELDS, cfg), (pool_env, ENV_FIELDS, env)):
+        for field in draw(st.lists(st.sampled_from(pool), max_size=4, unique=True)):
+            out[field], ok = _draw_field(draw, table[field], only_valid)
+            bad += [] if ok else [field]
+    return {"name": name, "env": env, "config": cfg, "bad": bad}
+
+
+def _case(name: str = "LakeWorld", env: dict | None = None, config: dict | None = None,
+          bad: list[str] | None = None) -> dict[str, Any]:
+    return {"name": name, "env": env or {}, "config": config or {}, "bad": bad or []}
+
+
+@settings(max_examples=25, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+@given(case=cases())
+@example(case=_case())
+@example(case=_case(env={"rho": 0.9, "unsafe_reward": -5000.0, "goal": (3.0, -3.0)},
+                    config={"gamma": 0.9, "kl_step": 0.05, "cg_damping": 0.0, "delta": 0.5}))
+@example(case=_case(env={"start": np.array([4.0, 4.0]), "max_action": 0.5}, config={"init_log_std": -2.0}))
+@example(case=_case(config={"gamma": 1.0}, bad=["gamma"]))
+@example(case=_case(env={"rho": math.nan}, bad=["rho"]))
+def test_random_inputs_run_or_raise_value_error_naming_a_field(base: dict[str, Any], case: dict[str, Any]) -> None:
+    try:
+        config = BASE.replace(**case["config"])
+        env, params = envs_jax.make(case["name"], **case["env"])
+        make_trainer(config, env, params)
+    except ValueError as err:
+        assert case["bad"], f"valid input raised: {err}"
+        assert any(field in str(err) for field in case["bad"]), (case["bad"], str(err))
+        return
+    assert not case["bad"], f"invalid input accepted: {case['bad']}"
+    # Valid: only traceable values differ from the compiled base, so the base program runs this case (the
+    # ahead-of-time compiled function would raise on any other shape or dtype).
+    assert all(getattr(config, f) == getattr(BASE, f) for f in ("num_envs", "num_steps", "hidden", "algo"))
+    assert (env.max_steps, env.random_start) == (base["env"].max_steps, base["env"].random_start)
+    _, state, m = jax.device_get(base["run"](jax.random.PRNGKey(1), config.hyperparams(), params))
+    assert set(m) == set(METRICS)
+    assert _finite(state.params["policy"])
+    assert m["rejected_updates"] in (0.0, 1.0)
+
+
+def test_config_constructor_validates_like_replace() -> None:
+    with pytest.raises(ValueError, match="gamma must be in"):
+        Config(gamma=1.0)
+    with pytest.raises(ValueError, match="algo must be one of cpo, mcpo; got 'mpco' \\(did you mean 'mcpo'\\?\\)"):
+        Config(algo="mpco")
+    with pytest.raises(ValueError, match="unknown Config field 'gama' \\(did you mean 'gamma'\\?\\)"):
+        Config().replace(gama=0.9)
+
+
+@pytest.mark.xfail(strict=True, reason="config.py accepts values that overflow float32 (reported to the lead)")
+def test_config_rejects_values_that_overflow_float32() -> None:
+    with pytest.raises(ValueError, match="kl_step"):
+        Config(kl_step=1e39)
+
+
+# ------------------------------------------------------------------------------------------------
+# evaluate: input checks (before anything is traced)
+
+def _policy(pp: Any, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+    return jnp.zeros(obs.shape[:-1] + (2,)), jnp.zeros(2)
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [
+    ({"num_episodes": 0}, "num_episodes must be an integer >= 1"),
+    ({"num_episodes": 2.0}, "num_episodes must be an integer >= 1"),
+    ({"num_episodes": True}, "num_episodes must be an integer >= 1"),
+    ({"key": 0}, "key must be one PRNG key"),
+    ({"key": jax.random.split(jax.random.PRNGKey(0), 3)}, "key must be one PRNG key"),
+    ({"env_params": "foraging"}, "env_params must be the params of LakeWorld"),
+])
+def test_evaluate_checks_its_input(base: dict[str, Any], kwargs: dict[str, Any], match: str) -> None:
+    args = {"env": base["env"], "env_params": base["params"], "policy": _policy, "policy_params": None,
+            "key": jax.random.PRNGKey(0), "num_episodes": 4}
+    args.update(kwargs)
+    if isinstance(args["env_params"], str):
+        args["env_params"] = envs_jax.make("Foraging")[1]
+    with pytest.raises(ValueError, match=match):
+        ev.evaluate(**args)
+
+
+def test_vector_field_and_trajectory_check_their_input(base: dict[str, Any]) -> None:
+    with pytest.raises(ValueError, match="n must be an integer >= 1"):
+        ev.vector_field(_policy, None, n=0)
+    with pytest.raises(ValueError, match="bound must be a finite number > 0"):
+        ev.vector_field(_policy, None, bound=math.inf)
+    with pytest.raises(ValueError, match="start must be a position of shape"):
+        ev.deterministic_trajectory(base["env"], base["params"], _policy, None, start=jnp.zeros(3))
+    with pytest.raises(ValueError, match="env_params must be the params of LakeWorld"):
+        ev.deterministic_trajectory(base["env"], envs_jax.make("Foraging")[1], _policy, None)
+    x, y, u, v = ev.vector_field(_policy, None, bound=np.float32(2.0), n=3)
+    assert x.shape == (3, 3) and float(x.max()) == 2.0
