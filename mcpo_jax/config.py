@@ -22,6 +22,7 @@ import jax
 from flax import struct
 
 ALGOS = ("cpo", "mcpo")
+FLOAT32_MAX = 3.4028234663852886e38
 ADVANTAGES = ("gae", "masked_mc")
 
 # Names of the traceable fields, in the order of HyperParams.
@@ -148,6 +149,8 @@ def _check_range(name: str, value: Any, lo: float, hi: float, *, lo_open: bool =
                  hi_open: bool = False) -> None:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         raise ValueError(f"{name} must be a finite number, got {value!r}")
+    if abs(value) > FLOAT32_MAX:  # traced as float32: it would become inf
+        raise ValueError(f"{name} must be a finite float32 (|x| <= {FLOAT32_MAX:.3g}), got {value!r}")
     bad = (value < lo or (lo_open and value == lo) or value > hi or (hi_open and value == hi))
     if bad:
         lb = "(" if lo_open else "["

@@ -148,12 +148,13 @@ def fisher_vector_product(
 
 
 def conjugate_gradient(
-    avp: Callable[[Array], Array], b: Array, iters: int, residual_tol: float = 1e-10
+    avp: Callable[[Array], Array], b: Array, iters: int, residual_tol: float = 1e-10,
+    curvature_tol: float = 1e-6,
 ) -> Array:
     """Solve ``A x = b`` for symmetric positive (semi-)definite ``A`` given as ``avp(v) = A v``.
 
     Runs exactly ``iters`` iterations (``lax.fori_loop``, static count) from ``x = 0``.  Once the squared
-    residual ``r.r`` drops to ``residual_tol`` or below, or a search direction has ``p.Ap <= 0`` (a singular
+    residual ``r.r`` drops to ``residual_tol`` or below, or a search direction has ``p.Ap <= curvature_tol * p.p`` (a singular
     direction of a PSD matrix), the remaining iterations leave the state unchanged.  Every division is
     guarded, so ``b = 0`` returns 0 and a singular ``A`` with ``b`` in its range returns a finite solution.
     Used for ``H^-1 g`` and ``H^-1 b`` in Eqs. 10-12.
@@ -166,7 +167,9 @@ def conjugate_gradient(
         x, r, p, rs, active = carry
         ap = avp(p)
         pap = jnp.vdot(p, ap)
-        ok = active & (pap > 0)
+        # Curvature relative to |p|^2: a direction along which A is singular (p.Ap > 0 only by rounding)
+        # stops the iteration instead of sending x to ~1e13. With damping, p.Ap >= damping |p|^2 always.
+        ok = active & (pap > curvature_tol * jnp.vdot(p, p))
         alpha = jnp.where(ok, rs / jnp.where(ok, pap, 1.0), 0.0)
         x = x + alpha * p
         r = r - alpha * ap

@@ -140,8 +140,6 @@ def test_cg_and_dual_stay_finite_through_a_singular_fisher() -> None:
                 assert _finite((x, info["lam"], info["nu"])), (name_g, name_b, c)
 
 
-@pytest.mark.xfail(strict=True, reason="trust_region.conjugate_gradient diverges (p.Ap > 0 only by rounding) "
-                                       "when b has a component along a singular direction (reported)")
 def test_cg_stays_finite_when_b_leaves_the_range_of_a_singular_fisher() -> None:
     x = _cg(jnp.array([1.0, -2.0, 0.5]))
     assert _finite(x) and float(jnp.max(jnp.abs(x))) < 1e3
@@ -269,7 +267,6 @@ def test_config_constructor_validates_like_replace() -> None:
         Config().replace(gama=0.9)
 
 
-@pytest.mark.xfail(strict=True, reason="config.py accepts values that overflow float32 (reported to the lead)")
 def test_config_rejects_values_that_overflow_float32() -> None:
     with pytest.raises(ValueError, match="kl_step"):
         Config(kl_step=1e39)
