@@ -154,8 +154,9 @@ def conjugate_gradient(
     """Solve ``A x = b`` for symmetric positive (semi-)definite ``A`` given as ``avp(v) = A v``.
 
     Runs exactly ``iters`` iterations (``lax.fori_loop``, static count) from ``x = 0``.  Once the squared
-    residual ``r.r`` drops to ``residual_tol`` or below, or a search direction has ``p.Ap <= curvature_tol * p.p`` (a singular
-    direction of a PSD matrix), the remaining iterations leave the state unchanged.  Every division is
+    residual ``r.r`` drops to ``residual_tol`` or below, or a search direction has
+    ``p.Ap <= curvature_tol * p.p`` (a singular direction of a PSD matrix), the remaining iterations leave
+    the state unchanged.  Every division is
     guarded, so ``b = 0`` returns 0 and a singular ``A`` with ``b`` in its range returns a finite solution.
     Used for ``H^-1 g`` and ``H^-1 b`` in Eqs. 10-12.
     """
