@@ -732,17 +732,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     env_overrides = dict(args.env_set)
     if args.env not in envs_jax.registered():
         envs_jax.make(args.env)  # the ValueError with the valid names
-    base = dict(delta=ENV_DELTA.get(args.env, 0.2), num_envs=args.num_envs or sizes["num_envs"],
-                num_steps=args.num_steps or sizes["num_steps"],
-                num_iterations=args.iterations or sizes["iterations"], **sizes["config"])
+    pick = lambda given, default: default if given is None else given
+    base = dict(delta=ENV_DELTA.get(args.env, 0.2), num_envs=pick(args.num_envs, sizes["num_envs"]),
+                num_steps=pick(args.num_steps, sizes["num_steps"]),
+                num_iterations=pick(args.iterations, sizes["iterations"]), **sizes["config"])
     for name, value in args.set:
         if name in ("algo", "advantage"):
             raise ValueError(f"set {name} with --{name}, not --set")
         base[name] = value
     configs = {algo: Config(algo=algo, advantage=args.advantage if algo == "mcpo" else "gae", **base)
                for algo in algos}
-    seeds = args.seeds if args.seeds is not None else sizes["seeds"]
-    eval_episodes = args.eval_episodes if args.eval_episodes is not None else sizes["eval_episodes"]
+    seeds = pick(args.seeds, sizes["seeds"])
+    eval_episodes = pick(args.eval_episodes, sizes["eval_episodes"])
     for config in configs.values():  # validate everything before the first compilation
         validate_grid(config, args.env, env_overrides, grid)
     devices = jax.devices()
