@@ -44,8 +44,21 @@ class HyperParams:
     init_log_std: jax.Array | float
 
 
+class _ValidatedFields(type):
+    """Unknown keyword arguments raise ``ValueError`` with a suggestion, like every other bad field."""
+
+    def __call__(cls, *args: Any, **kwargs: Any) -> Any:
+        fields = {f.name for f in dataclasses.fields(cls)}
+        for name in kwargs:
+            if name not in fields:
+                hint = difflib.get_close_matches(name, sorted(fields), n=1)
+                extra = f" (did you mean {hint[0]!r}?)" if hint else ""
+                raise ValueError(f"unknown Config field {name!r}{extra}; fields: {', '.join(sorted(fields))}")
+        return super().__call__(*args, **kwargs)
+
+
 @dataclasses.dataclass(frozen=True)
-class Config:
+class Config(metaclass=_ValidatedFields):
     """Everything ``make_train`` needs besides the environment.
 
     Static (change shapes or compiled structure): ``algo``, ``advantage``, ``num_envs``,

@@ -119,6 +119,11 @@ def test_bad_config_raises_value_error_naming_the_field(field, value):
         Config(**{field: value})
 
 
+def test_unknown_config_field_raises_value_error_with_a_suggestion():
+    with pytest.raises(ValueError, match="unknown Config field 'gama'.*did you mean 'gamma'"):
+        Config(gama=0.9)
+
+
 def test_masked_mc_needs_mcpo():
     with pytest.raises(ValueError, match="advantage"):
         Config(algo="cpo", advantage="masked_mc")
