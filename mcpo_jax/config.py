@@ -129,13 +129,8 @@ class Config(metaclass=_ValidatedFields):
         return HyperParams(**{name: float(getattr(self, name)) for name in TRACEABLE})
 
     def replace(self, **changes: Any) -> Config:
-        """A validated copy with some fields changed (unknown names raise ``ValueError``)."""
-        fields = {f.name for f in dataclasses.fields(self)}
-        for name in changes:
-            if name not in fields:
-                hint = difflib.get_close_matches(name, sorted(fields), n=1)
-                extra = f" (did you mean {hint[0]!r}?)" if hint else ""
-                raise ValueError(f"unknown Config field {name!r}{extra}; fields: {', '.join(sorted(fields))}")
+        """A validated copy with some fields changed (unknown names raise ``ValueError``: ``dataclasses.replace``
+        goes through the constructor, so the metaclass check and ``__post_init__`` both apply)."""
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
