@@ -45,6 +45,7 @@ from mcpo_jax.networks import (
     refresh_output_norm,
     value_outputs,
 )
+from mcpo_jax.permutation import permutation
 from mcpo_jax.rollout import Batch, EnvCarry, episode_metrics, reset_envs, rollout
 
 Array = jax.Array
@@ -135,7 +136,8 @@ def _fit(params: Any, opt_state: Any, loss_fn: Callable, data: tuple, key: Array
     mb = size // minibatches
 
     def epoch(carry, k):
-        perm = jax.random.permutation(k, size)[: mb * minibatches].reshape(minibatches, mb)
+        # Same bits as jax.random.permutation, without XLA CPU's slow two-operand sort.
+        perm = permutation(k, size)[: mb * minibatches].reshape(minibatches, mb)
 
         def minibatch(c, idx):
             p, o = c
