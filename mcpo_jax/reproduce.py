@@ -36,8 +36,9 @@ iterations, where no episode ended, are skipped), then mean +- sample std (ddof 
 claims are checked with one-sided Welch t-tests at ``ALPHA`` = 0.05 (``mcpo_jax.stats``) and the
 bounds on the means over seeds.
 
-``--quick`` is a smoke test: 2 seeds, 4 iterations (chunks of 2), 64 envs x 100 steps, 100 task
-episodes per seed, ``n_heads`` default; its evaluations compile with XLA's backend optimisation off.
+``--quick`` is a smoke test: 2 seeds, 4 iterations (chunks of 2), 32 envs x 50 steps, 100 task
+episodes per seed, ``n_heads`` default; its training and evaluations compile with XLA's backend
+optimisation off (compilation dominates a smoke run: 12 training programs).
 With so few iterations the claims are not expected to hold.
 
 Compilation: a persistent JAX compilation cache in ``<out>/.jax_cache`` is on by default
@@ -66,7 +67,7 @@ import numpy as np
 from envs_jax.geometry import crossing_length
 from mcpo_jax import checkpoint, evaluate, plots
 from mcpo_jax.config import Config
-from mcpo_jax.runs import run_spec, train_seeds
+from mcpo_jax.runs import FAST_COMPILE, run_spec, train_seeds
 from mcpo_jax.stats import welch_t_test
 
 FINAL_WINDOW = 5
@@ -155,7 +156,7 @@ class Settings:
 
 
 PAPER = Settings()
-QUICK = Settings(quick=True, seeds=2, num_envs=64, num_steps=100, iterations=4, chunk=2, eval_episodes=100)
+QUICK = Settings(quick=True, seeds=2, num_envs=32, num_steps=50, iterations=4, chunk=2, eval_episodes=100)
 _DEDICATED = {"algo": "the experiment", "delta": "the experiment", "num_iterations": "--iterations",
               "num_envs": "--num-envs", "num_steps": "--num-steps"}
 
@@ -247,9 +248,6 @@ def _env_key(env: Any, env_params: Any, config: Config) -> tuple:
     box = env.observation_space(env_params)
     return (type(env).__name__, env.name, env.max_steps, getattr(env, "random_start", None), config.hidden,
             config.init_log_std, np.asarray(box.low).tobytes(), np.asarray(box.high).tobytes())
-
-
-FAST_COMPILE = {"xla_backend_optimization_level": 0}
 
 
 def _compiled(key: tuple, build: Callable[[], Callable], *args: Any, fast: bool = False) -> tuple[Any, float]:
@@ -394,7 +392,7 @@ def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, forc
         resumed = _ckpt_done(run_dir / "checkpoint.npz")
         res = train_seeds(config, run.env, run.env_overrides(), seeds=settings.seeds, seed0=settings.seed0,
                           out=run_dir, chunk=settings.chunk, force=force, progress=progress,
-                          label=f"{exp.name} {run.run_id}")
+                          label=f"{exp.name} {run.run_id}", fast_compile=settings.quick)
         metrics = {k: np.asarray(v) for k, v in res["metrics"].items()}
         tp, t_task = task_performance(res, config, settings.eval_episodes, settings.seed0, fast=settings.quick)
         entry: dict[str, Any] = {"algo": run.algo, "env": run.env,
@@ -749,7 +747,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mcpo reproduce", description=__doc__.splitlines()[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true",
-                   help="smoke test: 2 seeds, 4 iterations, 64 envs x 100 steps, 100 task episodes")
+                   help="smoke test: 2 seeds, 4 iterations, 32 envs x 50 steps, 100 task episodes")
     p.add_argument("--only", action="append", metavar="NAME[,NAME]", help=f"experiments among {', '.join(ORDER)}")
     p.add_argument("--out", default="results", help="results folder (default: results)")
     p.add_argument("--seeds", type=int, default=None, help="seeds per run (default 10; quick 2)")

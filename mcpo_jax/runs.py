@@ -26,6 +26,9 @@ from mcpo_jax import checkpoint
 from mcpo_jax.config import Config
 from mcpo_jax.train import METRICS, make_trainer
 
+#: XLA compiler options of ``fast_compile``: backend (LLVM) optimisation off.
+FAST_COMPILE = {"xla_backend_optimization_level": 0}
+
 
 def run_spec(config: Config, env_name: str, env_overrides: dict[str, Any], seeds: int, seed0: int) -> dict:
     """What identifies a run (compared on resume)."""
@@ -89,11 +92,15 @@ class Progress:
 
 def train_seeds(config: Config, env_name: str, env_overrides: dict[str, Any] | None = None, *,
                 seeds: int = 10, seed0: int = 0, out: str | Path | None = None, chunk: int = 10,
-                force: bool = False, progress: bool = True, label: str | None = None) -> dict[str, Any]:
+                force: bool = False, progress: bool = True, label: str | None = None,
+                fast_compile: bool = False) -> dict[str, Any]:
     """Train ``seeds`` seeds together; returns ``{"state", "metrics", "timing", "env", "env_params"}``.
 
     ``metrics[name]`` has shape ``[seeds, num_iterations]``. With ``out`` set, the run checkpoints to
-    ``out/checkpoint.npz`` after every chunk and resumes from it.
+    ``out/checkpoint.npz`` after every chunk and resumes from it. ``fast_compile`` compiles with XLA's
+    backend optimisation off (:data:`FAST_COMPILE`): about half the compile time and a few times the run
+    time, for smoke tests whose runs are short; its results differ in the last bits from an optimised
+    build, so a run must not be resumed under the other setting (the checkpoint spec records it).
     """
     env_overrides = dict(env_overrides or {})
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
@@ -103,6 +110,8 @@ def train_seeds(config: Config, env_name: str, env_overrides: dict[str, Any] | N
     env, env_params = envs_jax.make(env_name, **env_overrides)
     trainer = make_trainer(config, env, env_params)
     spec = run_spec(config, env_name, env_overrides, seeds, seed0)
+    if fast_compile:
+        spec["fast_compile"] = True
     total = config.num_iterations
     ckpt = Path(out) / "checkpoint.npz" if out is not None else None
 
@@ -151,7 +160,7 @@ def train_seeds(config: Config, env_name: str, env_overrides: dict[str, Any] | N
         if k not in compiled:
             tc = time.time()
             fn = jax.jit(jax.vmap(lambda s, k=k: trainer.run(s, None, None, k)))
-            compiled[k] = fn.lower(abstract).compile()
+            compiled[k] = fn.lower(abstract).compile(FAST_COMPILE if fast_compile else None)
             compile_s += time.time() - tc
         tr = time.time()
         state, m = compiled[k](state)

@@ -524,6 +524,30 @@ def point_summary(results: Mapping[str, dict[str, Any]]) -> list[dict[str, Any]]
     return out
 
 
+def invariance(res: Mapping[str, Any], axis: str = "unsafe_reward") -> dict[str, Any] | None:
+    """Whether one algorithm's sweep is exactly invariant along ``axis``: every final parameter and every
+    training metric except ``return`` (and the evaluations, except their ``return``) bit-identical at every
+    value of ``axis``. ``None`` when ``axis`` was not swept. Returns ``{"params_identical": bool,
+    "identical": bool, "differing": [names that differ]}``; MCPO's sweep over the unsafe reward should be
+    identical (the unsafe reward only enters its ``return``), CPO's not."""
+    if axis not in res["axes"] or len(res["grid"][axis]) < 2:
+        return None
+    ax = list(res["axes"]).index(axis)
+
+    def same(x: Any) -> bool:
+        x = np.moveaxis(np.asarray(x), ax, 0)
+        return all(np.array_equal(x[0], x[i], equal_nan=True) for i in range(1, x.shape[0]))
+
+    params_same = all(same(leaf) for leaf in jax.tree_util.tree_leaves(res["params"]))
+    parts = {f"metrics/{k}": v for k, v in res["metrics"].items() if k != "return"}
+    parts.update({f"{part}/{f}": v for part in ("task", "eval") for f, v in res[part].items()
+                  if not (part == "eval" and f == "return")})
+    differing = sorted(name for name, v in parts.items() if not same(v))
+    if not params_same:
+        differing.insert(0, "params")
+    return {"params_identical": params_same, "identical": not differing, "differing": differing}
+
+
 def _curves(summary: list[dict[str, Any]], axis: str, others: Sequence[str]):
     """Group the point summary into lines along ``axis``: (algo, other values) -> rows sorted by axis."""
     lines: dict[tuple, list[dict[str, Any]]] = {}
@@ -583,6 +607,14 @@ def plot_axis(results: Mapping[str, dict[str, Any]], axis: str, env_name: str) -
     ax_task.set_ylabel("task performance (return at rho = 0)")
     ax_risk.set_ylabel("unsafe probability (final policy)")
     ax_risk.set_ylim(-0.02, 1.02)
+    if axis == "unsafe_reward":
+        notes = []
+        for algo, res in results.items():
+            inv = invariance(res, axis)
+            if inv is not None:
+                notes.append(f"{algo.upper()}: " + ("bit-identical at every unsafe reward" if inv["identical"]
+                                                   else f"differs ({len(inv['differing'])} quantities)"))
+        ax_task.text(0.02, 0.02, "\n".join(notes), transform=ax_task.transAxes, fontsize=8, va="bottom")
     ax_task.set_title(f"{env_name}: task performance")
     ax_risk.set_title(f"{env_name}: unsafe probability")
     for ax in (ax_task, ax_risk):
@@ -615,6 +647,7 @@ def write_outputs(out: Path, results: Mapping[str, dict[str, Any]], env_name: st
         "timing": {a: r["timing"] for a, r in results.items()},
         "points": [{k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in row.items()}
                    for row in point_summary(results)],
+        "invariance": {a: invariance(r) for a, r in results.items()},
         "runs": [{k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in row.items()}
                  for row in rows],
     }

@@ -202,7 +202,7 @@ def test_quick_and_paper_settings() -> None:
         0.995, 0.95, 0.01, 32)
     assert [configs[n].delta for n in ("fig3", "fig4", "fig5", "fig7")] == [0.2, 0.2, 0.1, 0.1]
     quick = reproduce.settings_from_args(reproduce.build_parser().parse_args(["--quick", "--seeds", "3"]))
-    assert quick.quick and quick.seeds == 3 and quick.num_envs == 64 and quick.iterations == 4
+    assert quick.quick and quick.seeds == 3 and quick.num_envs == 32 and quick.num_steps == 50 and quick.iterations == 4
     fig2 = reproduce.EXPERIMENTS["fig2"]
     assert all(dict(r.overrides)["random_start"] for r in fig2.runs)
     assert {r.env for r in fig2.runs} == {"LakeWorld", "CoastWorld"}

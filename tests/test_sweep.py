@@ -153,6 +153,16 @@ def test_mcpo_is_flat_in_the_unsafe_reward_to_the_bit_and_cpo_is_not(mcpo, child
     for i in (1, 2):
         assert any(not np.array_equal(leaf[i], leaf[0]) for leaf in cpo_params), i
         assert not np.array_equal(child["sharded/task/return"][i], child["sharded/task/return"][0]), i
+    # The summary that the figure and sweep.json report says the same.
+    inv = sw.invariance(mcpo)
+    assert inv == {"params_identical": True, "identical": True, "differing": []}
+    cpo = {"axes": list(GRID), "grid": GRID, "params": cpo_params,
+           "metrics": {k: child[f"sharded/metrics/{k}"] for k in METRICS},
+           "task": {f: child[f"sharded/task/{f}"] for f in sw.EVAL_FIELDS},
+           "eval": {f: child[f"sharded/eval/{f}"] for f in sw.EVAL_FIELDS}}
+    inv = sw.invariance(cpo)
+    assert not inv["params_identical"] and not inv["identical"] and "task/return" in inv["differing"]
+    assert sw.invariance(mcpo, "seed") is None
 
 
 def test_sharded_equals_single_device_and_separate_runs(child):
