@@ -29,19 +29,6 @@ TINY = ["train", "--iterations", str(ITERATIONS), "--chunk", "2", "--num-envs", 
         "--seeds", "2", "--set", "n_heads=4"]
 
 
-@pytest.fixture(scope="module")
-def sub_env(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
-    """Environment of the ``mcpo`` subprocesses: a shared persistent compilation cache, fast XLA compiles."""
-    cache_provider = getattr(request.config, "cache", None)  # None with -p no:cacheprovider
-    cache = (cache_provider.mkdir("jax-compilation-cache") if cache_provider is not None
-             else tmp_path_factory.mktemp("jax-compilation-cache"))
-    env = dict(os.environ)
-    env.update(JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
-               XLA_FLAGS=(env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip())
-    return env
-
-
 def _command(out: Path, *extra: str) -> list[str]:
     return [sys.executable, "-m", "mcpo_jax.cli", *TINY, *extra, "--out", str(out)]
 

@@ -5,13 +5,10 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
 from types import ModuleType
-
-import pytest
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 FIGURES = ("learning_curves.png", "vector_field.png")
@@ -38,21 +35,6 @@ def test_notebook_is_built_from_the_script() -> None:
     compile(code, "quickstart.ipynb", "exec")  # the notebook's code is valid Python
     # and the builder notices a change
     assert build.notebook(script + "\n# %%\nprint(1)\n") != text
-
-
-@pytest.fixture(scope="module")
-def sub_env(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
-    """Same compilation cache and XLA flags as tests/test_cli.py: the fast run's training program is the one
-    ``mcpo train`` compiled there, so it is a cache hit when both run."""
-    cache_provider = getattr(request.config, "cache", None)  # None with -p no:cacheprovider
-    cache = (cache_provider.mkdir("jax-compilation-cache") if cache_provider is not None
-             else tmp_path_factory.mktemp("jax-compilation-cache"))
-    env = dict(os.environ)
-    env.update(JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
-               XLA_FLAGS=(env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip(),
-               MPLBACKEND="Agg")
-    return env
 
 
 def test_quickstart_script_runs_and_saves_its_figures(sub_env: dict[str, str], tmp_path: Path) -> None:

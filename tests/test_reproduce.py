@@ -33,16 +33,6 @@ TINY = ["--quick", "--only", "fig3", "--iterations", "2", "--chunk", "1", "--num
         "--set", "value_minibatches=2", "--set", "cg_iters=3", "--set", "line_search_steps=3"]
 
 
-@pytest.fixture(scope="module")
-def sub_env(request: pytest.FixtureRequest) -> dict[str, str]:
-    cache = request.config.cache.mkdir("jax-compilation-cache")
-    env = dict(os.environ)
-    env.update(JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
-               XLA_FLAGS=(env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip())
-    return env
-
-
 def _command(out: Path, *extra: str) -> list[str]:
     return [sys.executable, "-m", "mcpo_jax.cli", "reproduce", *TINY, "--quiet", *extra, "--out", str(out)]
 
