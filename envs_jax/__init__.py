@@ -29,7 +29,9 @@ def make(name: str, **overrides: Any) -> tuple[Env, Any]:
     naming the field and what is allowed, before anything is compiled.
     """
     if not isinstance(name, str) or name not in _REGISTRY:
-        hint = difflib.get_close_matches(str(name), registered(), n=1)
+        by_lower = {n.lower(): n for n in registered()}
+        hint = difflib.get_close_matches(str(name).lower(), list(by_lower), n=1)
+        hint = [by_lower[h] for h in hint]
         extra = f" (did you mean {hint[0]!r}?)" if hint else ""
         raise ValueError(f"unknown env name {name!r}{extra}; valid names: {', '.join(registered())}")
     return _REGISTRY[name](**overrides)

@@ -4,6 +4,7 @@ either raises ``CheckpointError`` or restores exactly what was saved; never a wr
 from __future__ import annotations
 
 import os
+import stat
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -158,3 +159,15 @@ def test_the_new_file_appears_only_by_rename(tmp_path: Path, monkeypatch: pytest
         checkpoint.save(path, _tree(), {"done": 4})
     assert seen == [(str(tmp_path), path.stat().st_size, True)]
     assert checkpoint.read_meta(path)["done"] == 4
+
+
+def test_atomic_writes_get_the_mode_of_a_plain_open(tmp_path: Path) -> None:
+    """mkstemp's 0600 would hide results from other users: the file gets 0666 minus the umask."""
+    old = os.umask(0o022)
+    try:
+        checkpoint.atomic_write_text(tmp_path / "a.txt", "x")
+        (tmp_path / "b.txt").write_text("x")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "a.txt").stat().st_mode) == stat.S_IMODE((tmp_path / "b.txt").stat().st_mode)
+    assert stat.S_IMODE((tmp_path / "a.txt").stat().st_mode) == 0o644

@@ -407,6 +407,13 @@ def test_unknown_env_name_lists_valid_names(bad: str) -> None:
     assert "LakeWorld" in str(err.value) and "CoastWorld" in str(err.value)
 
 
+@pytest.mark.parametrize(("bad", "hint"), [("lakeworld", "LakeWorld"), ("COASTWORLD", "CoastWorld"),
+                                         ("foraging", "Foraging"), ("LakeWrld", "LakeWorld")])
+def test_unknown_env_name_suggests_ignoring_case(bad: str, hint: str) -> None:
+    with pytest.raises(ValueError, match=f"did you mean '{hint}'"):
+        envs_jax.make(bad)
+
+
 def test_boundary_values_are_accepted() -> None:
     for rho in (0.0, 1.0):
         _, params = envs_jax.make("LakeWorld", rho=rho)
