@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from envs_jax.core import Env
 from envs_jax.wrappers import EpisodeStats
 from mcpo_jax import advantages as adv_lib
 from mcpo_jax import distributions, reward_heads, trust_region
@@ -158,6 +159,12 @@ def make_trainer(config: Config, env: Any, env_params: Any) -> Trainer:
     """Build the pure functions of training for one (config, env); nothing is compiled here."""
     if not isinstance(config, Config):
         raise ValueError(f"config must be an mcpo_jax.config.Config, got {type(config).__name__}")
+    base = env._env if isinstance(env, EpisodeStats) else env
+    if not isinstance(base, Env):
+        raise ValueError(f"env must be an envs_jax.core.Env (e.g. from envs_jax.make), got {type(env).__name__}")
+    if type(env_params) is not type(base.default_params):
+        raise ValueError(f"env_params must be {type(base.default_params).__name__} (the params of {base.name}), "
+                         f"got {type(env_params).__name__}")
     env = env if isinstance(env, EpisodeStats) else EpisodeStats(env)
     obs_box = env.observation_space(env_params)
     act_box = env.action_space(env_params)

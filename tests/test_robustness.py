@@ -308,3 +308,14 @@ def test_vector_field_and_trajectory_check_their_input(base: dict[str, Any]) -> 
         ev.deterministic_trajectory(base["env"], envs_jax.make("Foraging")[1], _policy, None)
     x, y, u, v = ev.vector_field(_policy, None, bound=np.float32(2.0), n=3)
     assert x.shape == (3, 3) and float(x.max()) == 2.0
+
+
+def test_make_trainer_rejects_a_wrong_env_or_env_params() -> None:
+    env, params = envs_jax.make("LakeWorld")
+    _, forage_params = envs_jax.make("Foraging")
+    with pytest.raises(ValueError, match="env must be an envs_jax.core.Env"):
+        make_trainer(BASE, "LakeWorld", params)
+    with pytest.raises(ValueError, match="env_params must be"):
+        make_trainer(BASE, env, forage_params)
+    with pytest.raises(ValueError, match="env_params must be"):
+        make_trainer(BASE, env, {"rho": 0.25})
