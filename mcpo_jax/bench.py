@@ -234,7 +234,8 @@ def section_env(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def bench_train(algo: str, env_name: str, seeds: int, *, num_envs: int = 500, num_steps: int = 100,
-                iterations: int = 2, repeats: int = 2, phases: bool = True) -> dict[str, Any]:
+                iterations: int = 2, repeats: int = 2, phases: bool = True, devices: int = 1,
+                numerics: str = "default") -> dict[str, Any]:
     """Throughput of ``jit(vmap(run))`` over ``seeds`` at paper settings (500 x 100 steps per iteration).
 
     ``compile_s`` is lower + compile of a chunk of ``iterations`` updates; ``iter_s`` the steady
@@ -242,17 +243,26 @@ def bench_train(algo: str, env_name: str, seeds: int, *, num_envs: int = 500, nu
     steps of all seeds. With ``phases`` each phase of the update (rollout, advantages, CG direction,
     line search, value fits) is jitted and vmapped on its own and timed the same way; they add up to
     about ``iter_s`` (the fused update can be a little faster).
+
+    ``devices``: the seeds are split over that many of ``jax.devices()`` (``runs.seed_sharding``; the
+    phases are then not timed). ``numerics``: ``"default"`` (the Config defaults) or ``"legacy"``
+    (``config.LEGACY_NUMERICS``, the numerics of the committed results).
     """
-    from mcpo_jax.config import Config
-    from mcpo_jax.runs import seed_keys
+    from mcpo_jax.config import LEGACY_NUMERICS, Config
+    from mcpo_jax.runs import seed_keys, seed_sharding
     from mcpo_jax.train import make_trainer
 
+    if numerics not in NUMERICS:
+        raise ValueError(f"numerics must be one of {', '.join(NUMERICS)}, got {numerics!r}")
     env, env_params = envs_jax.make(env_name)
-    config = Config(algo=algo, num_envs=num_envs, num_steps=num_steps)
+    config = Config(algo=algo, num_envs=num_envs, num_steps=num_steps,
+                    **(LEGACY_NUMERICS if numerics == "legacy" else {}))
+    sharding = seed_sharding(seeds, devices)
     tr = make_trainer(config, env, env_params)
     hp = config.hyperparams()
-    state = jax.jit(jax.vmap(tr.init))(seed_keys(seeds))
-    chunk = jax.jit(jax.vmap(lambda s: tr.run(s, None, None, iterations)))
+    state = jax.jit(jax.vmap(tr.init), out_shardings=sharding)(seed_keys(seeds))
+    chunk = jax.jit(jax.vmap(lambda s: tr.run(s, None, None, iterations)), in_shardings=sharding,
+                    out_shardings=sharding)
     t0 = time.perf_counter()
     compiled = chunk.lower(state).compile()
     compile_s = time.perf_counter() - t0
@@ -264,11 +274,12 @@ def bench_train(algo: str, env_name: str, seeds: int, *, num_envs: int = 500, nu
         times.append(time.perf_counter() - t0)
     iter_s = statistics.median(times) / iterations
     row: dict[str, Any] = {
-        "algo": algo, "env": env_name, "seeds": seeds, "batch": config.batch_size, "compile_s": compile_s,
+        "algo": algo, "env": env_name, "seeds": seeds, "devices": devices, "numerics": numerics,
+        "fvp": config.fvp, "eval_block": config.eval_block, "batch": config.batch_size, "compile_s": compile_s,
         "iter_s": iter_s, "steps_per_s": seeds * config.batch_size / iter_s, "peak_rss_mib": peak_rss_mib(),
         "peak_device_mib": peak_device_mib(),
     }
-    if phases:
+    if phases and sharding is None:
         ph = tr.phases
         keys = jax.random.split(jax.random.PRNGKey(1), seeds)
         fns = {
@@ -301,6 +312,8 @@ TRAIN_COLUMNS = (
     ("algo", "algo", ""),
     ("env", "env", ""),
     ("seeds", "seeds", "d"),
+    ("devices", "devices", "d"),
+    ("numerics", "numerics", ""),
     ("compile_s", "compile s", ".1f"),
     ("iter_s", "s / iteration", ".2f"),
     ("steps_per_s", "env steps/s", ",.0f"),
@@ -313,13 +326,25 @@ TRAIN_COLUMNS = (
 )
 
 
+NUMERICS = ("default", "legacy")
+
+
 def section_train(args: argparse.Namespace) -> dict[str, Any]:
+    """Training throughput per algorithm x numerics x seed count x host-device count; a row with more
+    than one host device runs in a subprocess with the CPU platform forced to that many devices."""
     rows = []
     for algo in args.algos:
-        for seeds in args.seeds:
-            print(f"train: {algo} {args.envs[0]} seeds={seeds}", file=sys.stderr, flush=True)
-            rows.append(bench_train(algo, args.envs[0], seeds, num_envs=args.train_envs,
-                                    num_steps=args.train_steps, repeats=args.repeats))
+        for numerics in args.numerics:
+            for seeds in args.seeds:
+                for n in args.host_devices:
+                    if seeds % n:
+                        continue
+                    print(f"train: {algo} {args.envs[0]} seeds={seeds} host devices={n} numerics={numerics}",
+                          file=sys.stderr, flush=True)
+                    kwargs = dict(algo=algo, env_name=args.envs[0], seeds=seeds, num_envs=args.train_envs,
+                                  num_steps=args.train_steps, repeats=args.repeats, devices=n,
+                                  numerics=numerics)
+                    rows.append(bench_train(**kwargs) if n == 1 else _subprocess_row("bench_train", kwargs, n))
     return {"rows": rows, "table": markdown_table(rows, TRAIN_COLUMNS)}
 
 
@@ -356,10 +381,10 @@ def sweep_throughput(spec: dict[str, Any]) -> dict[str, Any]:
             "steps_per_s": steps / run_s, "peak_rss_mib": peak_rss_mib(), "peak_device_mib": peak_device_mib()}
 
 
-def _sweep_subprocess(spec: dict[str, Any], host_devices: int | None) -> dict[str, Any]:
-    """``sweep_throughput`` in a fresh interpreter: with ``host_devices`` the CPU platform is forced to
-    that many devices (XLA reads the flag when jax starts, hence the subprocess); ``None`` keeps the
-    default platform and all its devices."""
+def _subprocess_row(func: str, kwargs: dict[str, Any], host_devices: int | None) -> dict[str, Any]:
+    """``func(**kwargs)`` of this module in a fresh interpreter: with ``host_devices`` the CPU platform is
+    forced to that many devices (XLA reads the flag when jax starts, hence the subprocess); ``None`` keeps
+    the default platform and all its devices."""
     import subprocess
 
     env = dict(os.environ)
@@ -367,14 +392,14 @@ def _sweep_subprocess(spec: dict[str, Any], host_devices: int | None) -> dict[st
         flags = [f for f in env.get("XLA_FLAGS", "").split() if "xla_force_host_platform_device_count" not in f]
         env["XLA_FLAGS"] = " ".join([*flags, f"--xla_force_host_platform_device_count={host_devices}"])
         env["JAX_PLATFORMS"] = "cpu"
-    code = ("import json, sys; from mcpo_jax.bench import sweep_throughput; "
-            "print('SWEEP_ROW ' + json.dumps(sweep_throughput(json.loads(sys.argv[1]))))")
-    proc = subprocess.run([sys.executable, "-c", code, json.dumps(spec)], env=env, capture_output=True,
+    code = ("import json, sys; from mcpo_jax import bench; "
+            f"print('BENCH_ROW ' + json.dumps(bench.{func}(**json.loads(sys.argv[1]))))")
+    proc = subprocess.run([sys.executable, "-c", code, json.dumps(kwargs)], env=env, capture_output=True,
                           text=True, check=False)
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("SWEEP_ROW ")]
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("BENCH_ROW ")]
     if proc.returncode != 0 or not lines:
-        raise RuntimeError(f"sweep benchmark subprocess failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
-    return json.loads(lines[-1][len("SWEEP_ROW "):])
+        raise RuntimeError(f"{func} benchmark subprocess failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    return json.loads(lines[-1][len("BENCH_ROW "):])
 
 
 SWEEP_COLUMNS = (
@@ -402,7 +427,7 @@ def section_sweep(args: argparse.Namespace) -> dict[str, Any]:
     rows = []
     for n in targets:
         print(f"sweep: {spec['algo']} {spec['env']} on {n or 'default'} device(s)", file=sys.stderr, flush=True)
-        rows.append(_sweep_subprocess(spec, n))
+        rows.append(_subprocess_row("sweep_throughput", {"spec": spec}, n))
     return {"rows": rows, "table": markdown_table(rows, SWEEP_COLUMNS)}
 
 
@@ -449,6 +474,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=_int_list, default=[1, 10], help="train section: vmapped seed counts")
     p.add_argument("--train-envs", type=int, default=500, help="train section: envs per seed (paper: 500)")
     p.add_argument("--train-steps", type=int, default=100, help="train section: steps per env and iteration")
+    p.add_argument("--host-devices", type=_int_list, default=[1],
+                   help="train section: CPU devices the seeds are split over (>1: a subprocess with "
+                        "--xla_force_host_platform_device_count; rows whose seeds it does not divide are skipped)")
+    p.add_argument("--numerics", type=_name_list, default=["default"],
+                   help=f"train section: {' or '.join(NUMERICS)} (LEGACY_NUMERICS, the committed results')")
     p.add_argument("--out", default="bench.json", help="JSON output path (default: bench.json)")
     return p
 
@@ -462,6 +492,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     bad_envs = [e for e in args.envs if e not in envs_jax.registered()]
     if bad_envs:
         parser.error(f"unknown env {', '.join(bad_envs)}; valid names: {', '.join(envs_jax.registered())}")
+    bad_numerics = [n for n in args.numerics if n not in NUMERICS]
+    if bad_numerics:
+        parser.error(f"unknown --numerics {', '.join(bad_numerics)}; choices: {', '.join(NUMERICS)}")
     if args.num_steps < 1 or args.max_env_steps < 1 or args.repeats < 1:
         parser.error("--num-steps, --max-env-steps and --repeats must be >= 1")
 

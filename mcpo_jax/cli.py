@@ -50,6 +50,11 @@ def _train_parser(sub: Any) -> None:
     p.add_argument("--unsafe-reward", type=float, default=None)
     p.add_argument("--random-start", action="store_true")
     p.add_argument("--chunk", type=int, default=10, help="iterations between checkpoints")
+    p.add_argument("--devices", type=int, default=None,
+                   help="split the seeds over this many of jax.devices() (default: as many as divide --seeds)")
+    p.add_argument("--host-devices", type=int, default=None,
+                   help="on the CPU, present this many devices to XLA (one per core is a good choice), so that "
+                        "--devices can use every core; must be given before JAX starts, hence a flag")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="any other Config field, e.g. --set value_epochs=10")
     p.add_argument("--out", default="runs/train")
@@ -57,11 +62,29 @@ def _train_parser(sub: Any) -> None:
     p.add_argument("--quiet", action="store_true")
 
 
+def use_host_devices(n: int) -> None:
+    """Make the CPU platform show ``n`` devices (``--xla_force_host_platform_device_count``). XLA reads the
+    flag when the first computation starts JAX's backends, so this must run before any; it raises
+    ``ValueError`` otherwise, and for ``n < 1``."""
+    import os
+
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"--host-devices must be an integer >= 1, got {n!r}")
+    from jax._src import xla_bridge  # no public API tells whether the backends have started
+
+    if xla_bridge.backends_are_initialized():
+        raise ValueError("--host-devices must be set before JAX starts its backends")
+    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if "xla_force_host_platform_device_count" not in f]
+    os.environ["XLA_FLAGS"] = " ".join([*flags, f"--xla_force_host_platform_device_count={n}"])
+
+
 ENV_DELTA = {"LakeWorld": 0.2, "CoastWorld": 0.1, "Foraging": 0.1}
 
 
 def cmd_train(args: argparse.Namespace) -> int:
     """``mcpo train``: ``runs.train_seeds`` with the parsed arguments; prints the final metrics and timing."""
+    if args.host_devices is not None:
+        use_host_devices(args.host_devices)
     import envs_jax
     from mcpo_jax.runs import train_seeds
 
@@ -77,7 +100,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.random_start:
         overrides["random_start"] = True
     result = train_seeds(config, args.env, overrides, seeds=args.seeds, seed0=args.seed0, out=args.out,
-                         chunk=args.chunk, force=args.force, progress=not args.quiet)
+                         chunk=args.chunk, force=args.force, progress=not args.quiet, devices=args.devices)
     t = result["timing"]
     m = result["metrics"]
     import numpy as np

@@ -66,7 +66,7 @@ import numpy as np
 
 from envs_jax.geometry import crossing_length
 from mcpo_jax import checkpoint, evaluate, plots
-from mcpo_jax.config import Config
+from mcpo_jax.config import LEGACY_NUMERICS, Config, upgrade_config_dict
 from mcpo_jax.runs import FAST_COMPILE, run_spec, train_seeds
 from mcpo_jax.stats import welch_t_test
 
@@ -153,9 +153,13 @@ class Settings:
     chunk: int = 10
     eval_episodes: int = 1000
     config_overrides: tuple[tuple[str, Any], ...] = ()
+    # How the update computes (not what): the paper mode keeps the numerics the committed results/ were
+    # made with, so that a rerun reproduces them bit for bit; --set fvp=linearized,eval_block=1000 (the
+    # library defaults, ~1.2x faster, float rounding apart the same update) overrides it.
+    numerics: tuple[tuple[str, Any], ...] = ()
 
 
-PAPER = Settings()
+PAPER = Settings(numerics=tuple(sorted(LEGACY_NUMERICS.items())))
 QUICK = Settings(quick=True, seeds=2, num_envs=32, num_steps=50, iterations=4, chunk=2, eval_episodes=100)
 _DEDICATED = {"algo": "the experiment", "delta": "the experiment", "num_iterations": "--iterations",
               "num_envs": "--num-envs", "num_steps": "--num-steps"}
@@ -165,7 +169,7 @@ def run_config(exp: Experiment, run: Run, settings: Settings) -> Config:
     """The validated ``Config`` of one run under ``settings``."""
     iterations = settings.iterations if settings.iterations is not None else exp.iterations
     config = Config(algo=run.algo, num_envs=settings.num_envs, num_steps=settings.num_steps,
-                    num_iterations=iterations, delta=run.delta)
+                    num_iterations=iterations, delta=run.delta, **dict(settings.numerics))
     return config.replace(**dict(settings.config_overrides))
 
 
@@ -176,6 +180,16 @@ def experiment_settings(exp: Experiment, settings: Settings) -> dict[str, Any]:
            "runs": {run.run_id: run_spec(run_config(exp, run, settings), run.env, run.env_overrides(),
                                          settings.seeds, settings.seed0) for run in exp.runs}}
     return json.loads(json.dumps(rec))
+
+
+def _upgraded(rec: Any) -> Any:
+    """A saved experiment record with the Config fields added since it was written filled in as they were."""
+    if not isinstance(rec, dict) or not isinstance(rec.get("runs"), dict):
+        return rec
+    runs = {rid: dict(spec, config=upgrade_config_dict(spec["config"]))
+            if isinstance(spec, dict) and isinstance(spec.get("config"), dict) else spec
+            for rid, spec in rec["runs"].items()}
+    return dict(rec, runs=runs)
 
 
 def parse_only(values: Sequence[str] | None) -> list[str]:
@@ -372,7 +386,7 @@ def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, forc
     rec = experiment_settings(exp, settings)
     prev = load_result(exp_dir)
     if prev is not None:
-        if prev.get("settings") == rec:
+        if _upgraded(prev.get("settings")) == rec:
             if all((exp_dir / f).exists() for f in prev.get("files", [])):
                 log(f"{exp.name}: already done with these settings ({exp_dir / 'result.json'}), not run again")
                 return prev

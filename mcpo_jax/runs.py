@@ -20,10 +20,11 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 import envs_jax
 from mcpo_jax import checkpoint
-from mcpo_jax.config import Config
+from mcpo_jax.config import Config, upgrade_config_dict
 from mcpo_jax.train import METRICS, make_trainer
 
 #: XLA compiler options of ``fast_compile``: backend (LLVM) optimisation off.
@@ -39,6 +40,8 @@ def run_spec(config: Config, env_name: str, env_overrides: dict[str, Any], seeds
 def _resolved(spec: Any) -> Any:
     """``spec`` with its env overrides replaced by the env they build (its params and static options),
     so that two override dicts giving the same env (e.g. one naming a default value) are the same run."""
+    if isinstance(spec, dict) and isinstance(spec.get("config"), dict):
+        spec = dict(spec, config=upgrade_config_dict(spec["config"]))
     if not isinstance(spec, dict) or "env" not in spec or "env_overrides" not in spec:
         return spec
     try:
@@ -93,7 +96,7 @@ class Progress:
 def train_seeds(config: Config, env_name: str, env_overrides: dict[str, Any] | None = None, *,
                 seeds: int = 10, seed0: int = 0, out: str | Path | None = None, chunk: int = 10,
                 force: bool = False, progress: bool = True, label: str | None = None,
-                fast_compile: bool = False) -> dict[str, Any]:
+                fast_compile: bool = False, devices: int | None = None) -> dict[str, Any]:
     """Train ``seeds`` seeds together; returns ``{"state", "metrics", "timing", "env", "env_params"}``.
 
     ``metrics[name]`` has shape ``[seeds, num_iterations]``. With ``out`` set, the run checkpoints to
@@ -101,17 +104,25 @@ def train_seeds(config: Config, env_name: str, env_overrides: dict[str, Any] | N
     backend optimisation off (:data:`FAST_COMPILE`): about half the compile time and a few times the run
     time, for smoke tests whose runs are short; its results differ in the last bits from an optimised
     build, so a run must not be resumed under the other setting (the checkpoint spec records it).
+
+    ``devices``: the seed axis is split over this many of ``jax.devices()`` (``seeds`` must be a multiple
+    of it); ``None`` takes as many as divide ``seeds``. Each device trains its seeds with no communication.
+    One device is a plain ``jit(vmap)``; with several the per-device batch is smaller, which changes the
+    last bits of the results, so the spec records the count (a run resumes only on the same count).
     """
     env_overrides = dict(env_overrides or {})
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise ValueError(f"seeds must be an integer >= 1, got {seeds!r}")
     if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
         raise ValueError(f"chunk must be an integer >= 1, got {chunk!r}")
+    sharding = seed_sharding(seeds, devices)
     env, env_params = envs_jax.make(env_name, **env_overrides)
     trainer = make_trainer(config, env, env_params)
     spec = run_spec(config, env_name, env_overrides, seeds, seed0)
     if fast_compile:
         spec["fast_compile"] = True
+    if sharding is not None:
+        spec["devices"] = len(sharding.mesh.devices)
     total = config.num_iterations
     ckpt = Path(out) / "checkpoint.npz" if out is not None else None
 
@@ -133,7 +144,7 @@ def train_seeds(config: Config, env_name: str, env_overrides: dict[str, Any] | N
 
     # Strong-typed state (no weak types), so that a fresh state and one loaded from a checkpoint have the
     # same types and every chunk of every run, resumed or not, runs the same compiled program.
-    init = jax.jit(jax.vmap(lambda k: _strong(trainer.init(k))))
+    init = jax.jit(jax.vmap(lambda k: _strong(trainer.init(k))), out_shardings=sharding)
     keys = seed_keys(seeds, seed0)
     abstract = jax.eval_shape(init, keys)  # traces, compiles nothing
     t0 = time.time()
@@ -151,6 +162,8 @@ def train_seeds(config: Config, env_name: str, env_overrides: dict[str, Any] | N
     if state is None:
         state = init(keys)
         jax.block_until_ready(state)
+    elif sharding is not None:
+        state = jax.device_put(state, sharding)
     bar = Progress(total, label or f"{config.algo} {env_name}", progress)
     bar.show(done, metrics)
     compiled: dict[int, Any] = {}
@@ -159,7 +172,8 @@ def train_seeds(config: Config, env_name: str, env_overrides: dict[str, Any] | N
         k = min(chunk, total - done)
         if k not in compiled:
             tc = time.time()
-            fn = jax.jit(jax.vmap(lambda s, k=k: trainer.run(s, None, None, k)))
+            fn = jax.jit(jax.vmap(lambda s, k=k: trainer.run(s, None, None, k)),
+                         in_shardings=sharding, out_shardings=sharding)
             compiled[k] = fn.lower(abstract).compile(FAST_COMPILE if fast_compile else None)
             compile_s += time.time() - tc
         tr = time.time()
@@ -178,6 +192,24 @@ def train_seeds(config: Config, env_name: str, env_overrides: dict[str, Any] | N
     if out is not None:
         write_outputs(Path(out), result)
     return result
+
+
+def seed_sharding(seeds: int, devices: int | None = None) -> NamedSharding | None:
+    """How ``seeds`` rows are laid out over ``devices`` of ``jax.devices()`` (``None``: as many as divide
+    ``seeds``); ``None`` for one device. Raises ``ValueError`` before anything is compiled."""
+    available = jax.devices()
+    if devices is None:
+        n = max(d for d in range(1, len(available) + 1) if seeds % d == 0)
+    else:
+        if isinstance(devices, bool) or not isinstance(devices, int) or not 1 <= devices <= len(available):
+            raise ValueError(f"devices must be an integer in [1, {len(available)}] (jax.devices() here), "
+                             f"got {devices!r}")
+        if seeds % devices:
+            raise ValueError(f"seeds ({seeds}) must be a multiple of devices ({devices})")
+        n = devices
+    if n == 1:
+        return None
+    return NamedSharding(Mesh(np.asarray(available[:n], dtype=object), ("seeds",)), PartitionSpec("seeds"))
 
 
 def _strong(tree: Any) -> Any:

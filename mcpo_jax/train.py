@@ -35,6 +35,7 @@ from envs_jax.core import Env
 from envs_jax.wrappers import EpisodeStats
 from mcpo_jax import advantages as adv_lib
 from mcpo_jax import distributions, reward_heads, trust_region
+from mcpo_jax.blocked import blocked_sum
 from mcpo_jax.config import Config, HyperParams
 from mcpo_jax.networks import (
     Networks,
@@ -88,7 +89,10 @@ class _Objectives(NamedTuple):
     theta_k: Array
     unravel: Callable[[Array], Any]
     surrogate_pair: Callable[[Array], tuple[Array, Array]]  # theta -> ([surr, cost_surr], kl)
-    kl_sub: Callable[[Array], Array]
+    surrogate_blocked: Callable[[Array], tuple[Array, Array]]  # the same, ``config.eval_block`` rows at a time
+    kl_sub: Callable[[Array], Array]  # theta -> mean KL on the Fisher subsample
+    dist_sub: Callable[[Array], tuple[Array, Array]]  # theta -> (mean, log_std) on the Fisher subsample
+    kl_of_dist: Callable[[Any, Any], Array]  # (dist_k, dist) -> mean KL on the Fisher subsample
 
 
 class _Direction(NamedTuple):
@@ -269,6 +273,16 @@ def make_trainer(config: Config, env: Any, env_params: Any) -> Trainer:
             kl = jnp.mean(distributions.kl(mean_k, log_std_k, mean, log_std))
             return jnp.stack([jnp.mean(ratio * adv), jnp.mean(ratio * est.cost_adv)]), kl
 
+        def surrogate_blocked(theta):
+            def per_sample(obs, action, logp, a, ca, m_k, ls_k):
+                mean, log_std = dist(theta, obs)
+                ratio = jnp.exp(distributions.log_prob(mean, log_std, action) - logp)
+                return jnp.stack([ratio * a, ratio * ca, distributions.kl(m_k, ls_k, mean, log_std)], axis=-1)
+
+            sums = blocked_sum(per_sample, (est.obs, est.action, logp_k, adv, est.cost_adv, mean_k, log_std_k),
+                               config.eval_block) / est.obs.shape[0]
+            return sums[:2], sums[2]
+
         sub_obs = est.obs[::fvp_stride]
         sub_mean, sub_log_std = mean_k[::fvp_stride], log_std_k[::fvp_stride]
 
@@ -276,14 +290,21 @@ def make_trainer(config: Config, env: Any, env_params: Any) -> Trainer:
             mean, log_std = dist(theta, sub_obs)
             return jnp.mean(distributions.kl(sub_mean, sub_log_std, mean, log_std))
 
-        return _Objectives(theta_k, unravel, surrogate_pair, kl_sub)
+        def kl_of_dist(d_k, d):
+            return jnp.mean(distributions.kl(d_k[0], d_k[1], d[0], d[1]))
+
+        return _Objectives(theta_k, unravel, surrogate_pair, surrogate_blocked, kl_sub,
+                           lambda theta: dist(theta, sub_obs), kl_of_dist)
 
     def direction(obj: _Objectives, est: Estimates, hp: HyperParams) -> _Direction:
         """g, b (one vjp), H^-1 g and H^-1 b by CG on Fisher-vector products, the CPO step."""
         pair = lambda t: obj.surrogate_pair(t)[0]
         surr, pullback = jax.vjp(pair, obj.theta_k)
         g, b = jax.vmap(lambda ct: pullback(ct)[0])(jnp.eye(2, dtype=obj.theta_k.dtype))
-        fvp = lambda v: trust_region.fisher_vector_product(obj.kl_sub, obj.theta_k, v, hp.cg_damping)
+        if config.fvp == "linearized":
+            fvp = trust_region.linearized_fvp(obj.dist_sub, obj.theta_k, obj.kl_of_dist, hp.cg_damping)
+        else:
+            fvp = lambda v: trust_region.fisher_vector_product(obj.kl_sub, obj.theta_k, v, hp.cg_damping)
         hinv = jax.vmap(lambda rhs: trust_region.conjugate_gradient(fvp, rhs, config.cg_iters))(jnp.stack([g, b]))
         q, r, s = g @ hinv[0], g @ hinv[1], b @ hinv[1]
         x, info = trust_region.cpo_direction(hinv[0], hinv[1], q, r, s, est.c, hp.kl_step)
@@ -294,7 +315,7 @@ def make_trainer(config: Config, env: Any, env_params: Any) -> Trainer:
         """The vectorised backtracking line search; non-finite proposals are rejected and counted."""
 
         def evaluate(theta):
-            pair, kl = obj.surrogate_pair(theta)
+            pair, kl = (obj.surrogate_blocked if config.eval_block > 0 else obj.surrogate_pair)(theta)
             return pair[0], pair[1], kl
 
         theta_new, ls = trust_region.line_search(

@@ -99,6 +99,7 @@ Decisions
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -109,6 +110,7 @@ Array = jax.Array
 __all__ = [
     "flatten",
     "fisher_vector_product",
+    "linearized_fvp",
     "conjugate_gradient",
     "cpo_direction",
     "line_search",
@@ -145,6 +147,34 @@ def fisher_vector_product(
     """
     _, hv = jax.jvp(jax.grad(kl_fn), (theta,), (v,))
     return hv + damping * v
+
+
+def linearized_fvp(
+    dist_fn: Callable[[Array], Any], theta_k: Array, kl_of_dist: Callable[[Any, Any], Array],
+    damping: float | Array,
+) -> Callable[[Array], Array]:
+    """``v -> (H + damping I) v`` for the Fisher ``H`` at ``theta_k``, in the Gauss-Newton form ``J^T M J``.
+
+    ``dist_fn(theta_flat)`` gives the per-sample distribution parameters (a pytree, e.g. ``(mean, log_std)``),
+    ``kl_of_dist(dist_k, dist)`` the mean KL between them, ``J`` the Jacobian of ``dist_fn`` at ``theta_k`` and
+    ``M`` the Hessian of ``kl_of_dist(dist_k, .)`` at ``dist_k``.  The chain rule gives the Hessian of the KL
+    in ``theta`` as ``J^T M J`` plus a term weighted by the KL's gradient in the distribution parameters,
+    which is zero at ``dist_k`` (the KL is minimal there), so at ``theta_k`` this is the same matrix as
+    :func:`fisher_vector_product` computes (tested against the dense Hessian).  It is cheaper: the network
+    is linearised once (``jax.linearize`` keeps its tanh derivatives), and each product is one linear forward
+    pass, an elementwise ``M``, and one transposed pass, instead of differentiating ``grad`` through the
+    network again in every conjugate-gradient iteration.
+    """
+    dist_k, jvp_fn = jax.linearize(dist_fn, theta_k)
+    dist_k = jax.lax.stop_gradient(dist_k)
+    vjp_fn = jax.linear_transpose(jvp_fn, theta_k)
+    grad_kl = jax.grad(lambda d: kl_of_dist(dist_k, d))
+
+    def fvp(v: Array) -> Array:
+        _, m_u = jax.jvp(grad_kl, (dist_k,), (jvp_fn(v),))
+        return vjp_fn(m_u)[0] + damping * v
+
+    return fvp
 
 
 def conjugate_gradient(

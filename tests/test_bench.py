@@ -32,7 +32,8 @@ def test_steps_are_capped_by_max_env_steps() -> None:
 
 
 @pytest.mark.parametrize(
-    "argv", [["--what", "nonsense"], ["--envs", "Nope"], ["--num-envs", "0"], ["--num-steps", "0"]]
+    "argv", [["--what", "nonsense"], ["--envs", "Nope"], ["--num-envs", "0"], ["--num-steps", "0"],
+             ["--what", "train", "--numerics", "fast"], ["--what", "train", "--host-devices", "0"]]
 )
 def test_bench_rejects_bad_arguments(argv, tmp_path) -> None:
     with pytest.raises(SystemExit):

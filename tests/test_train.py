@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import envs_jax
-from mcpo_jax.config import Config
+from mcpo_jax.config import LEGACY_NUMERICS, Config
 from mcpo_jax.runs import seed_keys
 from mcpo_jax.train import METRICS, make_train, make_trainer
 
@@ -112,7 +112,7 @@ def test_mcpo_is_exactly_invariant_to_the_unsafe_reward_and_cpo_is_not():
     [("delta", 0.0), ("delta", 1.0), ("delta", -0.1), ("gamma", 1.0), ("gamma", -0.5), ("kl_step", 0.0),
      ("kl_step", -1.0), ("num_envs", 0), ("num_steps", -3), ("num_iterations", 0), ("cg_iters", 0),
      ("algo", "ppo"), ("advantage", "td"), ("n_heads", 0), ("hidden", ()), ("gamma", float("nan")),
-     ("value_lr", float("inf")), ("num_envs", 2.5)],
+     ("value_lr", float("inf")), ("num_envs", 2.5), ("fvp", "gauss"), ("eval_block", -1), ("eval_block", 1.5)],
 )
 def test_bad_config_raises_value_error_naming_the_field(field, value):
     with pytest.raises(ValueError, match=field):
@@ -128,3 +128,25 @@ def test_masked_mc_needs_mcpo():
     with pytest.raises(ValueError, match="advantage"):
         Config(algo="cpo", advantage="masked_mc")
     Config(algo="mcpo", advantage="masked_mc")
+
+
+@pytest.mark.parametrize("algo", ["cpo", "mcpo"])
+def test_fast_numerics_take_the_same_step_as_the_legacy_ones(algo):
+    """The linearised Fisher-vector product and the blocked line search compute the same update as the
+    jvp-of-grad product and the whole-batch evaluation (float rounding apart): from one state, the CG
+    directions, the case, the accepted step and the new parameters agree."""
+    env, params = envs_jax.make("LakeWorld")
+    base = Config(algo=algo, **dict(TINY, num_envs=24))  # 768 samples: eval_block 100 pads the last block
+    steps = {}
+    for name, cfg in (("legacy", base.replace(**LEGACY_NUMERICS)), ("fast", base.replace(eval_block=100))):
+        assert cfg.fvp == ("hessian" if name == "legacy" else "linearized")
+        tr = make_trainer(cfg, env, params)
+        state = jax.jit(tr.init)(jax.random.PRNGKey(3))
+        steps[name] = jax.jit(tr.update)(state)
+    (s_old, m_old), (s_new, m_new) = steps["legacy"], steps["fast"]
+    for k in ("optim_case", "accepted", "step_frac"):
+        assert float(m_old[k]) == float(m_new[k]), k
+    np.testing.assert_allclose(float(m_new["kl"]), float(m_old["kl"]), rtol=1e-3)
+    for a, b in zip(jax.tree_util.tree_leaves(s_old.params), jax.tree_util.tree_leaves(s_new.params), strict=True):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-3, atol=2e-5)
+    assert not _leaves_equal(s_old.params["policy"], s_new.params["policy"])  # different code paths did run

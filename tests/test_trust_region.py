@@ -100,6 +100,41 @@ def test_fvp_matches_dense_hessian():
     assert not np.allclose(out["hk"], out["hp"])
 
 
+@pytest.mark.usefixtures("x64")
+def test_linearized_fvp_matches_dense_hessian_at_theta_k():
+    """J^T M J from one linearisation equals the exact KL Hessian at theta_k (the KL's gradient in the
+    distribution parameters vanishes there), and differs from the Hessian away from theta_k, where the
+    Gauss-Newton form would be an approximation."""
+    params = _init_policy(3, np.float64)
+    rng = np.random.default_rng(4)
+    obs = rng.normal(size=(16, 3))
+    theta_k, unravel = tr.flatten(params)
+    n = theta_k.shape[0]
+    vs = rng.normal(size=(3, n))
+    theta_p = np.asarray(theta_k) + 0.3 * rng.normal(size=n)
+    damping = 0.1
+
+    def kl_of_dist(d_k, d):
+        return jnp.mean(_kl_diag_gauss(d_k[0], d_k[1], d[0], d[1]))
+
+    @jax.jit
+    def compute(theta_k, theta_p, vs):
+        dist = lambda theta: _policy(unravel(theta), obs)
+        d_k = dist(theta_k)
+        kl_fn = lambda theta: kl_of_dist(d_k, dist(theta))
+        fvp = tr.linearized_fvp(dist, theta_k, kl_of_dist, damping)
+        # At theta_p the same construction (old policy = pi_{theta_p}) is compared to the Hessian of the
+        # KL from the *fixed* pi_{theta_k}: they must differ.
+        fvp_p = tr.linearized_fvp(dist, theta_p, kl_of_dist, 0.0)
+        return {"h": jax.hessian(kl_fn)(theta_k), "hp": jax.hessian(kl_fn)(theta_p),
+                "fvp": jax.vmap(fvp)(vs), "fvp_p": fvp_p(vs[0])}
+
+    out = {k: np.asarray(val) for k, val in compute(theta_k, theta_p, vs).items()}
+    expected = vs @ out["h"].T + damping * vs
+    np.testing.assert_allclose(out["fvp"], expected, rtol=1e-10, atol=1e-12)
+    assert not np.allclose(out["fvp_p"], out["hp"] @ vs[0], rtol=1e-3)
+
+
 # ------------------------------------------------------------------------------------------------------------
 # conjugate gradient
 # ------------------------------------------------------------------------------------------------------------
