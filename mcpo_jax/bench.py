@@ -387,10 +387,11 @@ def _subprocess_row(func: str, kwargs: dict[str, Any], host_devices: int | None)
     the default platform and all its devices."""
     import subprocess
 
+    from mcpo_jax.cli import host_device_flags
+
     env = dict(os.environ)
     if host_devices is not None:
-        flags = [f for f in env.get("XLA_FLAGS", "").split() if "xla_force_host_platform_device_count" not in f]
-        env["XLA_FLAGS"] = " ".join([*flags, f"--xla_force_host_platform_device_count={host_devices}"])
+        env["XLA_FLAGS"] = host_device_flags(env.get("XLA_FLAGS", ""), host_devices)
         env["JAX_PLATFORMS"] = "cpu"
     code = ("import json, sys; from mcpo_jax import bench; "
             f"print('BENCH_ROW ' + json.dumps(bench.{func}(**json.loads(sys.argv[1]))))")

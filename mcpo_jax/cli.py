@@ -62,6 +62,12 @@ def _train_parser(sub: Any) -> None:
     p.add_argument("--quiet", action="store_true")
 
 
+def host_device_flags(xla_flags: str, n: int) -> str:
+    """``xla_flags`` (an ``XLA_FLAGS`` value) with its host device count, if any, replaced by ``n``."""
+    kept = [f for f in xla_flags.split() if "xla_force_host_platform_device_count" not in f]
+    return " ".join([*kept, f"--xla_force_host_platform_device_count={n}"])
+
+
 def use_host_devices(n: int) -> None:
     """Make the CPU platform show ``n`` devices (``--xla_force_host_platform_device_count``). XLA reads the
     flag when the first computation starts JAX's backends, so this must run before any; it raises
@@ -74,8 +80,7 @@ def use_host_devices(n: int) -> None:
 
     if xla_bridge.backends_are_initialized():
         raise ValueError("--host-devices must be set before JAX starts its backends")
-    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if "xla_force_host_platform_device_count" not in f]
-    os.environ["XLA_FLAGS"] = " ".join([*flags, f"--xla_force_host_platform_device_count={n}"])
+    os.environ["XLA_FLAGS"] = host_device_flags(os.environ.get("XLA_FLAGS", ""), n)
 
 
 ENV_DELTA = {"LakeWorld": 0.2, "CoastWorld": 0.1, "Foraging": 0.1}

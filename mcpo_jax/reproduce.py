@@ -66,8 +66,8 @@ import numpy as np
 
 from envs_jax.geometry import crossing_length
 from mcpo_jax import checkpoint, evaluate, plots
-from mcpo_jax.config import LEGACY_NUMERICS, Config, upgrade_config_dict
-from mcpo_jax.runs import FAST_COMPILE, run_spec, train_seeds
+from mcpo_jax.config import LEGACY_NUMERICS, Config
+from mcpo_jax.runs import FAST_COMPILE, run_spec, train_seeds, upgrade_spec
 from mcpo_jax.stats import welch_t_test
 
 FINAL_WINDOW = 5
@@ -154,8 +154,8 @@ class Settings:
     eval_episodes: int = 1000
     config_overrides: tuple[tuple[str, Any], ...] = ()
     # How the update computes (not what): the paper mode keeps the numerics the committed results/ were
-    # made with, so that a rerun reproduces them bit for bit; --set fvp=linearized,eval_block=1000 (the
-    # library defaults, ~1.2x faster, float rounding apart the same update) overrides it.
+    # made with, so that a rerun reproduces them bit for bit; --set fvp=linearized --set eval_block=1000
+    # (the library defaults, ~1.2x faster, float rounding apart the same update) overrides it.
     numerics: tuple[tuple[str, Any], ...] = ()
 
 
@@ -186,10 +186,7 @@ def _upgraded(rec: Any) -> Any:
     """A saved experiment record with the Config fields added since it was written filled in as they were."""
     if not isinstance(rec, dict) or not isinstance(rec.get("runs"), dict):
         return rec
-    runs = {rid: dict(spec, config=upgrade_config_dict(spec["config"]))
-            if isinstance(spec, dict) and isinstance(spec.get("config"), dict) else spec
-            for rid, spec in rec["runs"].items()}
-    return dict(rec, runs=runs)
+    return dict(rec, runs={rid: upgrade_spec(spec) for rid, spec in rec["runs"].items()})
 
 
 def parse_only(values: Sequence[str] | None) -> list[str]:

@@ -37,11 +37,17 @@ def run_spec(config: Config, env_name: str, env_overrides: dict[str, Any], seeds
             "seeds": seeds, "seed0": seed0}
 
 
+def upgrade_spec(spec: Any) -> Any:
+    """A saved run spec with the Config fields added since it was written set as they were then."""
+    if isinstance(spec, dict) and isinstance(spec.get("config"), dict):
+        return dict(spec, config=upgrade_config_dict(spec["config"]))
+    return spec
+
+
 def _resolved(spec: Any) -> Any:
     """``spec`` with its env overrides replaced by the env they build (its params and static options),
     so that two override dicts giving the same env (e.g. one naming a default value) are the same run."""
-    if isinstance(spec, dict) and isinstance(spec.get("config"), dict):
-        spec = dict(spec, config=upgrade_config_dict(spec["config"]))
+    spec = upgrade_spec(spec)
     if not isinstance(spec, dict) or "env" not in spec or "env_overrides" not in spec:
         return spec
     try:
