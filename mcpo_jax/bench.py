@@ -41,6 +41,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 import envs_jax
 
@@ -249,7 +250,7 @@ def bench_train(algo: str, env_name: str, seeds: int, *, num_envs: int = 500, nu
     (``config.LEGACY_NUMERICS``, the numerics of the committed results).
     """
     from mcpo_jax.config import LEGACY_NUMERICS, Config
-    from mcpo_jax.runs import seed_keys, seed_sharding
+    from mcpo_jax.runs import per_device, seed_keys, seed_sharding
     from mcpo_jax.train import make_trainer
 
     if numerics not in NUMERICS:
@@ -260,13 +261,13 @@ def bench_train(algo: str, env_name: str, seeds: int, *, num_envs: int = 500, nu
     sharding = seed_sharding(seeds, devices)
     tr = make_trainer(config, env, env_params)
     hp = config.hyperparams()
-    state = jax.jit(jax.vmap(tr.init), out_shardings=sharding)(seed_keys(seeds))
-    chunk = jax.jit(jax.vmap(lambda s: tr.run(s, None, None, iterations)), in_shardings=sharding,
-                    out_shardings=sharding)
+    state = jax.jit(per_device(jax.vmap(tr.init), sharding), out_shardings=sharding)(seed_keys(seeds))
+    chunk = jax.jit(per_device(jax.vmap(lambda s: tr.run(s, None, None, iterations)), sharding),
+                    in_shardings=sharding, out_shardings=sharding)
     t0 = time.perf_counter()
     compiled = chunk.lower(state).compile()
     compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(state))
+    _, chunk_metrics = jax.block_until_ready(compiled(state))
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -278,6 +279,8 @@ def bench_train(algo: str, env_name: str, seeds: int, *, num_envs: int = 500, nu
         "fvp": config.fvp, "eval_block": config.eval_block, "batch": config.batch_size, "compile_s": compile_s,
         "iter_s": iter_s, "steps_per_s": seeds * config.batch_size / iter_s, "peak_rss_mib": peak_rss_mib(),
         "peak_device_mib": peak_device_mib(),
+        "ls_candidates": line_search_evaluations(chunk_metrics["step_frac"], chunk_metrics["accepted"],
+                                                 config.line_search_steps, config.line_search_first, devices),
     }
     if phases and sharding is None:
         ph = tr.phases
@@ -308,6 +311,25 @@ def bench_train(algo: str, env_name: str, seeds: int, *, num_envs: int = 500, nu
     return row
 
 
+def line_search_evaluations(step_frac: Any, accepted: Any, num_steps: int, first: int, groups: int,
+                            decay: float = 0.8) -> float:
+    """Candidates the staged line search evaluated per iteration (mean), from the metrics ``[seeds, iters]``.
+
+    A seed needs the stages up to the one holding its accepted candidate (all of them when none passed);
+    the seeds on one device are one batch, which evaluates what its neediest seed needs (the seeds are
+    split over ``groups`` devices in contiguous blocks, as ``runs.seed_sharding`` does).
+    """
+    from mcpo_jax.trust_region import line_search_stages
+
+    frac = np.asarray(step_frac, np.float64)
+    ok = np.asarray(accepted) > 0
+    j = np.where(ok, np.rint(np.log(np.where(ok, frac, 1.0)) / np.log(decay)), num_steps - 1).astype(int)
+    bounds = np.asarray(line_search_stages(num_steps, first))
+    evaluated = bounds[np.searchsorted(bounds, j, side="right")]  # end of the stage holding j
+    per_device = evaluated.reshape(groups, -1, evaluated.shape[-1]).max(axis=1)
+    return float(per_device.mean())
+
+
 TRAIN_COLUMNS = (
     ("algo", "algo", ""),
     ("env", "env", ""),
@@ -317,6 +339,7 @@ TRAIN_COLUMNS = (
     ("compile_s", "compile s", ".1f"),
     ("iter_s", "s / iteration", ".2f"),
     ("steps_per_s", "env steps/s", ",.0f"),
+    ("ls_candidates", "LS candidates", ".1f"),
     ("rollout_s", "rollout s", ".3f"),
     ("advantages_s", "advantages s", ".3f"),
     ("cg_s", "g, b, CG, dual s", ".3f"),

@@ -25,11 +25,14 @@ ALGOS = ("cpo", "mcpo")
 FLOAT32_MAX = 3.4028234663852886e38
 ADVANTAGES = ("gae", "masked_mc")
 FVPS = ("linearized", "hessian")
+VALUE_SHUFFLES = ("shared", "independent")
+KERNELS = ("fast", "legacy")
 
 #: Fields that choose how (not what) the update computes, with the values of the code before they existed:
 #: a run spec saved without them (the results committed under results/) was made with these, and
 #: ``Config(**LEGACY_NUMERICS)`` reproduces such a run bit for bit.
-LEGACY_NUMERICS = {"fvp": "hessian", "eval_block": 0}
+LEGACY_NUMERICS = {"fvp": "hessian", "eval_block": 0, "line_search_first": 0,
+                   "value_shuffle": "independent", "kernels": "legacy"}
 
 
 def upgrade_config_dict(d: dict[str, Any]) -> dict[str, Any]:
@@ -74,7 +77,8 @@ class Config(metaclass=_ValidatedFields):
 
     Static (change shapes or compiled structure): ``algo``, ``advantage``, ``num_envs``,
     ``num_steps``, ``num_iterations``, ``hidden``, ``cg_iters``, ``line_search_steps``,
-    ``value_epochs``, ``value_minibatches``, ``n_heads``, ``fvp_fraction``, ``fvp``, ``eval_block``.
+    ``value_epochs``, ``value_minibatches``, ``n_heads``, ``fvp_fraction``, ``fvp``, ``eval_block``,
+    ``line_search_first``, ``value_shuffle``, ``kernels``.
     Traceable (see ``TRACEABLE``): ``gamma``, ``gae_lambda``, ``kl_step`` (kappa, Eq. 7),
     ``delta`` (the safety level of Eq. 3: the bound is ``J_C <= 1 - delta``), ``cg_damping``,
     ``value_lr``, ``cost_value_lr``, ``init_log_std``.
@@ -82,11 +86,19 @@ class Config(metaclass=_ValidatedFields):
     ``advantage``: ``"gae"`` is Eq. 13 for CPO and the masked Eq. 14 for MCPO; ``"masked_mc"`` is the
     masked Monte Carlo estimator of Section 4.4.4 (MCPO only).
 
-    ``fvp`` and ``eval_block`` choose how, not what, is computed (results differ in float rounding only):
+    ``fvp``, ``eval_block``, ``line_search_first`` and ``kernels`` choose how, not what, is computed (results
+    differ in float rounding only):
     ``fvp="linearized"`` forms Fisher-vector products as ``J^T M J`` from one linearisation of the
     policy (``trust_region.linearized_fvp``), ``"hessian"`` as the jvp of the KL's gradient
     (``trust_region.fisher_vector_product``); ``eval_block`` is the number of samples the line search
-    evaluates at a time (``mcpo_jax.blocked``; 0 = the whole batch at once). See :data:`LEGACY_NUMERICS`.
+    evaluates at a time (``mcpo_jax.blocked``; 0 = the whole batch at once); the line search evaluates
+    its candidates in stages of ``line_search_first``, ``line_search_first``, twice that, ... and a stage
+    only when no earlier candidate passed (for any seed of a vmapped batch;
+    ``trust_region.line_search``): the same step for less work (0 = all candidates at once).
+    ``kernels="fast"`` computes the value predictions of the batch as one matrix-vector product on
+    flattened rows (``"legacy"``: the forms of the committed results).
+    ``value_shuffle="shared"`` gives the reward and cost value fits the same minibatches (one
+    permutation per epoch instead of two; ``"independent"``: one each). See :data:`LEGACY_NUMERICS`.
     """
 
     algo: str = "mcpo"
@@ -103,6 +115,9 @@ class Config(metaclass=_ValidatedFields):
     fvp_fraction: float = 0.2
     fvp: str = "linearized"
     eval_block: int = 1000
+    line_search_first: int = 2
+    value_shuffle: str = "shared"
+    kernels: str = "fast"
     gamma: float = 0.995
     gae_lambda: float = 0.95
     kl_step: float = 0.01
@@ -131,8 +146,14 @@ class Config(metaclass=_ValidatedFields):
                              f"({self.num_envs * self.num_steps}), got {self.value_minibatches}")
         _check_range("fvp_fraction", self.fvp_fraction, 0.0, 1.0, lo_open=True)
         _check_choice("fvp", self.fvp, FVPS)
+        _check_choice("value_shuffle", self.value_shuffle, VALUE_SHUFFLES)
+        _check_choice("kernels", self.kernels, KERNELS)
         if isinstance(self.eval_block, bool) or not isinstance(self.eval_block, int) or self.eval_block < 0:
             raise ValueError(f"eval_block must be an integer >= 0 (0 = the whole batch), got {self.eval_block!r}")
+        if (isinstance(self.line_search_first, bool) or not isinstance(self.line_search_first, int)
+                or self.line_search_first < 0):
+            raise ValueError(f"line_search_first must be an integer >= 0 (0 = all candidates at once), "
+                             f"got {self.line_search_first!r}")
         _check_range("gamma", self.gamma, 0.0, 1.0, hi_open=True)
         _check_range("gae_lambda", self.gae_lambda, 0.0, 1.0)
         _check_range("delta", self.delta, 0.0, 1.0, lo_open=True, hi_open=True)

@@ -56,6 +56,7 @@ allowed. The construction is fully vectorised: a reverse cumulative minimum give
 from __future__ import annotations
 
 import functools
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -147,8 +148,12 @@ def value_from_heads(heads: ArrayLike, gamma: float | ArrayLike, n: int) -> jax.
     if heads.shape[-1] != n + 1:
         raise ValueError(f"heads must have n + 1 = {n + 1} entries on the last axis, got shape {heads.shape}")
     dtype = _float_dtype(heads)
-    discounts = jnp.power(jnp.asarray(gamma, dtype), jnp.arange(n + 1, dtype=dtype))
-    return jnp.sum(heads.astype(dtype) * discounts, axis=-1)
+    return jnp.sum(heads.astype(dtype) * head_discounts(gamma, n, dtype), axis=-1)
+
+
+def head_discounts(gamma: float | ArrayLike, n: int, dtype: Any = jnp.float32) -> jax.Array:
+    """The weights of :func:`value_from_heads`: ``[1, gamma, ..., gamma^(n-1), gamma^n]``."""
+    return jnp.power(jnp.asarray(gamma, dtype), jnp.arange(n + 1, dtype=dtype))
 
 
 @jax.jit

@@ -36,6 +36,7 @@ from envs_jax.wrappers import EpisodeStats
 from mcpo_jax import advantages as adv_lib
 from mcpo_jax import distributions, reward_heads, trust_region
 from mcpo_jax.blocked import blocked_sum
+from mcpo_jax.bootstrap import next_values, truncation_capacity
 from mcpo_jax.config import Config, HyperParams
 from mcpo_jax.networks import (
     Networks,
@@ -133,30 +134,51 @@ def _all_finite(tree: Any) -> Array:
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
 
 
-def _fit(params: Any, opt_state: Any, loss_fn: Callable, data: tuple, key: Array, lr: Array, opt: Any,
-         epochs: int, minibatches: int) -> tuple[Any, Any, Array]:
-    """Adam on shuffled minibatches for a fixed number of epochs; non-finite minibatches are skipped.
-    Returns the mean loss of the first epoch's minibatches (the fit error before most updates)."""
-    size = data[0].shape[0]
+class _Model(NamedTuple):
+    """One model of a value fit: parameters, Adam state, ``loss(params, *rows)``, its data and step size."""
+
+    params: Any
+    opt_state: Any
+    loss_fn: Callable
+    data: tuple
+    lr: Array
+
+
+def _fit(models: tuple[_Model, ...], keys: Array, opt: Any, epochs: int, minibatches: int
+         ) -> tuple[tuple[Any, Any, Array], ...]:
+    """Adam on shuffled minibatches for a fixed number of epochs, for several models in one loop.
+
+    ``keys[i]`` draws model i's permutations; a single key (``keys.shape[0] == 1``) gives every model the
+    same minibatches. Non-finite minibatches are skipped (per model). Returns ``(params, opt_state,
+    first-epoch mean loss)`` per model (the fit error before most updates)."""
+    size = models[0].data[0].shape[0]
     mb = size // minibatches
+    shared = keys.shape[0] == 1
 
-    def epoch(carry, k):
-        # Same bits as jax.random.permutation, without XLA CPU's slow two-operand sort.
-        perm = permutation(k, size)[: mb * minibatches].reshape(minibatches, mb)
+    def model_step(p, o, m, idx):
+        loss, grads = jax.value_and_grad(m.loss_fn)(p, *(d[idx] for d in m.data))
+        ok = jnp.isfinite(loss) & _all_finite(grads)
+        new_p, new_o = _adam_step(p, o, grads, m.lr, opt)
+        keep = lambda a, b: jax.tree_util.tree_map(lambda x, y: jnp.where(ok, x, y), a, b)
+        return keep(new_p, p), keep(new_o, o), jnp.where(ok, loss, jnp.nan)
 
-        def minibatch(c, idx):
-            p, o = c
-            loss, grads = jax.value_and_grad(loss_fn)(p, *(d[idx] for d in data))
-            ok = jnp.isfinite(loss) & _all_finite(grads)
-            new_p, new_o = _adam_step(p, o, grads, lr, opt)
-            keep = lambda a, b: jax.tree_util.tree_map(lambda x, y: jnp.where(ok, x, y), a, b)
-            return (keep(new_p, p), keep(new_o, o)), jnp.where(ok, loss, jnp.nan)
+    def minibatch(c, idxs):
+        out = [model_step(p, o, m, idx) for (p, o), m, idx in zip(c, models, idxs, strict=True)]
+        return tuple((p, o) for p, o, _ in out), tuple(loss for _, _, loss in out)
 
-        carry, losses = jax.lax.scan(minibatch, carry, perm)
-        return carry, jnp.nanmean(losses)
+    def epoch(carry, perms):
+        carry, losses = jax.lax.scan(minibatch, carry, tuple(perms))
+        return carry, tuple(jnp.nanmean(x) for x in losses)
 
-    (params, opt_state), losses = jax.lax.scan(epoch, (params, opt_state), jax.random.split(key, epochs))
-    return params, opt_state, losses[0]
+    # All permutations up front (the same bits as jax.random.permutation, without XLA CPU's slow
+    # two-operand sort): they depend on the keys only, so XLA can sort while the rollout and the
+    # policy step run instead of between the epochs.
+    perms = [jnp.stack([permutation(k, size)[: mb * minibatches].reshape(minibatches, mb)
+                        for k in jax.random.split(key, epochs)]) for key in keys]
+    perms = perms * len(models) if shared else perms  # each [epochs, minibatches, mb]
+    carry0 = tuple((m.params, m.opt_state) for m in models)
+    carry, losses = jax.lax.scan(epoch, carry0, tuple(perms))
+    return tuple((p, o, loss[0]) for (p, o), loss in zip(carry, losses, strict=True))
 
 
 def make_trainer(config: Config, env: Any, env_params: Any) -> Trainer:
@@ -178,6 +200,7 @@ def make_trainer(config: Config, env: Any, env_params: Any) -> Trainer:
     n = config.n_heads
     k_out = n + 1 if mcpo else 1
     fvp_stride = max(1, round(1.0 / config.fvp_fraction))
+    capacity = truncation_capacity(config.num_envs, config.num_steps, getattr(base, "max_steps", None))
     opt = optax.scale_by_adam()
 
     def nets_for(hp: HyperParams) -> Networks:
@@ -186,8 +209,19 @@ def make_trainer(config: Config, env: Any, env_params: Any) -> Trainer:
     nets = make_networks(config.hidden, act_dim, k_out, config.init_log_std)
 
     def value_of(params, norm, x, gamma):
-        out = value_outputs(nets, params, norm, x)
-        return reward_heads.value_from_heads(out, gamma, n) if mcpo else out[..., 0]
+        if config.kernels == "legacy":
+            out = value_outputs(nets, params, norm, x)
+            return reward_heads.value_from_heads(out, gamma, n) if mcpo else out[..., 0]
+        # The same V as a matrix-vector product on [rows, obs] inputs: XLA CPU otherwise fuses the MLP and
+        # the heads' weighted sum into one slow kernel (3x the time of the MLP alone for MCPO).
+        raw = nets.value.apply(params, x.reshape((-1, x.shape[-1])))
+        w = reward_heads.head_discounts(gamma, n) if mcpo else jnp.ones((1,), raw.dtype)
+        return (raw @ (w * norm.sigma) + jnp.sum(w * norm.mu)).reshape(x.shape[:-1])
+
+    def cost_value_of(params, x):
+        if config.kernels == "legacy":
+            return cost_value(nets, params, x)
+        return cost_value(nets, params, x.reshape((-1, x.shape[-1]))).reshape(x.shape[:-1])
 
     # ------------------------------------------------------------------------------------------
     def init(key: Array, hp: HyperParams | None = None, env_params_: Any = None) -> TrainState:
@@ -218,12 +252,17 @@ def make_trainer(config: Config, env: Any, env_params: Any) -> Trainer:
         return rollout(env, ep, policy_fn, state.env, key, config.num_steps)
 
     def estimate(state: TrainState, batch: Batch, stats: Any, hp: HyperParams) -> Estimates:
-        x, x_next = obs_norm(batch.obs), obs_norm(batch.next_obs)
+        x = obs_norm(batch.obs)
         params = state.params
+        v_fn = lambda o: value_of(params["value"], state.value_norm, obs_norm(o), hp.gamma)
+        vc_fn = lambda o: cost_value_of(params["cost_value"], obs_norm(o))
         v = value_of(params["value"], state.value_norm, x, hp.gamma)
-        v_next = value_of(params["value"], state.value_norm, x_next, hp.gamma)
-        vc = cost_value(nets, params["cost_value"], x)
-        vc_next = cost_value(nets, params["cost_value"], x_next)
+        vc = cost_value_of(params["cost_value"], x)
+        if config.kernels == "legacy":
+            v_next, vc_next = v_fn(batch.next_obs), vc_fn(batch.next_obs)
+        else:
+            v_next, vc_next = (next_values(fn, vals, batch.next_obs, batch.truncated, capacity)
+                               for fn, vals in ((v_fn, v), (vc_fn, vc)))
         ones = jnp.ones_like(batch.reward)
         if not mcpo:
             adv = adv_lib.gae(batch.reward, v, v_next, batch.terminated, batch.done,
@@ -305,7 +344,10 @@ def make_trainer(config: Config, env: Any, env_params: Any) -> Trainer:
             fvp = trust_region.linearized_fvp(obj.dist_sub, obj.theta_k, obj.kl_of_dist, hp.cg_damping)
         else:
             fvp = lambda v: trust_region.fisher_vector_product(obj.kl_sub, obj.theta_k, v, hp.cg_damping)
-        hinv = jax.vmap(lambda rhs: trust_region.conjugate_gradient(fvp, rhs, config.cg_iters))(jnp.stack([g, b]))
+        if config.kernels == "legacy":
+            hinv = jax.vmap(lambda rhs: trust_region.conjugate_gradient(fvp, rhs, config.cg_iters))(jnp.stack([g, b]))
+        else:
+            hinv = jnp.stack([trust_region.conjugate_gradient(fvp, rhs, config.cg_iters) for rhs in (g, b)])
         q, r, s = g @ hinv[0], g @ hinv[1], b @ hinv[1]
         x, info = trust_region.cpo_direction(hinv[0], hinv[1], q, r, s, est.c, hp.kl_step)
         finite = _all_finite((g, b, hinv, x, est.c, info["lam"], info["nu"]))
@@ -320,7 +362,7 @@ def make_trainer(config: Config, env: Any, env_params: Any) -> Trainer:
 
         theta_new, ls = trust_region.line_search(
             obj.theta_k, d.x, evaluate, surr_k=d.surr_k, cost_k=d.cost_k, c=est.c, kappa=hp.kl_step,
-            case=d.info["case"], num_steps=config.line_search_steps)
+            case=d.info["case"], num_steps=config.line_search_steps, first=config.line_search_first)
         ok = d.finite & _all_finite(theta_new)
         theta_new = jnp.where(ok, theta_new, obj.theta_k)
         accepted = ls["accepted"] & ok
@@ -349,20 +391,23 @@ def make_trainer(config: Config, env: Any, env_params: Any) -> Trainer:
         vparams, norm = refresh_output_norm(state.params["value"], state.value_norm, est.value_targets,
                                             est.value_weights)
 
-        def value_loss(p, obs, t, wt):
+        def value_loss(p, obs, tn, wt):
             pred = nets.value.apply(p, obs)
-            tn = jnp.where(wt > 0, (t - norm.mu) / norm.sigma, 0.0)
             return jnp.sum(wt * (pred - tn) ** 2) / jnp.maximum(jnp.sum(wt), 1.0)
+
+        # Normalised once here rather than in every minibatch (the same values).
+        normed = jnp.where(est.value_weights > 0, (est.value_targets - norm.mu) / norm.sigma, 0.0)
 
         def cost_loss(p, obs, t):
             return jnp.mean((cost_value(nets, p, obs) - t) ** 2)
 
-        vparams, vopt, vloss = _fit(vparams, state.value_opt, value_loss,
-                                    (est.obs, est.value_targets, est.value_weights), k_v, hp.value_lr, opt,
-                                    config.value_epochs, config.value_minibatches)
-        cparams, copt, closs = _fit(state.params["cost_value"], state.cost_opt, cost_loss,
-                                    (est.obs, est.cost_targets), k_c, hp.cost_value_lr, opt,
-                                    config.value_epochs, config.value_minibatches)
+        models = (_Model(vparams, state.value_opt, value_loss, (est.obs, normed, est.value_weights),
+                         hp.value_lr),
+                  _Model(state.params["cost_value"], state.cost_opt, cost_loss, (est.obs, est.cost_targets),
+                         hp.cost_value_lr))
+        keys = jnp.stack([k_v, k_c]) if config.value_shuffle == "independent" else k_v[None]
+        (vparams, vopt, vloss), (cparams, copt, closs) = _fit(models, keys, opt, config.value_epochs,
+                                                              config.value_minibatches)
         return vparams, norm, vopt, cparams, copt, {"value_loss": vloss, "cost_value_loss": closs}
 
     # ------------------------------------------------------------------------------------------

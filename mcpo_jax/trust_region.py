@@ -105,6 +105,8 @@ import jax
 import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
+from mcpo_jax.batched_cond import run_if
+
 Array = jax.Array
 
 __all__ = [
@@ -303,6 +305,19 @@ def cpo_direction(
     return x, {"lam": lam, "nu": nu, "case": case}
 
 
+def line_search_stages(num_steps: int, first: int) -> list[int]:
+    """Stage boundaries of the staged line search: ``[0, first, 2 first, 4 first, 8 first, ..., num_steps]``
+    (stage sizes ``first, first, 2 first, ...``, the last one cut at ``num_steps``); ``[0, num_steps]`` when
+    ``first <= 0`` or ``first >= num_steps``."""
+    if first <= 0 or first >= num_steps:
+        return [0, num_steps]
+    bounds, size = [0, first], first
+    while bounds[-1] < num_steps:
+        bounds.append(min(num_steps, bounds[-1] + size))
+        size *= 2
+    return bounds
+
+
 def line_search(
     theta_k: Array,
     x: Array,
@@ -315,6 +330,7 @@ def line_search(
     case: Array,
     num_steps: int = 10,
     decay: float = 0.8,
+    first: int = 0,
 ) -> tuple[Array, dict[str, Array]]:
     """Backtracking line search on the step of Eq. 11 / Eq. 12, all candidates evaluated at once.
 
@@ -327,19 +343,38 @@ def line_search(
     Returns ``(theta_new, info)``: ``accepted`` (bool), ``step_frac`` (``decay^j`` of the taken step, 0 if
     none), ``index`` (``j`` or -1), and ``kl``, ``surr_improvement``, ``cost_change`` of the taken step (0 if
     none).  The acceptance mask is computed once and only read afterwards.
+
+    ``first`` (``0 < first < num_steps``) evaluates the candidates in stages (:func:`line_search_stages`:
+    ``first``, ``first``, ``2 first``, ``4 first``, ... candidates) and a stage only when no candidate of
+    the earlier ones passed (``batched_cond.run_if``: under vmap, only when that holds for some batch
+    member). The candidate taken is the same as with ``first=0`` (all at once); the work is what the
+    stages up to the first passing candidate need.
     """
     theta_k = jnp.asarray(theta_k)
     x = jnp.asarray(x, theta_k.dtype)
     fracs = jnp.asarray(decay, theta_k.dtype) ** jnp.arange(num_steps, dtype=theta_k.dtype)
     cands = theta_k[None, :] + fracs[:, None] * x[None, :]
-    surr, cost, kl = jax.vmap(evaluate)(cands)
+    need_improve = (case == CASE_DUAL) | (case == CASE_TRPO) | (case == CASE_NO_COST_GRAD)
 
+    def passes(surr, cost, kl, cands):
+        finite = jnp.isfinite(surr) & jnp.isfinite(cost) & jnp.isfinite(kl) & jnp.all(jnp.isfinite(cands), axis=1)
+        ok_surr = jnp.where(need_improve, surr - surr_k >= 0, True)
+        return finite & (kl <= kappa) & ok_surr & (cost - cost_k <= jnp.maximum(-c, 0.0))
+
+    bounds = line_search_stages(num_steps, first)
+    outs, oks = [], []
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        if not oks:
+            out = jax.vmap(evaluate)(cands[a:b])
+        else:
+            # NaN when an earlier candidate passed: these fail the finiteness test and are never taken.
+            out = run_if(~jnp.any(jnp.concatenate(oks)), jax.vmap(evaluate), cands[a:b])
+        outs.append(out)
+        oks.append(passes(*out, cands[a:b]))
+    surr, cost, kl = (jnp.concatenate(parts) for parts in zip(*outs, strict=True))
     d_surr = surr - surr_k
     d_cost = cost - cost_k
-    finite = jnp.isfinite(surr) & jnp.isfinite(cost) & jnp.isfinite(kl) & jnp.all(jnp.isfinite(cands), axis=1)
-    need_improve = (case == CASE_DUAL) | (case == CASE_TRPO) | (case == CASE_NO_COST_GRAD)
-    ok_surr = jnp.where(need_improve, d_surr >= 0, True)
-    ok = finite & (kl <= kappa) & ok_surr & (d_cost <= jnp.maximum(-c, 0.0))
+    ok = passes(surr, cost, kl, cands)
 
     accepted = jnp.any(ok)
     idx = jnp.argmax(ok)  # first True (0 when none; masked below)

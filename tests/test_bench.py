@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from mcpo_jax import bench
@@ -39,3 +40,17 @@ def test_bench_rejects_bad_arguments(argv, tmp_path) -> None:
     with pytest.raises(SystemExit):
         bench.main([*argv, "--out", str(tmp_path / "x.json")])
     assert not (tmp_path / "x.json").exists()
+
+
+def test_line_search_evaluations_counts_the_stages_the_neediest_seed_of_each_device_needs() -> None:
+    from mcpo_jax.bench import line_search_evaluations
+
+    # Two seeds, three iterations. Seed 0 takes j = 0, 1, 6; seed 1 takes j = 0, 0 and then nothing passes.
+    # Stages for 10 candidates, first 2: [0, 2), [2, 4), [4, 8), [8, 10): j = 0, 1 need 2 candidates,
+    # j = 6 needs 8, "none" needs all 10.
+    step_frac = np.array([[1.0, 0.8, 0.8**6], [1.0, 1.0, 0.0]])
+    accepted = np.array([[1, 1, 1], [1, 1, 0]])
+    assert line_search_evaluations(step_frac, accepted, 10, 2, groups=1) == pytest.approx((2 + 2 + 10) / 3)
+    assert line_search_evaluations(step_frac, accepted, 10, 2, groups=2) == pytest.approx(
+        ((2 + 2 + 8) / 3 + (2 + 2 + 10) / 3) / 2)
+    assert line_search_evaluations(step_frac, accepted, 10, 0, groups=1) == 10.0

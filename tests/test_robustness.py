@@ -26,7 +26,7 @@ from envs_jax.geometry import Regions
 from mcpo_jax import evaluate as ev
 from mcpo_jax import trust_region
 from mcpo_jax.config import Config
-from mcpo_jax.train import METRICS, _fit, make_trainer
+from mcpo_jax.train import METRICS, _fit, _Model, make_trainer
 
 BASE = Config(algo="cpo", num_envs=16, num_steps=32, num_iterations=1, n_heads=4, value_epochs=1,
               value_minibatches=2, cg_iters=4, line_search_steps=4)
@@ -96,8 +96,9 @@ def _quadratic_fit(targets: np.ndarray, minibatches: int = 4, epochs: int = 3) -
     opt = optax.scale_by_adam()
     opt_state = opt.init(params)
     loss_fn = lambda p, t: jnp.mean((p["w"] - t) ** 2)
-    out = jax.jit(lambda p, o, t: _fit(p, o, loss_fn, (t,), jax.random.PRNGKey(0), 0.1, opt, epochs,
-                                       minibatches))(params, opt_state, jnp.asarray(targets, jnp.float32))
+    fit = lambda p, o, t: _fit((_Model(p, o, loss_fn, (t,), 0.1),), jax.random.PRNGKey(0)[None], opt, epochs,
+                               minibatches)[0]
+    out = jax.jit(fit)(params, opt_state, jnp.asarray(targets, jnp.float32))
     return params, opt_state, out, opt
 
 

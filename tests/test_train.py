@@ -6,6 +6,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 import envs_jax
@@ -112,7 +113,9 @@ def test_mcpo_is_exactly_invariant_to_the_unsafe_reward_and_cpo_is_not():
     [("delta", 0.0), ("delta", 1.0), ("delta", -0.1), ("gamma", 1.0), ("gamma", -0.5), ("kl_step", 0.0),
      ("kl_step", -1.0), ("num_envs", 0), ("num_steps", -3), ("num_iterations", 0), ("cg_iters", 0),
      ("algo", "ppo"), ("advantage", "td"), ("n_heads", 0), ("hidden", ()), ("gamma", float("nan")),
-     ("value_lr", float("inf")), ("num_envs", 2.5), ("fvp", "gauss"), ("eval_block", -1), ("eval_block", 1.5)],
+     ("value_lr", float("inf")), ("num_envs", 2.5), ("fvp", "gauss"), ("eval_block", -1), ("eval_block", 1.5),
+     ("line_search_first", -1), ("line_search_first", True), ("line_search_first", 2.0),
+     ("value_shuffle", "random"), ("kernels", "slow")],
 )
 def test_bad_config_raises_value_error_naming_the_field(field, value):
     with pytest.raises(ValueError, match=field):
@@ -132,13 +135,16 @@ def test_masked_mc_needs_mcpo():
 
 @pytest.mark.parametrize("algo", ["cpo", "mcpo"])
 def test_fast_numerics_take_the_same_step_as_the_legacy_ones(algo):
-    """The linearised Fisher-vector product and the blocked line search compute the same update as the
-    jvp-of-grad product and the whole-batch evaluation (float rounding apart): from one state, the CG
-    directions, the case, the accepted step and the new parameters agree."""
+    """The linearised Fisher-vector product, the blocked and staged line search and the fast value
+    kernels (one matrix-vector product, bootstrap values from the next row) compute the same update as the
+    jvp-of-grad product, the whole-batch evaluation of every candidate and the legacy forms (float rounding
+    apart): from one state, the case, the accepted step and the new parameters agree. (The minibatches are
+    drawn independently in both, as the legacy runs did; ``value_shuffle="shared"`` is tested apart.)"""
     env, params = envs_jax.make("LakeWorld")
     base = Config(algo=algo, **dict(TINY, num_envs=24))  # 768 samples: eval_block 100 pads the last block
     steps = {}
-    for name, cfg in (("legacy", base.replace(**LEGACY_NUMERICS)), ("fast", base.replace(eval_block=100))):
+    fast = base.replace(eval_block=100, value_shuffle="independent")
+    for name, cfg in (("legacy", base.replace(**LEGACY_NUMERICS)), ("fast", fast)):
         assert cfg.fvp == ("hessian" if name == "legacy" else "linearized")
         tr = make_trainer(cfg, env, params)
         state = jax.jit(tr.init)(jax.random.PRNGKey(3))
@@ -150,3 +156,29 @@ def test_fast_numerics_take_the_same_step_as_the_legacy_ones(algo):
     for a, b in zip(jax.tree_util.tree_leaves(s_old.params), jax.tree_util.tree_leaves(s_new.params), strict=True):
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-3, atol=2e-5)
     assert not _leaves_equal(s_old.params["policy"], s_new.params["policy"])  # different code paths did run
+
+
+def test_shared_value_shuffle_gives_each_model_what_it_gets_alone_with_that_key():
+    """``_fit`` with one key steps every model on the same minibatches: fitting the pair together equals fitting
+    each model by itself with that key; with one key per model it equals each alone with its own key."""
+    from mcpo_jax.train import _fit, _Model
+
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(size=(60, 3)), jnp.float32)
+    y1, y2 = (jnp.asarray(rng.normal(size=(60,)), jnp.float32) for _ in range(2))
+    loss = lambda w, xb, yb: jnp.mean((jnp.tanh(xb @ w[:3]) * w[3] - yb) ** 2)
+    opt = optax.scale_by_adam()
+    w0 = jnp.asarray([0.3, -0.2, 0.1, 1.0], jnp.float32)
+    m1 = _Model(w0, opt.init(w0), loss, (x, y1), jnp.float32(0.05))
+    m2 = _Model(-w0, opt.init(-w0), loss, (x, y2), jnp.float32(0.02))
+    k1, k2 = jax.random.split(jax.random.PRNGKey(4))
+    fit = lambda ms, ks: _fit(ms, ks, opt, 3, 4)
+    together = fit((m1, m2), k1[None])
+    alone = [fit((m,), k1[None])[0] for m in (m1, m2)]
+    independent = fit((m1, m2), jnp.stack([k1, k2]))
+    alone_own = [fit((m1,), k1[None])[0], fit((m2,), k2[None])[0]]
+    for got, want in ((together, alone), (independent, alone_own)):
+        for g, w in zip(got, want, strict=True):
+            np.testing.assert_allclose(np.asarray(g[0]), np.asarray(w[0]), rtol=1e-6)
+            np.testing.assert_allclose(float(g[2]), float(w[2]), rtol=1e-6)
+    assert not np.allclose(np.asarray(together[1][0]), np.asarray(independent[1][0]))  # the key matters

@@ -11,6 +11,8 @@ Float64 comparisons run inside ``jax.enable_x64(True)`` so the rest of the test 
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -587,20 +589,26 @@ def _evaluate(spec, theta):
     return surr, spec[1] * d, kl
 
 
-@jax.jit
-def _ls(spec, theta_k, x, c, kappa, case):
+@functools.partial(jax.jit, static_argnames="first")
+def _ls(spec, theta_k, x, c, kappa, case, first=0):
     evaluate = lambda theta: _evaluate(spec, theta)
     surr_k, cost_k, _ = evaluate(theta_k)
     return tr.line_search(
-        theta_k, x, evaluate, surr_k=surr_k, cost_k=cost_k, c=c, kappa=kappa, case=case, num_steps=10
+        theta_k, x, evaluate, surr_k=surr_k, cost_k=cost_k, c=c, kappa=kappa, case=case, num_steps=10,
+        first=first,
     )
 
 
 def _run_ls(spec, x, *, c=-1.0, kappa=10.0, case=2, theta_k=None):
+    """The line search all at once; every test also checks that the staged search (2 candidates first, the
+    rest only if neither passes) returns the very same step and info."""
     theta_k = jnp.zeros(2) if theta_k is None else jnp.asarray(theta_k, jnp.float32)
-    theta, info = _ls(
-        spec, theta_k, jnp.asarray(x, jnp.float32), jnp.float32(c), jnp.float32(kappa), jnp.int32(case)
-    )
+    args = (spec, theta_k, jnp.asarray(x, jnp.float32), jnp.float32(c), jnp.float32(kappa), jnp.int32(case))
+    theta, info = _ls(*args)
+    theta2, info2 = _ls(*args, first=2)
+    np.testing.assert_array_equal(np.asarray(theta2), np.asarray(theta))
+    for k in info:
+        np.testing.assert_array_equal(np.asarray(info2[k]), np.asarray(info[k]), err_msg=k)
     return np.asarray(theta), {k: np.asarray(v) for k, v in info.items()}
 
 
@@ -690,3 +698,34 @@ def test_line_search_vmap():
         theta, info = _ls(spec, zero, x, cs[i], kappas[i], jnp.int32(2))
         np.testing.assert_allclose(np.asarray(thetas[i]), np.asarray(theta), rtol=1e-6)
         assert bool(infos["accepted"][i]) == bool(info["accepted"])
+
+
+def test_staged_line_search_under_vmap_matches_each_member_alone():
+    """With first=2 and a batch whose members pass at j = 0, 1, 6 or never, the batched staged search gives
+    each member what the all-at-once search gives it alone; when every member passes early the later
+    candidates are behind a real cond (skipped), not a select."""
+    spec = _quad_eval(cost_slope=1.0)
+    kappas = jnp.array([0.5, 0.33, 0.05, 1e-6])  # kl_j = 0.5 * 0.64^j: j = 0, 1, 6, none
+    cs = jnp.full((4,), -10.0)
+    zero, x = jnp.zeros(2), jnp.array([1.0, 0.0])
+    staged = jax.jit(jax.vmap(lambda k, c: _ls.__wrapped__(spec, zero, x, c, k, jnp.int32(2), first=2)))
+    thetas, infos = staged(kappas, cs)
+    np.testing.assert_array_equal(np.asarray(infos["index"]), [0, 1, 6, -1])
+    for i in range(4):
+        theta, info = _ls(spec, zero, x, cs[i], kappas[i], jnp.int32(2))
+        np.testing.assert_array_equal(np.asarray(thetas[i]), np.asarray(theta))
+        for k in info:
+            np.testing.assert_array_equal(np.asarray(infos[k][i]), np.asarray(info[k]), err_msg=k)
+    early = jax.vmap(lambda k, c: _ls.__wrapped__(spec, zero, x, c, k, jnp.int32(2), first=2))
+    assert "cond[" in str(jax.make_jaxpr(early)(kappas[:2], cs[:2]))
+
+
+def test_line_search_stages():
+    assert tr.line_search_stages(10, 2) == [0, 2, 4, 8, 10]
+    assert tr.line_search_stages(10, 1) == [0, 1, 2, 4, 8, 10]
+    assert tr.line_search_stages(10, 3) == [0, 3, 6, 10]
+    assert tr.line_search_stages(10, 0) == tr.line_search_stages(10, 10) == tr.line_search_stages(10, 12) == [0, 10]
+    for n in range(1, 20):
+        for first in range(0, n + 2):
+            b = tr.line_search_stages(n, first)
+            assert b[0] == 0 and b[-1] == n and all(x < y for x, y in zip(b[:-1], b[1:], strict=True))
