@@ -96,7 +96,9 @@ class Config(metaclass=_ValidatedFields):
     only when no earlier candidate passed (for any seed of a vmapped batch;
     ``trust_region.line_search``): the same step for less work (0 = all candidates at once).
     ``kernels="fast"`` computes the value predictions of the batch as one matrix-vector product on
-    flattened rows (``"legacy"``: the forms of the committed results).
+    flattened rows, takes the bootstrap values from the next row where the episode went on
+    (``mcpo_jax.bootstrap``) and runs the two CG solves as separate loops (``"legacy"``: the forms of the
+    committed results).
     ``value_shuffle="shared"`` gives the reward and cost value fits the same minibatches (one
     permutation per epoch instead of two; ``"independent"``: one each). See :data:`LEGACY_NUMERICS`.
     """

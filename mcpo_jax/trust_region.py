@@ -332,7 +332,7 @@ def line_search(
     decay: float = 0.8,
     first: int = 0,
 ) -> tuple[Array, dict[str, Array]]:
-    """Backtracking line search on the step of Eq. 11 / Eq. 12, all candidates evaluated at once.
+    """Backtracking line search on the step of Eq. 11 / Eq. 12, candidates evaluated together (vmapped).
 
     Candidates ``theta_k + decay^j x`` for ``j = 0..num_steps-1`` (flat parameter vectors) are evaluated with
     ``jax.vmap(evaluate)``, where ``evaluate(theta) -> (surr, cost_surr, kl)`` are scalars.  Candidate ``j``
