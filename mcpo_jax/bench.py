@@ -250,7 +250,7 @@ def bench_train(algo: str, env_name: str, seeds: int, *, num_envs: int = 500, nu
     (``config.LEGACY_NUMERICS``, the numerics of the committed results).
     """
     from mcpo_jax.config import LEGACY_NUMERICS, Config
-    from mcpo_jax.runs import per_device, seed_keys, seed_sharding
+    from mcpo_jax.runs import jit_per_device, seed_keys, seed_sharding
     from mcpo_jax.train import make_trainer
 
     if numerics not in NUMERICS:
@@ -261,9 +261,8 @@ def bench_train(algo: str, env_name: str, seeds: int, *, num_envs: int = 500, nu
     sharding = seed_sharding(seeds, devices)
     tr = make_trainer(config, env, env_params)
     hp = config.hyperparams()
-    state = jax.jit(per_device(jax.vmap(tr.init), sharding), out_shardings=sharding)(seed_keys(seeds))
-    chunk = jax.jit(per_device(jax.vmap(lambda s: tr.run(s, None, None, iterations)), sharding),
-                    in_shardings=sharding, out_shardings=sharding)
+    state = jit_per_device(tr.init, sharding)(seed_keys(seeds))
+    chunk = jit_per_device(lambda s: tr.run(s, None, None, iterations), sharding)
     t0 = time.perf_counter()
     compiled = chunk.lower(state).compile()
     compile_s = time.perf_counter() - t0
@@ -326,8 +325,8 @@ def line_search_evaluations(step_frac: Any, accepted: Any, num_steps: int, first
     j = np.where(ok, np.rint(np.log(np.where(ok, frac, 1.0)) / np.log(decay)), num_steps - 1).astype(int)
     bounds = np.asarray(line_search_stages(num_steps, first))
     evaluated = bounds[np.searchsorted(bounds, j, side="right")]  # end of the stage holding j
-    per_device = evaluated.reshape(groups, -1, evaluated.shape[-1]).max(axis=1)
-    return float(per_device.mean())
+    neediest = evaluated.reshape(groups, -1, evaluated.shape[-1]).max(axis=1)
+    return float(neediest.mean())
 
 
 TRAIN_COLUMNS = (

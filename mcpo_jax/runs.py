@@ -151,7 +151,7 @@ def train_seeds(config: Config, env_name: str, env_overrides: dict[str, Any] | N
 
     # Strong-typed state (no weak types), so that a fresh state and one loaded from a checkpoint have the
     # same types and every chunk of every run, resumed or not, runs the same compiled program.
-    init = jax.jit(per_device(jax.vmap(lambda k: _strong(trainer.init(k))), sharding), out_shardings=sharding)
+    init = jit_per_device(lambda k: _strong(trainer.init(k)), sharding)
     keys = seed_keys(seeds, seed0)
     abstract = jax.eval_shape(init, keys)  # traces, compiles nothing
     t0 = time.time()
@@ -179,8 +179,7 @@ def train_seeds(config: Config, env_name: str, env_overrides: dict[str, Any] | N
         k = min(chunk, total - done)
         if k not in compiled:
             tc = time.time()
-            fn = jax.jit(per_device(jax.vmap(lambda s, k=k: trainer.run(s, None, None, k)), sharding),
-                         in_shardings=sharding, out_shardings=sharding)
+            fn = jit_per_device(lambda s, k=k: trainer.run(s, None, None, k), sharding)
             compiled[k] = fn.lower(abstract).compile(FAST_COMPILE if fast_compile else None)
             compile_s += time.time() - tc
         tr = time.time()
@@ -219,15 +218,18 @@ def seed_sharding(seeds: int, devices: int | None = None) -> NamedSharding | Non
     return NamedSharding(Mesh(np.asarray(available[:n], dtype=object), ("seeds",)), PartitionSpec("seeds"))
 
 
-def per_device(fn: Callable[..., Any], sharding: NamedSharding | None) -> Callable[..., Any]:
-    """``fn`` (arguments and results batched on axis 0, e.g. a vmapped ``train``) run by every device on its
-    own rows: ``jax.shard_map`` over the sharding's one mesh axis, so nothing crosses devices, and a
-    ``batched_cond.run_if`` inside decides per device (on the seeds each device holds). ``None``: ``fn``."""
-    if sharding is None:
-        return fn
-    # check_vma off: every value inside is per device (nothing is ever reduced across devices), and the
-    # fill branch of run_if's cond has no device-varying type to match the computed branch's.
-    return jax.shard_map(fn, mesh=sharding.mesh, in_specs=sharding.spec, out_specs=sharding.spec, check_vma=False)
+def jit_per_device(fn: Callable[..., Any], sharding: NamedSharding | None) -> Any:
+    """``jax.jit(jax.vmap(fn))`` with the rows (axis 0 of every argument and result) split over the devices of
+    ``sharding`` and every device running its own rows: ``jax.shard_map`` over the one mesh axis, so nothing
+    crosses devices and a ``batched_cond.run_if`` inside decides per device (on the seeds each device
+    holds). ``None``: one device, plain ``jax.jit(jax.vmap(fn))``."""
+    batched = jax.vmap(fn)
+    if sharding is not None:
+        # check_vma off: every value inside is per device (nothing is ever reduced across devices), and the
+        # fill branch of run_if's cond has no device-varying type to match the computed branch's.
+        batched = jax.shard_map(batched, mesh=sharding.mesh, in_specs=sharding.spec, out_specs=sharding.spec,
+                                check_vma=False)
+    return jax.jit(batched, in_shardings=sharding, out_shardings=sharding)
 
 
 def _strong(tree: Any) -> Any:

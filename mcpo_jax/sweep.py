@@ -95,7 +95,7 @@ import envs_jax
 from mcpo_jax import checkpoint
 from mcpo_jax.config import TRACEABLE, Config
 from mcpo_jax.evaluate import evaluate
-from mcpo_jax.runs import Progress, per_device, seed_keys
+from mcpo_jax.runs import Progress, jit_per_device, seed_keys
 from mcpo_jax.train import METRICS, Trainer, make_trainer
 
 Array = jax.Array
@@ -262,8 +262,8 @@ class _Programs:
 
         rows = self.sharding
         self._jitted = {
-            "init": jax.jit(per_device(jax.vmap(init_row), rows), out_shardings=rows),
-            "eval": jax.jit(per_device(jax.vmap(eval_row), rows), out_shardings=rows),
+            "init": jit_per_device(init_row, rows),
+            "eval": jit_per_device(eval_row, rows),
         }
         self._run_row = run_row
         self._compiled: dict[tuple, Any] = {}
@@ -276,8 +276,7 @@ class _Programs:
         if key in self._compiled:
             return self._compiled[key], 0.0
         if what == "run":
-            fn = jax.jit(per_device(jax.vmap(functools.partial(self._run_row, k=k)), self.sharding),
-                         out_shardings=self.sharding)
+            fn = jit_per_device(functools.partial(self._run_row, k=k), self.sharding)
         else:
             fn = self._jitted[what]
         t0 = time.perf_counter()
