@@ -97,8 +97,9 @@ class Config(metaclass=_ValidatedFields):
     ``trust_region.line_search``): the same step for less work (0 = all candidates at once).
     ``kernels="fast"`` computes the value predictions of the batch as one matrix-vector product on
     flattened rows, takes the bootstrap values from the next row where the episode went on
-    (``mcpo_jax.bootstrap``) and runs the two CG solves as separate loops (``"legacy"``: the forms of the
-    committed results).
+    (``mcpo_jax.bootstrap``), computes g and b with one backward pass through the policy
+    (``mcpo_jax.policy_gradient``) and runs the two CG solves as separate loops (``"legacy"``: the forms of
+    the committed results).
     ``value_shuffle="shared"`` gives the reward and cost value fits the same minibatches (one
     permutation per epoch instead of two; ``"independent"``: one each). See :data:`LEGACY_NUMERICS`.
     """

@@ -29,12 +29,13 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from envs_jax.core import Env
 from envs_jax.wrappers import EpisodeStats
 from mcpo_jax import advantages as adv_lib
-from mcpo_jax import distributions, reward_heads, trust_region
+from mcpo_jax import distributions, policy_gradient, reward_heads, trust_region
 from mcpo_jax.blocked import blocked_sum
 from mcpo_jax.bootstrap import next_values, truncation_capacity
 from mcpo_jax.config import Config, HyperParams
@@ -94,6 +95,7 @@ class _Objectives(NamedTuple):
     kl_sub: Callable[[Array], Array]  # theta -> mean KL on the Fisher subsample
     dist_sub: Callable[[Array], tuple[Array, Array]]  # theta -> (mean, log_std) on the Fisher subsample
     kl_of_dist: Callable[[Any, Any], Array]  # (dist_k, dist) -> mean KL on the Fisher subsample
+    surrogate_grads: Callable[[], tuple[Array, Array, Array]]  # () -> (g, b, [surr, cost_surr]) at theta_k
 
 
 class _Direction(NamedTuple):
@@ -144,6 +146,31 @@ class _Model(NamedTuple):
     lr: Array
 
 
+def _shared_gather(data: list[tuple[Array, ...]]) -> Callable[[Array], list[tuple[Array, ...]]]:
+    """``idx -> [tuple(d[idx] for d in model_data) ...]`` as one gather of one table of rows.
+
+    The models' arrays (each distinct array once) are laid side by side as the columns of one
+    ``[rows, columns]`` table, so a minibatch is one gather instead of one per array and model: XLA CPU's
+    gathers cost per call and per row far more than per byte. Values are exactly those of the separate
+    gathers. Arrays of different dtypes are gathered one by one."""
+    distinct: list[Array] = []
+    for arrays in data:
+        distinct += [a for a in arrays if not any(a is d for d in distinct)]
+    if len({a.dtype for a in distinct}) > 1:
+        return lambda idx: [tuple(a[idx] for a in arrays) for arrays in data]
+    n = distinct[0].shape[0]
+    table = jnp.concatenate([a.reshape(n, -1) for a in distinct], axis=1)
+    ends = np.cumsum([int(np.prod(a.shape[1:], dtype=int)) for a in distinct])
+
+    def gather(idx: Array) -> list[tuple[Array, ...]]:
+        rows = table[idx]
+        parts = [rows[..., e - w:e].reshape(idx.shape + a.shape[1:])
+                 for a, e, w in zip(distinct, ends, np.diff(ends, prepend=0), strict=True)]
+        return [tuple(parts[next(i for i, d in enumerate(distinct) if d is a)] for a in arrays) for arrays in data]
+
+    return gather
+
+
 def _fit(models: tuple[_Model, ...], keys: Array, opt: Any, epochs: int, minibatches: int
          ) -> tuple[tuple[Any, Any, Array], ...]:
     """Adam on shuffled minibatches for a fixed number of epochs, for several models in one loop.
@@ -155,15 +182,21 @@ def _fit(models: tuple[_Model, ...], keys: Array, opt: Any, epochs: int, minibat
     mb = size // minibatches
     shared = keys.shape[0] == 1
 
-    def model_step(p, o, m, idx):
-        loss, grads = jax.value_and_grad(m.loss_fn)(p, *(d[idx] for d in m.data))
+    def model_step(p, o, m, rows):
+        loss, grads = jax.value_and_grad(m.loss_fn)(p, *rows)
         ok = jnp.isfinite(loss) & _all_finite(grads)
         new_p, new_o = _adam_step(p, o, grads, m.lr, opt)
         keep = lambda a, b: jax.tree_util.tree_map(lambda x, y: jnp.where(ok, x, y), a, b)
         return keep(new_p, p), keep(new_o, o), jnp.where(ok, loss, jnp.nan)
 
+    gather = _shared_gather([m.data for m in models]) if shared else None
+
     def minibatch(c, idxs):
-        out = [model_step(p, o, m, idx) for (p, o), m, idx in zip(c, models, idxs, strict=True)]
+        if shared:
+            rows = gather(idxs[0])
+        else:
+            rows = [tuple(d[idx] for d in m.data) for m, idx in zip(models, idxs, strict=True)]
+        out = [model_step(p, o, m, r) for (p, o), m, r in zip(c, models, rows, strict=True)]
         return tuple((p, o) for p, o, _ in out), tuple(loss for _, _, loss in out)
 
     def epoch(carry, perms):
@@ -332,14 +365,28 @@ def make_trainer(config: Config, env: Any, env_params: Any) -> Trainer:
         def kl_of_dist(d_k, d):
             return jnp.mean(distributions.kl(d_k[0], d_k[1], d[0], d[1]))
 
+        def surrogate_grads():
+            # g and b with one backward pass (policy_gradient): the gradient of mean_i(ratio_i * A_i) at
+            # theta_k is mean_i(ratio_i * A_i * grad log pi_i), a row-weighted sum of log-likelihood gradients.
+            def weights_of(mean, log_std):
+                ratio = jnp.exp(distributions.log_prob(mean, log_std, est.action) - logp_k)
+                return jnp.stack([ratio * adv, ratio * est.cost_adv], axis=-1) / est.obs.shape[0]
+
+            grads, _, _, w = policy_gradient.surrogate_grads(policy_params, est.obs, est.action, weights_of)
+            g, b = (trust_region.flatten(jax.tree_util.tree_map(lambda x, i=i: x[i], grads))[0] for i in range(2))
+            return g, b, jnp.sum(w, axis=0)
+
         return _Objectives(theta_k, unravel, surrogate_pair, surrogate_blocked, kl_sub,
-                           lambda theta: dist(theta, sub_obs), kl_of_dist)
+                           lambda theta: dist(theta, sub_obs), kl_of_dist, surrogate_grads)
 
     def direction(obj: _Objectives, est: Estimates, hp: HyperParams) -> _Direction:
-        """g, b (one vjp), H^-1 g and H^-1 b by CG on Fisher-vector products, the CPO step."""
-        pair = lambda t: obj.surrogate_pair(t)[0]
-        surr, pullback = jax.vjp(pair, obj.theta_k)
-        g, b = jax.vmap(lambda ct: pullback(ct)[0])(jnp.eye(2, dtype=obj.theta_k.dtype))
+        """g, b (one backward pass; legacy: one vjp), H^-1 g and H^-1 b by CG on Fisher-vector products, the CPO
+        step."""
+        if config.kernels == "legacy":
+            surr, pullback = jax.vjp(lambda t: obj.surrogate_pair(t)[0], obj.theta_k)
+            g, b = jax.vmap(lambda ct: pullback(ct)[0])(jnp.eye(2, dtype=obj.theta_k.dtype))
+        else:
+            g, b, surr = obj.surrogate_grads()
         if config.fvp == "linearized":
             fvp = trust_region.linearized_fvp(obj.dist_sub, obj.theta_k, obj.kl_of_dist, hp.cg_damping)
         else:

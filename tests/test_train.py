@@ -182,3 +182,26 @@ def test_shared_value_shuffle_gives_each_model_what_it_gets_alone_with_that_key(
             np.testing.assert_allclose(np.asarray(g[0]), np.asarray(w[0]), rtol=1e-6)
             np.testing.assert_allclose(float(g[2]), float(w[2]), rtol=1e-6)
     assert not np.allclose(np.asarray(together[1][0]), np.asarray(independent[1][0]))  # the key matters
+
+
+@pytest.mark.parametrize("mixed_dtypes", [False, True])
+def test_one_table_gather_gives_the_rows_of_each_array(mixed_dtypes):
+    """``_shared_gather``: one gather of the side-by-side table returns, for every model, exactly what indexing
+    each of its arrays gives (shared arrays listed once, trailing shapes kept), alone and under vmap."""
+    from mcpo_jax.train import _shared_gather
+
+    rng = np.random.default_rng(1)
+    obs = jnp.asarray(rng.normal(size=(2, 40, 2)), jnp.float32)
+    heads = jnp.asarray(rng.normal(size=(2, 40, 3, 4)), jnp.float32)
+    flat = jnp.asarray(rng.normal(size=(2, 40)), jnp.int32 if mixed_dtypes else jnp.float32)
+    idx = jnp.asarray(rng.permutation(40)[:12].reshape(3, 4))
+
+    def run(o, h, f):
+        return _shared_gather([(o, h), (o, f)])(idx)
+
+    batched = jax.tree_util.tree_map(lambda x: x[0], jax.vmap(run)(obs, heads, flat))
+    for got in (run(obs[0], heads[0], flat[0]), batched):
+        want = [(obs[0][idx], heads[0][idx]), (obs[0][idx], flat[0][idx])]
+        for g, w in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want), strict=True):
+            assert g.shape == w.shape and g.dtype == w.dtype
+            np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
