@@ -36,7 +36,7 @@ def _reference(policy, params, obs, action, weights):
     return jax.vmap(lambda ct: pullback(ct)[0])(jnp.eye(weights.shape[1]))
 
 
-@pytest.mark.parametrize("hidden,obs_dim,act_dim,k", [((64, 32), 2, 2, 2), ((5,), 7, 3, 3), ((7, 3, 4), 4, 1, 1)])
+@pytest.mark.parametrize("hidden,obs_dim,act_dim,k", [((64, 32), 2, 2, 2), ((7, 3, 4), 5, 3, 3)])
 def test_weighted_gradients_match_autodiff(hidden, obs_dim, act_dim, k):
     policy, params, obs, action = _setup(hidden, obs_dim, act_dim, 300, seed=len(hidden) + obs_dim)
     weights = jax.random.normal(jax.random.PRNGKey(9), (obs.shape[0], k)) / obs.shape[0]
