@@ -150,9 +150,9 @@ def _shared_gather(data: list[tuple[Array, ...]]) -> Callable[[Array], list[tupl
     """``idx -> [tuple(d[idx] for d in model_data) ...]`` as one gather of one table of rows.
 
     The models' arrays (each distinct array once) are laid side by side as the columns of one
-    ``[rows, columns]`` table, so a minibatch is one gather instead of one per array and model: XLA CPU's
-    gathers cost per call and per row far more than per byte. Values are exactly those of the separate
-    gathers. Arrays of different dtypes are gathered one by one."""
+    ``[rows, columns]`` table, so a minibatch is one gather instead of one per array and model (five for
+    MCPO's pair, observations twice). Values are exactly those of the separate gathers. Arrays of
+    different dtypes are gathered one by one."""
     distinct: list[Array] = []
     for arrays in data:
         distinct += [a for a in arrays if not any(a is d for d in distinct)]

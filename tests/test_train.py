@@ -81,17 +81,26 @@ def test_chunked_run_equals_one_scan():
     assert _leaves_equal(s_full, s)
 
 
-def _train_with_unsafe_reward(algo: str, unsafe_reward: float):
+def _train_with_unsafe_rewards(algo: str, unsafe_rewards: tuple[float, ...]) -> dict:
     # Short episodes, so that safe ones also end inside the 32-step segments and J_C is not ~1.
-    env, params = envs_jax.make("LakeWorld", unsafe_reward=unsafe_reward, max_steps=16)
+    env, params = envs_jax.make("LakeWorld", max_steps=16)
     # delta small: the bound 1 - delta sits above the initial policy's risk, so the steps are in the
     # feasible cases where the reward advantages matter (in case 0 only the cost gradient does).
     config = Config(algo=algo, delta=0.02, **dict(TINY, num_iterations=3, num_envs=32))
-    return jax.jit(make_train(config, env, params))(jax.random.PRNGKey(11))
+    # The unsafe reward is an input of the one compiled program (env params are traced), not a constant.
+    train = jax.jit(make_train(config, env, params))
+    runs = {}
+    for r in unsafe_rewards:
+        env_r, params_r = envs_jax.make("LakeWorld", unsafe_reward=r, max_steps=16)
+        assert type(env_r) is type(env) and float(params_r.unsafe_reward) == r
+        runs[(algo, r)] = train(jax.random.PRNGKey(11), None, params_r)
+    assert train._cache_size() == 1
+    return runs
 
 
 def test_mcpo_is_exactly_invariant_to_the_unsafe_reward_and_cpo_is_not():
-    runs = {(algo, r): _train_with_unsafe_reward(algo, r) for algo in ("mcpo", "cpo") for r in (0.0, -500.0, -5000.0)}
+    runs = {**_train_with_unsafe_rewards("mcpo", (0.0, -500.0, -5000.0)),
+            **_train_with_unsafe_rewards("cpo", (0.0, -500.0, -5000.0))}
     base_state, base_m = runs[("mcpo", -500.0)]
     assert np.sum(base_m["unsafe_prob"]) > 0  # the unsafe reward was actually paid
     assert np.all(base_m["optim_case"] >= 2) and np.all(base_m["accepted"] == 1)  # reward-driven steps
