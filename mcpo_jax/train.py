@@ -161,12 +161,14 @@ def _shared_gather(data: list[tuple[Array, ...]]) -> Callable[[Array], list[tupl
     n = distinct[0].shape[0]
     table = jnp.concatenate([a.reshape(n, -1) for a in distinct], axis=1)
     ends = np.cumsum([int(np.prod(a.shape[1:], dtype=int)) for a in distinct])
+    starts = np.r_[0, ends[:-1]]
+    where = [[next(i for i, d in enumerate(distinct) if d is a) for a in arrays] for arrays in data]
 
     def gather(idx: Array) -> list[tuple[Array, ...]]:
         rows = table[idx]
-        parts = [rows[..., e - w:e].reshape(idx.shape + a.shape[1:])
-                 for a, e, w in zip(distinct, ends, np.diff(ends, prepend=0), strict=True)]
-        return [tuple(parts[next(i for i, d in enumerate(distinct) if d is a)] for a in arrays) for arrays in data]
+        parts = [rows[..., s:e].reshape(idx.shape + a.shape[1:])
+                 for a, s, e in zip(distinct, starts, ends, strict=True)]
+        return [tuple(parts[i] for i in ix) for ix in where]
 
     return gather
 
