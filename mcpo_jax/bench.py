@@ -44,6 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs_jax
+from mcpo_jax.config import LEGACY_NUMERICS, RESULTS_VALUE_FIT
 
 DEFAULT_NUM_ENVS = (1, 16, 256, 4096, 65536)
 
@@ -246,18 +247,17 @@ def bench_train(algo: str, env_name: str, seeds: int, *, num_envs: int = 500, nu
     about ``iter_s`` (the fused update can be a little faster).
 
     ``devices``: the seeds are split over that many of ``jax.devices()`` (``runs.seed_sharding``; the
-    phases are then not timed). ``numerics``: ``"default"`` (the Config defaults) or ``"legacy"``
-    (``config.LEGACY_NUMERICS``, the numerics of the committed results).
+    phases are then not timed). ``numerics``: one of :data:`SETUPS` (the Config defaults; the
+    committed results' numerics and value fit; the defaults with the committed results' value fit).
     """
-    from mcpo_jax.config import LEGACY_NUMERICS, Config
+    from mcpo_jax.config import Config
     from mcpo_jax.runs import jit_per_device, seed_keys, seed_sharding
     from mcpo_jax.train import make_trainer
 
     if numerics not in NUMERICS:
         raise ValueError(f"numerics must be one of {', '.join(NUMERICS)}, got {numerics!r}")
     env, env_params = envs_jax.make(env_name)
-    config = Config(algo=algo, num_envs=num_envs, num_steps=num_steps,
-                    **(LEGACY_NUMERICS if numerics == "legacy" else {}))
+    config = Config(algo=algo, num_envs=num_envs, num_steps=num_steps, **SETUPS[numerics])
     sharding = seed_sharding(seeds, devices)
     tr = make_trainer(config, env, env_params)
     hp = config.hyperparams()
@@ -275,7 +275,8 @@ def bench_train(algo: str, env_name: str, seeds: int, *, num_envs: int = 500, nu
     iter_s = statistics.median(times) / iterations
     row: dict[str, Any] = {
         "algo": algo, "env": env_name, "seeds": seeds, "devices": devices, "numerics": numerics,
-        "fvp": config.fvp, "eval_block": config.eval_block, "batch": config.batch_size, "compile_s": compile_s,
+        "fvp": config.fvp, "eval_block": config.eval_block, "batch": config.batch_size,
+        "value_fit": f"{config.value_epochs}x{config.value_minibatches}", "compile_s": compile_s,
         "iter_s": iter_s, "steps_per_s": seeds * config.batch_size / iter_s, "peak_rss_mib": peak_rss_mib(),
         "peak_device_mib": peak_device_mib(),
         "ls_candidates": line_search_evaluations(chunk_metrics["step_frac"], chunk_metrics["accepted"],
@@ -335,6 +336,7 @@ TRAIN_COLUMNS = (
     ("seeds", "seeds", "d"),
     ("devices", "devices", "d"),
     ("numerics", "numerics", ""),
+    ("value_fit", "value fit", ""),
     ("compile_s", "compile s", ".1f"),
     ("iter_s", "s / iteration", ".2f"),
     ("steps_per_s", "env steps/s", ",.0f"),
@@ -348,7 +350,11 @@ TRAIN_COLUMNS = (
 )
 
 
-NUMERICS = ("default", "legacy")
+#: ``--numerics`` choices -> Config fields: the defaults; how the committed results/ were made
+#: (``LEGACY_NUMERICS`` and their 5 x 10 value fit); the defaults with that value fit (its cost alone).
+SETUPS: dict[str, dict[str, Any]] = {"default": {}, "legacy": {**LEGACY_NUMERICS, **RESULTS_VALUE_FIT},
+                                     "fit5x10": dict(RESULTS_VALUE_FIT)}
+NUMERICS = tuple(SETUPS)
 
 
 def section_train(args: argparse.Namespace) -> dict[str, Any]:
@@ -501,7 +507,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="train section: CPU devices the seeds are split over (>1: a subprocess with "
                         "--xla_force_host_platform_device_count; rows whose seeds it does not divide are skipped)")
     p.add_argument("--numerics", type=_name_list, default=["default"],
-                   help=f"train section: {' or '.join(NUMERICS)} (LEGACY_NUMERICS, the committed results')")
+                   help=f"train section: any of {', '.join(NUMERICS)} (legacy: the committed results' "
+                        "numerics and 5 x 10 value fit; fit5x10: the defaults with that value fit)")
     p.add_argument("--out", default="bench.json", help="JSON output path (default: bench.json)")
     return p
 

@@ -9,6 +9,9 @@ Paper defaults (Section 5): 5e4 steps per iteration (500 envs x 100 steps), 100 
 gamma 0.995, GAE lambda 0.95, kappa (``kl_step``) 0.01, hidden (64, 32) tanh, n = 32 reward heads.
 Settings the paper leaves open (value fits, CG, line search) follow the published CPO codes
 (reference-notes.md): CG 10 iterations, damping 0.1, 10 backtracking steps of 0.8, Adam 1e-3 value fits.
+The value fits take 3 epochs of 16 minibatches (48 Adam steps of 3,125 samples per seed); the committed
+results/ were made with 5 epochs of 10 (50 steps of 5,000; :data:`RESULTS_VALUE_FIT`), which cost 1.7x
+the compute for the same learning on the Fig. 3 and Fig. 5 settings (README, "Learning at the paper's settings").
 """
 
 from __future__ import annotations
@@ -33,6 +36,11 @@ KERNELS = ("fast", "legacy")
 #: ``Config(**LEGACY_NUMERICS)`` reproduces such a run bit for bit.
 LEGACY_NUMERICS = {"fvp": "hessian", "eval_block": 0, "line_search_first": 0,
                    "value_shuffle": "independent", "kernels": "legacy"}
+
+
+#: The value fit the committed results/ were made with (``mcpo reproduce`` in the paper mode keeps it so a
+#: rerun reproduces them bit for bit); the defaults are 3 epochs of 16 minibatches since.
+RESULTS_VALUE_FIT = {"value_epochs": 5, "value_minibatches": 10}
 
 
 def upgrade_config_dict(d: dict[str, Any]) -> dict[str, Any]:
@@ -112,8 +120,8 @@ class Config(metaclass=_ValidatedFields):
     hidden: tuple[int, ...] = (64, 32)
     cg_iters: int = 10
     line_search_steps: int = 10
-    value_epochs: int = 5
-    value_minibatches: int = 10
+    value_epochs: int = 3
+    value_minibatches: int = 16
     n_heads: int = 32
     fvp_fraction: float = 0.2
     fvp: str = "linearized"

@@ -66,7 +66,7 @@ import numpy as np
 
 from envs_jax.geometry import crossing_length
 from mcpo_jax import checkpoint, evaluate, plots
-from mcpo_jax.config import LEGACY_NUMERICS, Config
+from mcpo_jax.config import LEGACY_NUMERICS, RESULTS_VALUE_FIT, Config
 from mcpo_jax.runs import FAST_COMPILE, run_spec, train_seeds, upgrade_spec
 from mcpo_jax.stats import welch_t_test
 
@@ -153,13 +153,14 @@ class Settings:
     chunk: int = 10
     eval_episodes: int = 1000
     config_overrides: tuple[tuple[str, Any], ...] = ()
-    # How the update computes (not what): the paper mode keeps the numerics the committed results/ were
-    # made with, so that a rerun reproduces them bit for bit; --set fvp=linearized --set eval_block=1000
-    # (the library defaults, ~1.2x faster, float rounding apart the same update) overrides it.
+    # Config fields the committed results/ were made with that the defaults have changed since: how the
+    # update computes (LEGACY_NUMERICS, float rounding apart the same update) and the value fit
+    # (RESULTS_VALUE_FIT: 5 epochs of 10 minibatches, now 3 of 16). The paper mode keeps them, so that a
+    # rerun reproduces the committed results bit for bit; --set overrides any of them.
     numerics: tuple[tuple[str, Any], ...] = ()
 
 
-PAPER = Settings(numerics=tuple(sorted(LEGACY_NUMERICS.items())))
+PAPER = Settings(numerics=tuple(sorted({**LEGACY_NUMERICS, **RESULTS_VALUE_FIT}.items())))
 QUICK = Settings(quick=True, seeds=2, num_envs=32, num_steps=50, iterations=4, chunk=2, eval_episodes=100)
 _DEDICATED = {"algo": "the experiment", "delta": "the experiment", "num_iterations": "--iterations",
               "num_envs": "--num-envs", "num_steps": "--num-steps"}

@@ -198,6 +198,15 @@ def test_quick_and_paper_settings() -> None:
     assert {r.env for r in fig2.runs} == {"LakeWorld", "CoastWorld"}
 
 
+@pytest.mark.parametrize("name", reproduce.ORDER)
+def test_the_paper_mode_asks_for_the_settings_the_committed_results_were_made_with(name: str) -> None:
+    # If a default changes (the value fit did: 5 x 10 -> 3 x 16), the paper mode must keep the old value,
+    # or `mcpo reproduce` would refuse the committed results/ as "other settings" instead of reusing them.
+    saved = json.loads((Path(__file__).parents[1] / "results" / name / "result.json").read_text())["settings"]
+    exp = reproduce.EXPERIMENTS[name]
+    assert reproduce._upgraded(saved) == reproduce.experiment_settings(exp, reproduce.PAPER)
+
+
 def test_summary_of_an_empty_folder_lists_everything_as_not_run(tmp_path: Path) -> None:
     assert reproduce.main(["--summary-only", "--out", str(tmp_path)]) == 0
     text = (tmp_path / "summary.md").read_text()
