@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs_jax
-from mcpo_jax.config import LEGACY_NUMERICS, RESULTS_VALUE_FIT
+from mcpo_jax.config import LEGACY_NUMERICS, RESULTS_VALUE_FIT, Config
 
 DEFAULT_NUM_ENVS = (1, 16, 256, 4096, 65536)
 
@@ -250,7 +250,6 @@ def bench_train(algo: str, env_name: str, seeds: int, *, num_envs: int = 500, nu
     phases are then not timed). ``numerics``: one of :data:`SETUPS` (the Config defaults; the
     committed results' numerics and value fit; the defaults with the committed results' value fit).
     """
-    from mcpo_jax.config import Config
     from mcpo_jax.runs import jit_per_device, seed_keys, seed_sharding
     from mcpo_jax.train import make_trainer
 
@@ -392,7 +391,6 @@ def sweep_throughput(spec: dict[str, Any]) -> dict[str, Any]:
     ``spec["repeats"]`` more of the same (cached programs). ``steps_per_s`` counts the env steps of
     every point and seed of the training chunks (init and evaluation excluded), median over repeats."""
     from mcpo_jax import sweep as sweep_lib
-    from mcpo_jax.config import Config
 
     config = Config(algo=spec["algo"], num_envs=spec["num_envs"], num_steps=spec["num_steps"],
                     num_iterations=spec["iterations"], **spec["config"])

@@ -157,10 +157,10 @@ class Settings:
     # update computes (LEGACY_NUMERICS, float rounding apart the same update) and the value fit
     # (RESULTS_VALUE_FIT: 5 epochs of 10 minibatches, now 3 of 16). The paper mode keeps them, so that a
     # rerun reproduces the committed results bit for bit; --set overrides any of them.
-    numerics: tuple[tuple[str, Any], ...] = ()
+    results_fields: tuple[tuple[str, Any], ...] = ()
 
 
-PAPER = Settings(numerics=tuple(sorted({**LEGACY_NUMERICS, **RESULTS_VALUE_FIT}.items())))
+PAPER = Settings(results_fields=tuple(sorted({**LEGACY_NUMERICS, **RESULTS_VALUE_FIT}.items())))
 QUICK = Settings(quick=True, seeds=2, num_envs=32, num_steps=50, iterations=4, chunk=2, eval_episodes=100)
 _DEDICATED = {"algo": "the experiment", "delta": "the experiment", "num_iterations": "--iterations",
               "num_envs": "--num-envs", "num_steps": "--num-steps"}
@@ -170,7 +170,7 @@ def run_config(exp: Experiment, run: Run, settings: Settings) -> Config:
     """The validated ``Config`` of one run under ``settings``."""
     iterations = settings.iterations if settings.iterations is not None else exp.iterations
     config = Config(algo=run.algo, num_envs=settings.num_envs, num_steps=settings.num_steps,
-                    num_iterations=iterations, delta=run.delta, **dict(settings.numerics))
+                    num_iterations=iterations, delta=run.delta, **dict(settings.results_fields))
     return config.replace(**dict(settings.config_overrides))
 
 
