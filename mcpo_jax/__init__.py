@@ -1,1 +1,25 @@
-"""MCPO and CPO for safe RL in JAX (Masked Constrained Policy Optimization)."""
+"""CPO and MCPO (Masked Constrained Policy Optimization) for safe RL in JAX.
+
+The public API: ``Config`` and ``HyperParams`` (configuration), ``make_train`` (``train(key) -> (state,
+metrics)``, jit and vmap it), ``run`` (seeds x a grid of traceable fields, chunked, checkpointed, resumable,
+sharded over devices) and ``METRICS``. Evaluation is ``mcpo_jax.evaluate.evaluate``.
+
+The names are loaded on first use (PEP 562), so that ``import mcpo_jax.cli`` does not start JAX's backends
+before the command line has set the host device count.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_EXPORTS = {"Config": "mcpo_jax.config", "HyperParams": "mcpo_jax.config", "run": "mcpo_jax.runner",
+            "make_train": "mcpo_jax.update", "METRICS": "mcpo_jax.update"}
+__all__ = sorted(_EXPORTS)
+__version__ = "0.2.0"
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module 'mcpo_jax' has no attribute {name!r}")

@@ -1,52 +1,154 @@
-"""Benchmarks: one function per section, dispatched by ``--what``.
+"""Benchmarks: :func:`run_benchmarks` runs the sections named in ``what`` (:data:`SECTIONS`).
+
+``mcpo bench`` (``mcpo_jax.cli``) and ``scripts/benchmark.py`` parse the command line and call
+:func:`run_benchmarks`; this module has no argument parser. Every argument is validated first (a bad one
+raises ``ValueError`` naming it and the allowed values, before anything compiles). Each section's Markdown
+table goes to stdout and everything to the JSON file ``out``, written atomically
+(``checkpoint.atomic_write_text``), with the machine (platform, device, jax/jaxlib/flax/optax versions and
+the git commit of the package's folder, or ``None``).
+
+Common fields
+-------------
+* ``compile_s``: ``jit(...).lower(...)`` plus ``.compile()``, timed apart from any execution.
+* Steady times: the median over ``repeats`` executions after a first, warm-up one, each waited for with
+  ``block_until_ready``.
+* ``peak_rss_mib``: ``resource.getrusage(RUSAGE_SELF).ru_maxrss`` (KiB on Linux) after the row, the
+  process's high-water mark so far (it never goes down, so it bounds the row's peak from above);
+  ``peak_device_mib``: ``device.memory_stats()["peak_bytes_in_use"]`` where the backend reports it (GPU),
+  else ``None``.
 
 Sections
 --------
 ``env``
-    Raw environment throughput. For each env and each number of vmapped envs ``N``, one jitted
-    function runs ``jax.lax.scan`` over ``T`` steps of ``jax.vmap(env.step)`` (auto-reset included)
-    with actions drawn uniformly from the action box inside the scan; the per-step key splitting and
-    action sampling are part of the measured work, as they are in a real rollout. Reported:
+    Raw environment throughput. For each env and each number of vmapped envs ``N``, one jitted function
+    runs ``jax.lax.scan`` over ``T`` steps of ``jax.vmap(env.step)`` (auto-reset included) with actions drawn
+    uniformly from the action box inside the scan; the per-step key splitting and action sampling are part of
+    the measured work, as they are in a real rollout. Reported: ``compile_s``, ``first_call_s`` (the first
+    execution, with its one-off warm-up), ``steady_s`` and ``steps_per_s = N * T / steady_s``, the memory
+    fields. ``T`` is ``num_steps``, capped so that ``N * T <= max_env_steps`` (at least ``min_steps``), which
+    keeps the 65,536-env row short on a CPU; the table reports the ``T`` used.
 
-    * ``compile_s``: ``jit(...).lower(...)`` plus ``.compile()``, timed apart from any execution;
-    * ``first_call_s``: the first execution of the compiled function (includes one-off warm-up);
-    * ``steady_s``: the median over ``repeats`` further executions (``block_until_ready``), and
-      ``steps_per_s = N * T / steady_s``;
-    * ``peak_rss_mib``: ``resource.getrusage(RUSAGE_SELF).ru_maxrss`` (KiB on Linux) after the row,
-      i.e. the process's high-water mark so far (it never goes down, so it bounds the row's peak from
-      above); ``peak_device_mib``: ``device.memory_stats()["peak_bytes_in_use"]`` where the backend
-      reports it (GPU), else ``None``.
+``matmul``
+    This machine's float32 matrix-product speed, the yardstick of the FLOP/s figures: for each shape
+    ``[m, k] @ [k, n]`` of :data:`MATMUL_SHAPES` (2048^3; 50000x64 @ 64x32, a layer of the policy on a
+    paper-size batch; 3125x64 @ 64x32, one value-fit minibatch) one jitted program runs ``inner`` products
+    in a ``lax.fori_loop``, each on a right-hand side shifted by the loop index (so XLA cannot hoist it) and
+    summed into an accumulator; ``inner`` is chosen so that one call does about 4 GFLOP, which makes the call
+    overhead negligible for the small shapes. ``gflops = 2 m n k * inner / steady_s / 1e9`` (the hand count;
+    the shift and the sum add ``(k + m) n`` per product, under 1 % here). The 2048^3 figure is the peak
+    (``peak_gflops``) the train section compares with; when ``train`` is asked without ``matmul`` that shape
+    alone is measured for it (reported with the train rows). ``matmul`` runs before ``train`` when both are
+    asked; the other sections run in the order given.
 
-    ``T`` is ``num_steps``, capped so that ``N * T <= max_env_steps`` (at least ``min_steps``), which
-    keeps the 65,536-env row short on a CPU; the table reports the ``T`` actually used.
+``train``
+    Training throughput per algorithm x seed count x host-device count at paper settings (``train_envs`` x
+    ``train_steps`` env steps per seed and iteration, everything else the ``Config`` defaults) on
+    ``envs[0]``. A chunk of ``iterations`` updates (``update.run_updates`` from a fresh ``update.init``) is
+    compiled with ``devices.jit_per_device`` over the seeds: ``compile_s``; ``iter_s`` is the median over
+    ``repeats`` executions of the chunk (all from the same initial state) divided by ``iterations``;
+    ``steps_per_s = seeds * batch / iter_s``; ``ls_candidates``: the line-search candidates evaluated per
+    iteration (mean over the chunk; each device evaluates what its neediest seed needs, see
+    :func:`line_search_evaluations`). A row with ``n > 1`` host devices runs in a subprocess whose
+    ``XLA_FLAGS`` has ``devices.host_device_flags(..., n)`` and ``JAX_PLATFORMS=cpu`` (XLA reads the flag when
+    it starts); rows whose seed count ``n`` does not divide are skipped.
 
-Usage: ``python scripts/benchmark.py --what env --envs LakeWorld,CoastWorld --num-steps 1000
---out bench.json`` (also ``mcpo bench``). The Markdown table goes to stdout; the JSON is written
-atomically (temporary file in the same folder, then ``os.replace``).
+    With ``phases`` (one device only), each phase of Algorithm 1 is jitted and vmapped over the seeds on its
+    own, as ``mcpo_jax.update``'s functions, on the inputs the previous phase produced (computed once, from
+    the same initial state): ``collect``; ``estimate``; ``surrogate_gradients`` (``policy_batch`` included);
+    ``conjugate_gradient`` (H^-1 g and H^-1 b: two ``conjugate_gradient`` solves on one ``fisher_product``);
+    ``line_search`` (``trust_region.cpo_direction``, the finiteness guard and ``update.line_search``, as
+    ``update.policy_step`` does); ``fit_values``. Each phase reports ``s`` (steady time for all seeds),
+    ``flops`` and ``transcendentals`` (corrected as below; the raw XLA counts are ``xla_flops`` and
+    ``xla_transcendentals``), ``gflops = flops / s / 1e9`` and ``peak_share = gflops / peak_gflops``.
+    The row adds ``update_flops`` (the sum of the phases), ``update_gflops = update_flops / iter_s / 1e9``
+    (at the fused update's measured time) and ``update_peak_share``.
+
+``sweep``
+    Throughput of one sharded sweep program: ``runner.run`` over the grid of :data:`SWEEP_BENCH` (the paper's
+    unsafe rewards, 6 points x 2 seeds, reduced sizes) on ``envs[0]``, in a subprocess with 1 and with 2
+    forced host devices (plus the default devices where the default backend is not the CPU): the first run
+    compiles; ``run_s`` is the median of ``repeats`` further runs' ``timing["run_s"]`` (training chunks
+    only: init, compilation and evaluation excluded), ``steps_per_s = env_steps / run_s`` counting every
+    point and seed.
+
+FLOP counts
+-----------
+XLA's ``compiled.cost_analysis()`` (a dict, or a list of one dict per program in some jax versions: the
+entries are summed) counts the body of a ``while`` loop once, whatever its trip count, and a ``conditional``
+as its most expensive branch (both checked on this jax). Every ``lax.scan`` (``fori_loop`` with static
+bounds is a scan) lowers to such a loop, so :func:`corrected_cost` walks the phase's jaxpr and, for a loop
+of ``L`` trips whose body XLA counts ``c`` times (``c = 1``; with ``unroll = u < L``, ``u + L mod u``; fully
+unrolled, ``L``), adds ``(L - c) * X(body) + L * E(body)``, where ``X(body)`` is XLA's count of the body
+compiled alone (the body's jaxpr, lowered on its own) and ``E(body)`` the same correction applied inside
+the body (nested loops). For a ``cond`` it replaces XLA's ``max_i X(branch_i)`` by ``max_i T(branch_i)``
+(every optional branch taken) or ``min_i T(branch_i)`` (none taken), ``T = X + E``; calls (``jit``,
+``custom_jvp``, ``custom_vmap``, ...) are recursed into. ``while`` loops of unknown trip count are counted
+once and listed in ``uncorrected``. The body compiled alone keeps all it returns, so work XLA would drop or
+hoist out of the loop in context is counted at every trip (a small overcount, if any).
+``tests/run/test_bench.py`` checks the correction against hand counts (a scan of ``L`` matrix products
+counts ``2 m n k L``).
+
+Per phase, what the correction multiplies (``S`` seeds, vmapped, everywhere):
+
+* ``collect``: the rollout scan, ``num_steps`` trips of one step of all envs (policy forward pass, sampling,
+  env step with auto-reset).
+* ``estimate``: the reverse scans of GAE (reward, masked, cost) and of the n-step head targets, ``num_steps``
+  trips each; the forward passes of the value models are outside loops. The bootstrap's overflow fallback
+  (``run_if``, a full second pass of the value models) is counted as not taken (``min``): its buffer holds
+  every truncation when the env's time limit is static, as here.
+* ``surrogate_gradients``: no loop (one forward pass, the shared backward pass, the weighted sums), XLA's
+  count as it is.
+* ``conjugate_gradient``: the linearisation of the policy on the Fisher samples once, then two
+  ``fori_loop`` scans of ``cg_iters`` trips of one Fisher-vector product (linear forward, transposed pass)
+  plus the CG vector updates.
+* ``line_search``: the candidates are vmapped and each candidate's ``blocked_sum`` is a scan of
+  ``ceil(batch / eval_block)`` blocks of forward passes; the stages after the first are ``run_if`` conds.
+  The phase is counted twice: with no optional stage taken (``flops_min``, the first stage's candidates)
+  and with all taken (``flops_all_candidates``, ``line_search_steps`` candidates); since a stage costs in
+  proportion to its candidates, ``flops = flops_min + (flops_all_candidates - flops_min) * (cand - first) /
+  (line_search_steps - first)`` with ``cand`` the candidates this phase evaluated (``ls_candidates``, its
+  neediest seed's) and ``first`` the first stage's size; transcendentals alike.
+* ``fit_values``: the permutations (sorts) once, then the epoch scan (``value_epochs`` trips) of the
+  minibatch scan (``value_minibatches`` trips) of one gather and one Adam step of both value models:
+  ``epochs x minibatches`` Adam steps.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
 import platform
 import resource
 import statistics
+import subprocess
 import sys
 import time
 from collections.abc import Callable, Sequence
-from typing import Any
+from pathlib import Path
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.extend import core as jcore
 
 import envs_jax
-from mcpo_jax.config import LEGACY_NUMERICS, RESULTS_VALUE_FIT, Config
+from mcpo_jax import devices as devices_lib, trust_region, update as upd
+from mcpo_jax.checkpoint import atomic_write_text
+from mcpo_jax.config import ALGOS, Config
+from mcpo_jax.runner import run as runner_run, seed_keys
 
+SECTIONS = ("env", "train", "sweep", "matmul")
 DEFAULT_NUM_ENVS = (1, 16, 256, 4096, 65536)
+#: ``(m, k, n)`` of the matmul section; the first is the peak the train section compares with.
+MATMUL_SHAPES: tuple[tuple[int, int, int], ...] = ((2048, 2048, 2048), (50000, 64, 32), (3125, 64, 32))
+PEAK_SHAPE = MATMUL_SHAPES[0]
+#: FLOPs one timed matmul call aims at (``inner`` products per call).
+MATMUL_TARGET_FLOPS = 4e9
+#: Updates per compiled chunk in the train section.
+TRAIN_ITERATIONS = 2
+PHASES = ("collect", "estimate", "surrogate_gradients", "conjugate_gradient", "line_search", "fit_values")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -76,10 +178,45 @@ def device_description() -> str:
     return f"{d.platform}:{getattr(d, 'device_kind', d.platform)} x{jax.device_count()}"
 
 
-def write_json_atomic(path: str, payload: Any) -> None:
-    """Write ``payload`` as JSON to ``path`` atomically (``checkpoint.atomic_write_text``)."""
-    from mcpo_jax.checkpoint import atomic_write_text
+def git_commit() -> str | None:
+    """``git rev-parse HEAD`` in the package's folder, or ``None`` (no git, not a checkout)."""
+    try:
+        proc = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
+                              capture_output=True, text=True, timeout=10, check=False)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    commit = proc.stdout.strip()
+    return commit if proc.returncode == 0 and commit else None
 
+
+def _version(module: str) -> str | None:
+    try:
+        return __import__(module).__version__
+    except (ImportError, AttributeError):
+        return None
+
+
+def machine_info() -> dict[str, Any]:
+    """Where the numbers were measured: platform, device, library versions, git commit."""
+    return {
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+        "processor": platform.processor() or None,
+        "cpu_count": os.cpu_count(),
+        "python": platform.python_version(),
+        "host": platform.node(),
+        "backend": jax.default_backend(),
+        "device": device_description(),
+        "jax": jax.__version__,
+        "jaxlib": _version("jaxlib"),
+        "flax": _version("flax"),
+        "optax": _version("optax"),
+        "git_commit": git_commit(),
+    }
+
+
+def write_json_atomic(path: str | os.PathLike, payload: Any) -> None:
+    """Write ``payload`` as JSON to ``path`` atomically (``checkpoint.atomic_write_text``)."""
     atomic_write_text(path, json.dumps(payload, indent=2, sort_keys=False) + "\n")
 
 
@@ -97,27 +234,161 @@ def markdown_table(rows: Sequence[dict[str, Any]], columns: Sequence[tuple[str, 
     return "\n".join(lines)
 
 
-def _time_compiled(fn: Callable[[jax.Array], Any], key: jax.Array, repeats: int) -> tuple[float, float]:
-    """(first call, median of ``repeats`` steady calls), each blocked until ready."""
+def _steady(fn: Callable[[], Any], repeats: int) -> tuple[float, float]:
+    """(first call, median of ``repeats`` further calls) of ``fn()``, each blocked until ready."""
     t0 = time.perf_counter()
-    jax.block_until_ready(fn(key))
+    jax.block_until_ready(fn())
     first = time.perf_counter() - t0
     times = []
-    for i in range(repeats):
-        k = jax.random.fold_in(key, i + 1)
+    for _ in range(repeats):
         t0 = time.perf_counter()
-        jax.block_until_ready(fn(k))
+        jax.block_until_ready(fn())
         times.append(time.perf_counter() - t0)
     return first, statistics.median(times)
+
+
+def _log(msg: str) -> None:
+    print(f"[bench] {msg}", file=sys.stderr, flush=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# FLOP counts: XLA's cost analysis, corrected for loop trip counts
+
+
+class Cost(NamedTuple):
+    flops: float
+    transcendentals: float
+
+    def __add__(self, other: Any) -> Cost:  # type: ignore[override]
+        return Cost(self.flops + other.flops, self.transcendentals + other.transcendentals)
+
+    def __sub__(self, other: Any) -> Cost:
+        return Cost(self.flops - other.flops, self.transcendentals - other.transcendentals)
+
+    def scale(self, factor: float) -> Cost:
+        return Cost(self.flops * factor, self.transcendentals * factor)
+
+
+ZERO = Cost(0.0, 0.0)
+
+
+def xla_cost(compiled: Any) -> Cost:
+    """FLOPs and transcendentals of ``compiled`` (``jax.stages.Compiled``) as XLA's cost analysis counts them
+    (loop bodies once). ``cost_analysis()`` is a dict, or a list of dicts (one per program) in some jax
+    versions; the entries are summed."""
+    analysis = compiled.cost_analysis()
+    entries = [analysis] if isinstance(analysis, dict) else list(analysis or [])
+    flops = sum(float(e.get("flops", 0.0)) for e in entries if e)
+    trans = sum(float(e.get("transcendentals", 0.0)) for e in entries if e)
+    return Cost(max(flops, 0.0), max(trans, 0.0))
+
+
+def _closed(jaxpr: Any) -> Any:
+    return jaxpr if isinstance(jaxpr, jcore.ClosedJaxpr) else jcore.ClosedJaxpr(jaxpr, [])
+
+
+def jaxpr_xla_cost(closed: Any, cache: dict[int, Cost] | None = None) -> Cost:
+    """XLA's count (loop bodies once) of a closed jaxpr compiled on its own."""
+    closed = _closed(closed)
+    if cache is not None and id(closed) in cache:
+        return cache[id(closed)]
+    args = [jax.ShapeDtypeStruct(v.aval.shape, v.aval.dtype, weak_type=getattr(v.aval, "weak_type", False))
+            for v in closed.jaxpr.invars]
+    cost = xla_cost(jax.jit(jcore.jaxpr_as_fun(closed)).lower(*args).compile())
+    if cache is not None:
+        cache[id(closed)] = cost
+        cache.setdefault(-1 - id(closed), closed)  # type: ignore[arg-type]  # keep it alive: ids stay unique
+    return cost
+
+
+def counted_trips(length: int, unroll: Any) -> int:
+    """How many times XLA's cost analysis counts the body of a scan of ``length`` trips unrolled ``unroll``
+    times: the lowered loop body holds ``unroll`` copies and a remainder of ``length mod unroll`` more."""
+    length = int(length)
+    u = length if unroll is True else max(1, int(unroll or 1))
+    return length if u >= length else u + length % u
+
+
+def _sub_jaxprs(value: Any) -> list[Any]:
+    if isinstance(value, (jcore.ClosedJaxpr, jcore.Jaxpr)):
+        return [value]
+    if isinstance(value, (tuple, list)):
+        return [j for v in value for j in _sub_jaxprs(v)]
+    return []
+
+
+def loop_correction(jaxpr: Any, conds: str = "max", cache: dict[int, Cost] | None = None,
+                    notes: list[str] | None = None) -> Cost:
+    """``T - X`` for ``jaxpr``: what executing its loops ``trip count`` times (and its conds by ``conds``:
+    ``"max"`` every costliest branch, ``"min"`` every cheapest) adds to XLA's count ``X``. See the module
+    docstring. ``notes`` collects one line per loop or cond found."""
+    if conds not in ("max", "min"):
+        raise ValueError(f"conds must be 'max' or 'min', got {conds!r}")
+    cache = {} if cache is None else cache
+    notes = [] if notes is None else notes
+    inner = jaxpr.jaxpr if isinstance(jaxpr, jcore.ClosedJaxpr) else jaxpr
+    extra = ZERO
+    for eqn in inner.eqns:
+        name = eqn.primitive.name
+        if name == "scan":
+            body = eqn.params["jaxpr"]
+            length = int(eqn.params["length"])
+            counted = counted_trips(length, eqn.params.get("unroll", 1))
+            x_body = jaxpr_xla_cost(body, cache)
+            e_body = loop_correction(body, conds, cache, notes)
+            notes.append(f"scan x{length}")
+            extra = extra + x_body.scale(length - counted) + e_body.scale(length)
+        elif name == "cond":
+            branches = eqn.params["branches"]
+            xs = [jaxpr_xla_cost(b, cache) for b in branches]
+            ts = [x + loop_correction(b, conds, cache, notes) for x, b in zip(xs, branches, strict=True)]
+            pick = max if conds == "max" else min
+            chosen = pick(ts, key=lambda c: c.flops)
+            counted = max(xs, key=lambda c: c.flops)
+            notes.append(f"cond ({conds})")
+            extra = extra + chosen - counted
+        elif name == "while":
+            notes.append("while (trip count unknown: counted once)")
+            extra = extra + loop_correction(eqn.params["body_jaxpr"], conds, cache, notes)
+        else:
+            for value in eqn.params.values():
+                for sub in _sub_jaxprs(value):
+                    extra = extra + loop_correction(sub, conds, cache, notes)
+    return extra
+
+
+def corrected_cost(fn: Callable[..., Any], *args: Any, conds: str = "max", compiled: Any = None,
+                   cache: dict[int, Cost] | None = None) -> dict[str, Any]:
+    """FLOPs and transcendentals of ``jax.jit(fn)(*args)`` with every loop counted at its trip count.
+
+    Returns ``flops``, ``transcendentals`` (corrected), ``xla_flops``, ``xla_transcendentals`` (XLA's count
+    of the whole program, loop bodies once), ``loops`` (the loops and conds found, e.g. ``"scan x100"``) and
+    ``uncorrected`` (``while`` loops of unknown trip count). ``compiled``: the compiled ``jax.jit(fn)`` for
+    ``args``, if already at hand (it is compiled otherwise)."""
+    traced = jax.jit(fn).trace(*args)
+    if compiled is None:
+        compiled = traced.lower().compile()
+    base = xla_cost(compiled)
+    notes: list[str] = []
+    extra = loop_correction(traced.jaxpr, conds, {} if cache is None else cache, notes)
+    total = base + extra
+    return {"flops": total.flops, "transcendentals": total.transcendentals, "xla_flops": base.flops,
+            "xla_transcendentals": base.transcendentals, "loops": _summarise(notes),
+            "uncorrected": sum(n.startswith("while") for n in notes)}
+
+
+def _summarise(notes: Sequence[str]) -> list[str]:
+    counts: dict[str, int] = {}
+    for n in notes:
+        counts[n] = counts.get(n, 0) + 1
+    return [n if k == 1 else f"{k} x {n}" for n, k in counts.items()]
 
 
 # ----------------------------------------------------------------------------------------------
 # Section: env
 
 
-def make_env_scan(
-    env: envs_jax.Env, params: Any, num_envs: int, num_steps: int
-) -> Callable[[jax.Array], Any]:
+def make_env_scan(env: envs_jax.Env, params: Any, num_envs: int, num_steps: int) -> Callable[[jax.Array], Any]:
     """``run(key)``: reset ``num_envs`` envs, then scan ``num_steps`` vmapped auto-resetting steps under
     uniform random actions. Returns the final states, the sum of rewards and the number of episode
     ends, so that the work of every step is live (the cost is a function of ``done``, the observation
@@ -126,16 +397,14 @@ def make_env_scan(
     v_reset = jax.vmap(env.reset, in_axes=(0, None))
     v_step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
 
-    def run(key: jax.Array):
+    def run(key: jax.Array) -> Any:
         k_reset, k_run = jax.random.split(key)
         _, state = v_reset(jax.random.split(k_reset, num_envs), params)
 
-        def body(carry, k):
+        def body(carry: Any, k: jax.Array) -> tuple[Any, None]:
             state, reward_sum, ends = carry
             k_act, k_step = jax.random.split(k)
-            action = jax.random.uniform(
-                k_act, (num_envs, *space.shape), minval=space.low, maxval=space.high
-            )
+            action = jax.random.uniform(k_act, (num_envs, *space.shape), minval=space.low, maxval=space.high)
             _, state, reward, _, done, _ = v_step(jax.random.split(k_step, num_envs), state, action, params)
             return (state, reward_sum + jnp.sum(reward), ends + jnp.sum(done)), None
 
@@ -153,18 +422,9 @@ def steps_for(num_envs: int, num_steps: int, max_env_steps: int, min_steps: int)
     return max(capped, min(int(min_steps), int(num_steps)), 1)
 
 
-def bench_env(
-    env_name: str,
-    num_envs_list: Sequence[int] = DEFAULT_NUM_ENVS,
-    num_steps: int = 1000,
-    *,
-    max_env_steps: int = 2**24,
-    min_steps: int = 16,
-    repeats: int = 3,
-    seed: int = 0,
-    progress: bool = False,
-    **overrides: Any,
-) -> list[dict[str, Any]]:
+def bench_env(env_name: str, num_envs_list: Sequence[int] = DEFAULT_NUM_ENVS, num_steps: int = 1000, *,
+              max_env_steps: int = 2**24, min_steps: int = 16, repeats: int = 3, seed: int = 0,
+              progress: bool = False, **overrides: Any) -> list[dict[str, Any]]:
     """Raw env steps/s for each number of vmapped envs; one row (dict) per entry of ``num_envs_list``.
 
     ``overrides`` go to ``envs_jax.make``. See the module docstring for what each field measures.
@@ -183,28 +443,18 @@ def bench_env(
         t1 = time.perf_counter()
         compiled = lowered.compile()
         t2 = time.perf_counter()
-        first, steady = _time_compiled(compiled, key, repeats)
-        rows.append(
-            {
-                "env": env_name,
-                "num_envs": n,
-                "num_steps": steps,
-                "env_steps": n * steps,
-                "lower_s": t1 - t0,
-                "compile_s": t2 - t0,
-                "first_call_s": first,
-                "steady_s": steady,
-                "steps_per_s": n * steps / steady,
-                "peak_rss_mib": peak_rss_mib(),
-                "peak_device_mib": peak_device_mib(),
-                "device": device_description(),
-            }
-        )
+        calls = iter(range(1, 10**9))
+        first, steady = _steady(lambda: compiled(jax.random.fold_in(key, next(calls))), repeats)
+        rows.append({
+            "env": env_name, "num_envs": n, "num_steps": steps, "env_steps": n * steps, "lower_s": t1 - t0,
+            "compile_s": t2 - t0, "first_call_s": first, "steady_s": steady, "steps_per_s": n * steps / steady,
+            "peak_rss_mib": peak_rss_mib(), "peak_device_mib": peak_device_mib(), "device": device_description(),
+        })
         del compiled, lowered
         if progress:
             r = rows[-1]
-            print(f"[bench env] {env_name} envs={n} steps={steps} compile={r['compile_s']:.2f}s "
-                  f"steady={r['steady_s']:.4f}s {r['steps_per_s']:,.0f} steps/s", file=sys.stderr, flush=True)
+            _log(f"env {env_name} envs={n} steps={steps} compile={r['compile_s']:.2f}s "
+                 f"steady={r['steady_s']:.4f}s {r['steps_per_s']:,.0f} steps/s")
     return rows
 
 
@@ -221,112 +471,192 @@ ENV_COLUMNS = (
 )
 
 
-def section_env(args: argparse.Namespace) -> dict[str, Any]:
-    rows: list[dict[str, Any]] = []
-    for name in args.envs:
-        rows.extend(
-            bench_env(name, args.num_envs, args.num_steps, max_env_steps=args.max_env_steps,
-                      repeats=args.repeats, seed=args.seed, progress=True)
-        )
-    return {"rows": rows, "table": markdown_table(rows, ENV_COLUMNS)}
+# ----------------------------------------------------------------------------------------------
+# Section: matmul
+
+
+def bench_matmul(m: int, k: int, n: int, *, repeats: int = 3, seed: int = 0,
+                 target_flops: float = MATMUL_TARGET_FLOPS) -> dict[str, Any]:
+    """Float32 ``[m, k] @ [k, n]`` speed (module docstring): ``inner`` products per jitted call."""
+    inner = max(1, math.ceil(target_flops / (2.0 * m * n * k)))
+    kx, kw = jax.random.split(jax.random.PRNGKey(seed))
+    x = jax.random.normal(kx, (m, k), jnp.float32)
+    w = jax.random.normal(kw, (k, n), jnp.float32)
+
+    def products(x: jax.Array, w: jax.Array) -> jax.Array:
+        def body(i: jax.Array, acc: jax.Array) -> jax.Array:
+            return acc + x @ (w + i.astype(jnp.float32))
+
+        return jax.lax.fori_loop(0, inner, body, jnp.zeros((m, n), jnp.float32))
+
+    t0 = time.perf_counter()
+    compiled = jax.jit(products).lower(x, w).compile()
+    compile_s = time.perf_counter() - t0
+    first, steady = _steady(lambda: compiled(x, w), repeats)
+    flops = 2.0 * m * n * k * inner
+    return {"shape": f"{m}x{k} @ {k}x{n}", "m": m, "k": k, "n": n, "inner": inner, "flops_per_call": flops,
+            "compile_s": compile_s, "first_call_s": first, "steady_s": steady, "gflops": flops / steady / 1e9,
+            "device": device_description()}
+
+
+MATMUL_COLUMNS = (
+    ("shape", "shape", ""),
+    ("inner", "products / call", "d"),
+    ("steady_s", "steady s", ".4f"),
+    ("gflops", "GFLOP/s", ".1f"),
+)
 
 
 # ----------------------------------------------------------------------------------------------
-# End-to-end training throughput and its phases
+# Section: train
 
 
-def bench_train(algo: str, env_name: str, seeds: int, *, num_envs: int = 500, num_steps: int = 100,
-                iterations: int = 2, repeats: int = 2, phases: bool = True, devices: int = 1,
-                numerics: str = "default") -> dict[str, Any]:
-    """Throughput of ``jit(vmap(run))`` over ``seeds`` at paper settings (500 x 100 steps per iteration).
-
-    ``compile_s`` is lower + compile of a chunk of ``iterations`` updates; ``iter_s`` the steady
-    time of one update (median over ``repeats`` chunks / ``iterations``); ``steps_per_s`` counts env
-    steps of all seeds. With ``phases`` each phase of the update (rollout, advantages, CG direction,
-    line search, value fits) is jitted and vmapped on its own and timed the same way; they add up to
-    about ``iter_s`` (the fused update can be a little faster).
-
-    ``devices``: the seeds are split over that many of ``jax.devices()`` (``runs.seed_sharding``; the
-    phases are then not timed). ``numerics``: one of :data:`SETUPS` (the Config defaults; the
-    committed results' numerics and value fit; the defaults with the committed results' value fit).
-    """
-    from mcpo_jax.runs import jit_per_device, seed_keys, seed_sharding
-    from mcpo_jax.train import make_trainer
-
-    if numerics not in NUMERICS:
-        raise ValueError(f"numerics must be one of {', '.join(NUMERICS)}, got {numerics!r}")
-    env, env_params = envs_jax.make(env_name)
-    config = Config(algo=algo, num_envs=num_envs, num_steps=num_steps, **SETUPS[numerics])
-    sharding = seed_sharding(seeds, devices)
-    tr = make_trainer(config, env, env_params)
-    hp = config.hyperparams()
-    state = jit_per_device(tr.init, sharding)(seed_keys(seeds))
-    chunk = jit_per_device(lambda s: tr.run(s, None, None, iterations), sharding)
-    t0 = time.perf_counter()
-    compiled = chunk.lower(state).compile()
-    compile_s = time.perf_counter() - t0
-    _, chunk_metrics = jax.block_until_ready(compiled(state))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(compiled(state))
-        times.append(time.perf_counter() - t0)
-    iter_s = statistics.median(times) / iterations
-    row: dict[str, Any] = {
-        "algo": algo, "env": env_name, "seeds": seeds, "devices": devices, "numerics": numerics,
-        "fvp": config.fvp, "eval_block": config.eval_block, "batch": config.batch_size,
-        "value_fit": f"{config.value_epochs}x{config.value_minibatches}", "compile_s": compile_s,
-        "iter_s": iter_s, "steps_per_s": seeds * config.batch_size / iter_s, "peak_rss_mib": peak_rss_mib(),
-        "peak_device_mib": peak_device_mib(),
-        "ls_candidates": line_search_evaluations(chunk_metrics["step_frac"], chunk_metrics["accepted"],
-                                                 config.line_search_steps, config.line_search_first, devices),
-    }
-    if phases and sharding is None:
-        ph = tr.phases
-        keys = jax.random.split(jax.random.PRNGKey(1), seeds)
-        fns = {
-            "rollout": jax.jit(jax.vmap(lambda s, k: ph["collect"](s, k, env_params))),
-            "advantages": jax.jit(jax.vmap(lambda s, b, st: ph["estimate"](s, b, st, hp))),
-            "cg": jax.jit(jax.vmap(lambda pp, e: ph["direction"](pp, e, hp))),
-            "line_search": jax.jit(jax.vmap(lambda pp, e, d: ph["line_search"](pp, e, hp, d))),
-            "value_fits": jax.jit(jax.vmap(lambda s, e, k: ph["fit_values"](s, e, k, hp))),
-        }
-
-        def timed(name: str, *args: Any) -> Any:
-            out = jax.block_until_ready(fns[name](*args))
-            best = math.inf
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                jax.block_until_ready(fns[name](*args))
-                best = min(best, time.perf_counter() - t0)
-            row[f"{name}_s"] = best
-            return out
-
-        _, batch, stats = timed("rollout", state, keys)
-        est = timed("advantages", state, batch, stats)
-        d = timed("cg", state.params["policy"], est)
-        timed("line_search", state.params["policy"], est, d)
-        timed("value_fits", state, est, keys)
-    return row
-
-
-def line_search_evaluations(step_frac: Any, accepted: Any, num_steps: int, first: int, groups: int,
-                            decay: float = 0.8) -> float:
-    """Candidates the staged line search evaluated per iteration (mean), from the metrics ``[seeds, iters]``.
+def line_search_evaluations(step_frac: Any, accepted: Any, num_steps: int, groups: int = 1,
+                            first: int = trust_region.FIRST_STAGE, decay: float = 0.8) -> float:
+    """Candidates the staged line search evaluated per iteration (mean), from the metrics ``[seeds, iters]``
+    (or ``[seeds]``).
 
     A seed needs the stages up to the one holding its accepted candidate (all of them when none passed);
     the seeds on one device are one batch, which evaluates what its neediest seed needs (the seeds are
-    split over ``groups`` devices in contiguous blocks, as ``runs.seed_sharding`` does).
+    split over ``groups`` devices in contiguous blocks, as ``devices.row_sharding`` does).
     """
-    from mcpo_jax.trust_region import line_search_stages
-
     frac = np.asarray(step_frac, np.float64)
     ok = np.asarray(accepted) > 0
+    if frac.ndim == 1:
+        frac, ok = frac[:, None], ok[:, None]
     j = np.where(ok, np.rint(np.log(np.where(ok, frac, 1.0)) / np.log(decay)), num_steps - 1).astype(int)
-    bounds = np.asarray(line_search_stages(num_steps, first))
-    evaluated = bounds[np.searchsorted(bounds, j, side="right")]  # end of the stage holding j
+    bounds = np.asarray(trust_region.line_search_stages(num_steps, first))
+    evaluated = bounds[np.searchsorted(bounds, np.clip(j, 0, num_steps - 1), side="right")]
     neediest = evaluated.reshape(groups, -1, evaluated.shape[-1]).max(axis=1)
     return float(neediest.mean())
+
+
+def _strong(tree: Any) -> Any:
+    """Weakly typed leaves made strong (values unchanged), so the state's types do not depend on its origin."""
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=jnp.result_type(x)), tree)
+
+
+def phase_functions(static: upd.Static, hp: Any, env_params: Any) -> dict[str, Callable[..., Any]]:
+    """The phases of one update (``update.update``), one seed each, as ``mcpo_jax.update``'s functions."""
+
+    def collect(policy_params: Any, carry: Any, key: jax.Array) -> Any:
+        return upd.collect(static, policy_params, carry, env_params, key)
+
+    def estimate(state: upd.TrainState, batch: Any, stats: Any) -> upd.Estimates:
+        return upd.estimate(static, hp, state, batch, stats)
+
+    def surrogate_gradients(policy_params: Any, est: upd.Estimates) -> Any:
+        pb = upd.policy_batch(static, policy_params, est)
+        g, b, surr_k = upd.surrogate_gradients(static, policy_params, pb)
+        return pb, g, b, surr_k
+
+    def conjugate_gradient(policy_params: Any, pb: upd.PolicyBatch, g: jax.Array, b: jax.Array) -> Any:
+        fvp = upd.fisher_product(static, policy_params, pb, hp.cg_damping)
+        return upd.conjugate_gradient(static, fvp, g), upd.conjugate_gradient(static, fvp, b)
+
+    def line_search(policy_params: Any, pb: upd.PolicyBatch, g: jax.Array, b: jax.Array, hinv_g: jax.Array,
+                    hinv_b: jax.Array, surr_k: jax.Array, c: jax.Array) -> Any:
+        x, info = trust_region.cpo_direction(hinv_g, hinv_b, g @ hinv_g, g @ hinv_b, b @ hinv_b, c, hp.kl_step)
+        finite = upd.all_finite((g, b, hinv_g, hinv_b, x, c, info["lam"], info["nu"]))
+        return upd.line_search(static, hp, policy_params, pb, jnp.where(finite, x, 0.0),
+                               dict(info, finite=finite), surr_k, c)
+
+    def fit_values(state: upd.TrainState, est: upd.Estimates, key: jax.Array) -> Any:
+        return upd.fit_values(static, hp, state, est, key)
+
+    return {"collect": collect, "estimate": estimate, "surrogate_gradients": surrogate_gradients,
+            "conjugate_gradient": conjugate_gradient, "line_search": line_search, "fit_values": fit_values}
+
+
+def bench_phases(static: upd.Static, hp: Any, env_params: Any, state: upd.TrainState, repeats: int,
+                 peak_gflops: float | None) -> list[dict[str, Any]]:
+    """Time and count each phase of one update (module docstring), vmapped over the seeds of ``state``."""
+    config = static.config
+    fns = phase_functions(static, hp, env_params)
+    cache: dict[int, Cost] = {}
+    rows: list[dict[str, Any]] = []
+
+    def phase(name: str, *args: Any, conds: str = "max") -> Any:
+        fn = jax.vmap(fns[name])
+        t0 = time.perf_counter()
+        compiled = jax.jit(fn).lower(*args).compile()
+        compile_s = time.perf_counter() - t0
+        out = jax.block_until_ready(compiled(*args))
+        _, s = _steady(lambda: compiled(*args), repeats)
+        cost = corrected_cost(fn, *args, conds=conds, compiled=compiled, cache=cache)
+        rows.append({"phase": name, "compile_s": compile_s, "s": s, **cost})
+        return out
+
+    keys = jax.vmap(lambda k: jax.random.split(k, 3))(state.key)
+    k_roll, k_fit = keys[:, 1], keys[:, 2]
+    policy_params = state.params["policy"]
+    _, batch, stats = phase("collect", policy_params, state.env, k_roll)
+    est = phase("estimate", state, batch, stats, conds="min")
+    pb, g, b, surr_k = phase("surrogate_gradients", policy_params, est)
+    hinv_g, hinv_b = phase("conjugate_gradient", policy_params, pb, g, b)
+    ls_args = (policy_params, pb, g, b, hinv_g, hinv_b, surr_k, est.c)
+    _, info = phase("line_search", *ls_args, conds="max")
+    phase("fit_values", state, est, k_fit)
+
+    # The line search: interpolate between no optional stage and all of them by the candidates evaluated.
+    ls = rows[PHASES.index("line_search")]
+    low = corrected_cost(jax.vmap(fns["line_search"]), *ls_args, conds="min", cache=cache)
+    steps = config.line_search_steps
+    first = min(trust_region.FIRST_STAGE, steps)
+    cand = line_search_evaluations(info["step_frac"], info["accepted"], steps)
+    frac = (cand - first) / (steps - first) if steps > first else 1.0
+    ls.update(candidates=cand, flops_all_candidates=ls["flops"], flops_min=low["flops"],
+              transcendentals_all_candidates=ls["transcendentals"], transcendentals_min=low["transcendentals"],
+              flops=low["flops"] + frac * (ls["flops"] - low["flops"]),
+              transcendentals=low["transcendentals"] + frac * (ls["transcendentals"] - low["transcendentals"]))
+    for row in rows:
+        row["gflops"] = row["flops"] / row["s"] / 1e9
+        row["peak_share"] = row["gflops"] / peak_gflops if peak_gflops else None
+    return rows
+
+
+def bench_train(algo: str, env_name: str, seeds: int, *, num_envs: int = 500, num_steps: int = 100,
+                iterations: int = TRAIN_ITERATIONS, repeats: int = 2, phases: bool = True, devices: int = 1,
+                peak_gflops: float | None = None) -> dict[str, Any]:
+    """Training throughput of ``seeds`` seeds split over ``devices`` of ``jax.devices()`` (module docstring);
+    with ``phases`` and one device, the phases' times and FLOPs too (``peak_gflops``: the matmul peak)."""
+    env, env_params = envs_jax.make(env_name)
+    config = Config(algo=algo, num_envs=num_envs, num_steps=num_steps)
+    static = upd.make_static(config, env, env_params)
+    hp = config.hyperparams()
+    devs = devices_lib.select_devices(devices, seeds)
+    sharding = devices_lib.row_sharding(devs)
+    keys = devices_lib.shard_rows(np.asarray(seed_keys(seeds)), sharding, seeds)
+    state = devices_lib.jit_per_device(lambda k: _strong(upd.init(static, k, hp, env_params)), sharding)(keys)
+    chunk = devices_lib.jit_per_device(lambda s: upd.run_updates(static, hp, env_params, s, iterations), sharding)
+    t0 = time.perf_counter()
+    compiled = chunk.lower(state).compile()
+    compile_s = time.perf_counter() - t0
+    _, metrics = jax.block_until_ready(compiled(state))
+    metrics = devices_lib.to_host(metrics, seeds)
+    _, chunk_s = _steady(lambda: compiled(state), repeats)
+    iter_s = chunk_s / iterations
+    row: dict[str, Any] = {
+        "algo": algo, "env": env_name, "seeds": seeds, "devices": len(devs), "num_envs": num_envs,
+        "num_steps": num_steps, "batch": config.batch_size, "iterations": iterations,
+        "value_fit": f"{config.value_epochs}x{config.value_minibatches}", "cg_iters": config.cg_iters,
+        "line_search_steps": config.line_search_steps, "eval_block": config.eval_block, "compile_s": compile_s,
+        "iter_s": iter_s, "steps_per_s": seeds * config.batch_size / iter_s,
+        "ls_candidates": line_search_evaluations(metrics["step_frac"], metrics["accepted"],
+                                                 config.line_search_steps, len(devs)),
+        "peak_rss_mib": peak_rss_mib(), "peak_device_mib": peak_device_mib(), "device": device_description(),
+        "peak_gflops": peak_gflops, "phases": None,
+    }
+    if phases and len(devs) == 1:
+        host_state = jax.device_put(devices_lib.to_host(state, seeds), devs[0])
+        rows = bench_phases(static, hp, env_params, host_state, repeats, peak_gflops)
+        total = sum((Cost(r["flops"], r["transcendentals"]) for r in rows), ZERO)
+        row.update(phases=rows, phases_s=sum(r["s"] for r in rows), update_flops=total.flops,
+                   update_transcendentals=total.transcendentals, update_gflops=total.flops / iter_s / 1e9,
+                   update_peak_share=total.flops / iter_s / 1e9 / peak_gflops if peak_gflops else None,
+                   **{f"{r['phase']}_s": r["s"] for r in rows})
+        row["peak_rss_mib"] = peak_rss_mib()
+    return row
 
 
 TRAIN_COLUMNS = (
@@ -334,91 +664,62 @@ TRAIN_COLUMNS = (
     ("env", "env", ""),
     ("seeds", "seeds", "d"),
     ("devices", "devices", "d"),
-    ("numerics", "numerics", ""),
     ("value_fit", "value fit", ""),
     ("compile_s", "compile s", ".1f"),
-    ("iter_s", "s / iteration", ".2f"),
+    ("iter_s", "s / iteration", ".3f"),
     ("steps_per_s", "env steps/s", ",.0f"),
     ("ls_candidates", "LS candidates", ".1f"),
-    ("rollout_s", "rollout s", ".3f"),
-    ("advantages_s", "advantages s", ".3f"),
-    ("cg_s", "g, b, CG, dual s", ".3f"),
-    ("line_search_s", "line search s", ".3f"),
-    ("value_fits_s", "value fits s", ".3f"),
+    ("collect_s", "collect s", ".3f"),
+    ("estimate_s", "estimate s", ".3f"),
+    ("surrogate_gradients_s", "g, b s", ".3f"),
+    ("conjugate_gradient_s", "H^-1 g, H^-1 b s", ".3f"),
+    ("line_search_s", "direction, line search s", ".3f"),
+    ("fit_values_s", "value fits s", ".3f"),
+    ("update_flops", "update GFLOP", ".3g"),
+    ("update_gflops", "update GFLOP/s", ".1f"),
+    ("update_peak_share", "share of peak", ".1%"),
     ("peak_rss_mib", "peak RSS MiB", ".0f"),
 )
 
+PHASE_COLUMNS = (
+    ("algo", "algo", ""),
+    ("seeds", "seeds", "d"),
+    ("phase", "phase", ""),
+    ("s", "s", ".4f"),
+    ("gflop", "GFLOP", ".4g"),
+    ("xla_gflop", "XLA GFLOP (loops once)", ".4g"),
+    ("gtrans", "G transcendentals", ".4g"),
+    ("gflops", "GFLOP/s", ".2f"),
+    ("peak_share", "share of peak", ".1%"),
+    ("loops", "loops corrected", ""),
+)
 
-#: ``--numerics`` choices -> Config fields: the defaults; how the committed results/ were made
-#: (``LEGACY_NUMERICS`` and their 5 x 10 value fit); the defaults with that value fit (its cost alone).
-SETUPS: dict[str, dict[str, Any]] = {"default": {}, "legacy": {**LEGACY_NUMERICS, **RESULTS_VALUE_FIT},
-                                     "fit5x10": dict(RESULTS_VALUE_FIT)}
-NUMERICS = tuple(SETUPS)
 
-
-def section_train(args: argparse.Namespace) -> dict[str, Any]:
-    """Training throughput per algorithm x numerics x seed count x host-device count; a row with more
-    than one host device runs in a subprocess with the CPU platform forced to that many devices."""
-    rows = []
-    for algo in args.algos:
-        for numerics in args.numerics:
-            for seeds in args.seeds:
-                for n in args.host_devices:
-                    if seeds % n:
-                        continue
-                    print(f"train: {algo} {args.envs[0]} seeds={seeds} host devices={n} numerics={numerics}",
-                          file=sys.stderr, flush=True)
-                    kwargs = dict(algo=algo, env_name=args.envs[0], seeds=seeds, num_envs=args.train_envs,
-                                  num_steps=args.train_steps, repeats=args.repeats, devices=n,
-                                  numerics=numerics)
-                    rows.append(bench_train(**kwargs) if n == 1 else _subprocess_row("bench_train", kwargs, n))
-    return {"rows": rows, "table": markdown_table(rows, TRAIN_COLUMNS)}
+def phase_table_rows(train_rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One table row per train row with phases and phase (GFLOP for the table)."""
+    out = []
+    for row in train_rows:
+        for p in row.get("phases") or ():
+            out.append({"algo": row["algo"], "seeds": row["seeds"], **p, "gflop": p["flops"] / 1e9,
+                        "xla_gflop": p["xla_flops"] / 1e9, "gtrans": p["transcendentals"] / 1e9,
+                        "loops": ", ".join(p["loops"]) or "-"})
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
-# Section: sweep (issue 7) - throughput of one sharded sweep program on 1 and 4 forced host devices
-
-#: A small sweep of the paper's unsafe rewards (6 points x 2 seeds = 12 rows: no padding on 1, 2, 4
-#: devices) at reduced sizes, so that each subprocess compiles and runs in about a minute on a CPU.
-SWEEP_BENCH: dict[str, Any] = dict(algo="mcpo", unsafe_rewards=(0.0, -10.0, -100.0, -500.0, -1000.0, -5000.0),
-                                   seeds=2, num_envs=64, num_steps=50, iterations=3, host_devices=(1, 4),
-                                   config=dict(n_heads=8, value_epochs=2, value_minibatches=4, cg_iters=5,
-                                               line_search_steps=5))
-
-
-def sweep_throughput(spec: dict[str, Any]) -> dict[str, Any]:
-    """Run in the current process: one ``mcpo_jax.sweep.sweep`` over ``spec`` (compiles), then
-    ``spec["repeats"]`` more of the same (cached programs). ``steps_per_s`` counts the env steps of
-    every point and seed of the training chunks (init and evaluation excluded), median over repeats."""
-    from mcpo_jax import sweep as sweep_lib
-
-    config = Config(algo=spec["algo"], num_envs=spec["num_envs"], num_steps=spec["num_steps"],
-                    num_iterations=spec["iterations"], **spec["config"])
-    call = lambda: sweep_lib.sweep(config, spec["env"], {}, {"unsafe_reward": list(spec["unsafe_rewards"])},
-                                   spec["seeds"], eval_episodes=16)
-    first = call()
-    runs = [call()["timing"]["run_s"] for _ in range(spec["repeats"])]
-    run_s = statistics.median(runs)
-    steps = first["timing"]["env_steps"]
-    return {"env": spec["env"], "algo": spec["algo"], "device": device_description(),
-            "devices": first["num_devices"], "points": len(spec["unsafe_rewards"]), "seeds": spec["seeds"],
-            "rows": first["rows"], "padded_rows": first["padded_rows"], "env_steps": steps,
-            "compile_s": first["timing"]["compile_s"], "first_run_s": first["timing"]["run_s"], "run_s": run_s,
-            "steps_per_s": steps / run_s, "peak_rss_mib": peak_rss_mib(), "peak_device_mib": peak_device_mib()}
+# Subprocesses with forced host devices
 
 
 def _subprocess_row(func: str, kwargs: dict[str, Any], host_devices: int | None) -> dict[str, Any]:
     """``func(**kwargs)`` of this module in a fresh interpreter: with ``host_devices`` the CPU platform is
     forced to that many devices (XLA reads the flag when jax starts, hence the subprocess); ``None`` keeps
     the default platform and all its devices."""
-    import subprocess
-
-    from mcpo_jax.cli import host_device_flags
-
     env = dict(os.environ)
     if host_devices is not None:
-        env["XLA_FLAGS"] = host_device_flags(env.get("XLA_FLAGS", ""), host_devices)
+        env["XLA_FLAGS"] = devices_lib.host_device_flags(env.get("XLA_FLAGS", ""), host_devices)
         env["JAX_PLATFORMS"] = "cpu"
+    root = str(Path(__file__).resolve().parent.parent)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH", "")) if p)
     code = ("import json, sys; from mcpo_jax import bench; "
             f"print('BENCH_ROW ' + json.dumps(bench.{func}(**json.loads(sys.argv[1]))))")
     proc = subprocess.run([sys.executable, "-c", code, json.dumps(kwargs)], env=env, capture_output=True,
@@ -427,6 +728,42 @@ def _subprocess_row(func: str, kwargs: dict[str, Any], host_devices: int | None)
     if proc.returncode != 0 or not lines:
         raise RuntimeError(f"{func} benchmark subprocess failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
     return json.loads(lines[-1][len("BENCH_ROW "):])
+
+
+# ----------------------------------------------------------------------------------------------
+# Section: sweep
+
+#: A small sweep of the paper's unsafe rewards (6 points x 2 seeds = 12 rows: no padding on 1, 2, 3, 4 or 6
+#: devices) at reduced sizes, so that each subprocess compiles and runs in about a minute on a CPU.
+SWEEP_BENCH: dict[str, Any] = dict(algo="mcpo", unsafe_rewards=(0.0, -10.0, -100.0, -500.0, -1000.0, -5000.0),
+                                   seeds=2, num_envs=64, num_steps=50, iterations=3, eval_episodes=16,
+                                   host_devices=(1, 2),
+                                   config=dict(n_heads=8, value_epochs=2, value_minibatches=4, cg_iters=5,
+                                               line_search_steps=5))
+
+
+def sweep_throughput(spec: dict[str, Any]) -> dict[str, Any]:
+    """In this process: one ``runner.run`` over ``spec``'s grid on all devices (it compiles), then
+    ``spec["repeats"]`` more of the same; ``steps_per_s`` counts the env steps of every point and seed of the
+    training chunks (init, compilation and evaluation excluded), median over the repeats."""
+    config = Config(algo=spec["algo"], num_envs=spec["num_envs"], num_steps=spec["num_steps"],
+                    num_iterations=spec["iterations"], **spec["config"])
+
+    def call() -> dict[str, Any]:
+        return runner_run(config, spec["env"], {}, grid={"unsafe_reward": list(spec["unsafe_rewards"])},
+                          seeds=spec["seeds"], chunk=spec["iterations"], devices=None,
+                          eval_episodes=spec.get("eval_episodes", 0), progress=False)
+
+    first = call()
+    runs = [call()["timing"]["run_s"] for _ in range(spec["repeats"])]
+    run_s = statistics.median(runs)
+    steps = first["timing"]["env_steps"]
+    return {"env": spec["env"], "algo": spec["algo"], "device": device_description(),
+            "devices": first["num_devices"], "points": len(spec["unsafe_rewards"]), "seeds": spec["seeds"],
+            "rows": first["rows"], "env_steps": steps, "compile_s": first["timing"]["compile_s"],
+            "first_run_s": first["timing"]["run_s"], "run_s": run_s, "steps_per_s": steps / run_s,
+            "eval_s": first["timing"]["eval_s"], "peak_rss_mib": peak_rss_mib(),
+            "peak_device_mib": peak_device_mib()}
 
 
 SWEEP_COLUMNS = (
@@ -442,112 +779,187 @@ SWEEP_COLUMNS = (
 )
 
 
-def section_sweep(args: argparse.Namespace) -> dict[str, Any]:
-    """Sweep throughput (``SWEEP_BENCH`` on ``args.envs[0]``, ``args.repeats`` steady repeats) for 1 and 4
-    forced host devices, each in its own subprocess, plus the default accelerator devices when the
-    default backend is not the CPU."""
-    spec = dict(SWEEP_BENCH, env=args.envs[0], repeats=args.repeats)
-    spec.pop("host_devices")
+# ----------------------------------------------------------------------------------------------
+# Validation and the entry point
+
+
+def _names(name: str, value: Any, allowed: Sequence[str]) -> list[str]:
+    if isinstance(value, (str, bytes)) or not isinstance(value, (Sequence, np.ndarray)):
+        raise ValueError(f"{name} must be a list of names from {', '.join(allowed)}; got {value!r}")
+    values = list(value)
+    if not values:
+        raise ValueError(f"{name} must not be empty; allowed: {', '.join(allowed)}")
+    bad = [v for v in values if not isinstance(v, str) or v not in allowed]
+    if bad:
+        raise ValueError(f"{name} has unknown value(s) {', '.join(map(repr, bad))}; allowed: {', '.join(allowed)}")
+    return list(dict.fromkeys(values))
+
+
+def _is_int(value: Any) -> bool:
+    return not isinstance(value, (bool, np.bool_)) and isinstance(value, (int, np.integer))
+
+
+def _int(name: str, value: Any, lo: int) -> int:
+    if not _is_int(value) or value < lo:
+        raise ValueError(f"{name} must be an integer >= {lo}, got {value!r}")
+    return int(value)
+
+
+def _ints(name: str, value: Any, lo: int = 1) -> list[int]:
+    if isinstance(value, (str, bytes)) or not isinstance(value, (Sequence, np.ndarray)):
+        raise ValueError(f"{name} must be a non-empty list of integers >= {lo}, got {value!r}")
+    values = list(value)
+    if not values or any(not _is_int(v) or v < lo for v in values):
+        raise ValueError(f"{name} must be a non-empty list of integers >= {lo}, got {value!r}")
+    return list(dict.fromkeys(int(v) for v in values))
+
+
+def validate(what: Any, envs: Any, num_envs: Any, num_steps: Any, max_env_steps: Any, repeats: Any, seed: Any,
+             algos: Any, seeds: Any, train_envs: Any, train_steps: Any, host_devices: Any, phases: Any,
+             out: Any) -> dict[str, Any]:
+    """Every argument of :func:`run_benchmarks` checked and normalised; ``ValueError`` names a bad one."""
+    args = {
+        "what": _names("what", what, SECTIONS),
+        "envs": _names("envs", envs, envs_jax.registered()),
+        "num_envs": _ints("num_envs", num_envs),
+        "num_steps": _int("num_steps", num_steps, 1),
+        "max_env_steps": _int("max_env_steps", max_env_steps, 1),
+        "repeats": _int("repeats", repeats, 1),
+        "seed": _int("seed", seed, 0),
+        "algos": _names("algos", algos, ALGOS),
+        "seeds": _ints("seeds", seeds),
+        "train_envs": _int("train_envs", train_envs, 1),
+        "train_steps": _int("train_steps", train_steps, 1),
+        "host_devices": _ints("host_devices", host_devices),
+    }
+    if not isinstance(phases, (bool, np.bool_)):
+        raise ValueError(f"phases must be True or False, got {phases!r}")
+    args["phases"] = bool(phases)
+    for algo in args["algos"]:
+        try:
+            Config(algo=algo, num_envs=args["train_envs"], num_steps=args["train_steps"])
+        except ValueError as err:
+            raise ValueError(f"train_envs x train_steps ({args['train_envs']} x {args['train_steps']}): "
+                             f"{err}") from None
+    if out is not None:
+        if not isinstance(out, (str, os.PathLike)) or not str(out):
+            raise ValueError(f"out must be a file path or None, got {out!r}")
+        if Path(out).is_dir():
+            raise ValueError(f"out must be a file path, but {out} is a directory")
+        out = str(out)
+    args["out"] = out
+    return args
+
+
+def section_env(a: dict[str, Any]) -> list[dict[str, Any]]:
+    rows: list[dict[str, Any]] = []
+    for name in a["envs"]:
+        rows.extend(bench_env(name, a["num_envs"], a["num_steps"], max_env_steps=a["max_env_steps"],
+                              repeats=a["repeats"], seed=a["seed"], progress=True))
+    return rows
+
+
+def section_matmul(a: dict[str, Any], shapes: Sequence[tuple[int, int, int]] = MATMUL_SHAPES
+                   ) -> list[dict[str, Any]]:
+    rows = []
+    for m, k, n in shapes:
+        rows.append(bench_matmul(m, k, n, repeats=a["repeats"], seed=a["seed"]))
+        _log(f"matmul {rows[-1]['shape']}: {rows[-1]['gflops']:.1f} GFLOP/s")
+    return rows
+
+
+def section_train(a: dict[str, Any], peak_gflops: float | None) -> list[dict[str, Any]]:
+    rows = []
+    env_name = a["envs"][0]
+    for algo in a["algos"]:
+        for seeds in a["seeds"]:
+            for n in a["host_devices"]:
+                if seeds % n:
+                    _log(f"train: skipped {algo} seeds={seeds} on {n} host devices ({n} does not divide {seeds})")
+                    continue
+                _log(f"train: {algo} {env_name} seeds={seeds} host devices={n}")
+                kwargs = dict(algo=algo, env_name=env_name, seeds=seeds, num_envs=a["train_envs"],
+                              num_steps=a["train_steps"], repeats=a["repeats"], peak_gflops=peak_gflops)
+                if n == 1:
+                    rows.append(bench_train(**kwargs, phases=a["phases"], devices=1))
+                else:
+                    rows.append(_subprocess_row("bench_train", dict(kwargs, phases=False, devices=n), n))
+    return rows
+
+
+def section_sweep(a: dict[str, Any]) -> list[dict[str, Any]]:
+    spec = {k: v for k, v in SWEEP_BENCH.items() if k != "host_devices"}
+    spec.update(env=a["envs"][0], repeats=a["repeats"])
     targets: list[int | None] = list(SWEEP_BENCH["host_devices"])
     if jax.default_backend() != "cpu":
         targets.append(None)
     rows = []
     for n in targets:
-        print(f"sweep: {spec['algo']} {spec['env']} on {n or 'default'} device(s)", file=sys.stderr, flush=True)
+        _log(f"sweep: {spec['algo']} {spec['env']} on {n or 'the default'} device(s)")
         rows.append(_subprocess_row("sweep_throughput", {"spec": spec}, n))
-    return {"rows": rows, "table": markdown_table(rows, SWEEP_COLUMNS)}
+    return rows
 
 
-# Sections: name -> function(args) -> {"rows", "table"}.
-SECTIONS: dict[str, Callable[[argparse.Namespace], dict[str, Any]]] = {"env": section_env, "train": section_train}
-SECTIONS["sweep"] = section_sweep
+def run_benchmarks(what: Sequence[str], *, envs: Sequence[str] = ("LakeWorld", "CoastWorld"),
+                   num_envs: Sequence[int] = DEFAULT_NUM_ENVS, num_steps: int = 1000, max_env_steps: int = 2**24,
+                   repeats: int = 3, seed: int = 0, algos: Sequence[str] = ("cpo", "mcpo"),
+                   seeds: Sequence[int] = (1, 10), train_envs: int = 500, train_steps: int = 100,
+                   host_devices: Sequence[int] = (1,), phases: bool = True, out: str | None = "bench.json") -> dict:
+    """Run the sections ``what`` (of :data:`SECTIONS`; see the module docstring), print their Markdown tables,
+    write everything to ``out`` (JSON, atomically; ``None``: not written) and return it.
 
+    ``envs``: the env section's envs (the train and sweep sections use the first); ``num_envs``,
+    ``num_steps``, ``max_env_steps``: the env section's sizes; ``repeats``: steady executions per row (the
+    median is reported); ``seed``: the env and matmul sections' key; ``algos``, ``seeds`` (vmapped seed
+    counts), ``train_envs``, ``train_steps``, ``host_devices``, ``phases``: the train section.
 
-# ----------------------------------------------------------------------------------------------
-# Command line
-
-
-def _int_list(text: str) -> list[int]:
-    try:
-        values = [int(v) for v in text.split(",") if v.strip()]
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from err
-    if not values or any(v < 1 for v in values):
-        raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
-    return values
-
-
-def _name_list(text: str) -> list[str]:
-    return [v.strip() for v in text.split(",") if v.strip()]
-
-
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="benchmark", description="mcpo-jax benchmarks (Markdown table to stdout, JSON to --out)"
-    )
-    p.add_argument("--what", type=_name_list, default=["env"],
-                   help=f"comma-separated sections to run; choices: {', '.join(SECTIONS)} (default: env)")
-    p.add_argument("--envs", type=_name_list, default=["LakeWorld", "CoastWorld"],
-                   help="comma-separated env names (default: LakeWorld,CoastWorld)")
-    p.add_argument("--num-envs", type=_int_list, default=list(DEFAULT_NUM_ENVS),
-                   help="comma-separated numbers of vmapped envs (default: 1,16,256,4096,65536)")
-    p.add_argument("--num-steps", type=int, default=1000, help="scan length per call (default: 1000)")
-    p.add_argument("--max-env-steps", type=int, default=2**24,
-                   help="cap on num_envs * num_steps per call; longer rows use fewer steps (default: 2^24)")
-    p.add_argument("--repeats", type=int, default=3,
-                   help="steady-state calls per row; the median is reported (default: 3)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--algos", type=_name_list, default=["cpo", "mcpo"], help="train section: algorithms")
-    p.add_argument("--seeds", type=_int_list, default=[1, 10], help="train section: vmapped seed counts")
-    p.add_argument("--train-envs", type=int, default=500, help="train section: envs per seed (paper: 500)")
-    p.add_argument("--train-steps", type=int, default=100, help="train section: steps per env and iteration")
-    p.add_argument("--host-devices", type=_int_list, default=[1],
-                   help="train section: CPU devices the seeds are split over (>1: a subprocess with "
-                        "--xla_force_host_platform_device_count; rows whose seeds it does not divide are skipped)")
-    p.add_argument("--numerics", type=_name_list, default=["default"],
-                   help=f"train section: any of {', '.join(NUMERICS)} (legacy: the committed results' "
-                        "numerics and 5 x 10 value fit; fit5x10: the defaults with that value fit)")
-    p.add_argument("--out", default="bench.json", help="JSON output path (default: bench.json)")
-    return p
-
-
-def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    unknown = [w for w in args.what if w not in SECTIONS]
-    if unknown:
-        parser.error(f"unknown --what {', '.join(unknown)}; choices: {', '.join(SECTIONS)}")
-    bad_envs = [e for e in args.envs if e not in envs_jax.registered()]
-    if bad_envs:
-        parser.error(f"unknown env {', '.join(bad_envs)}; valid names: {', '.join(envs_jax.registered())}")
-    bad_numerics = [n for n in args.numerics if n not in NUMERICS]
-    if bad_numerics:
-        parser.error(f"unknown --numerics {', '.join(bad_numerics)}; choices: {', '.join(NUMERICS)}")
-    if args.num_steps < 1 or args.max_env_steps < 1 or args.repeats < 1:
-        parser.error("--num-steps, --max-env-steps and --repeats must be >= 1")
-
-    result: dict[str, Any] = {
-        "meta": {
-            "argv": list(sys.argv[1:] if argv is None else argv),
-            "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-            "jax": jax.__version__,
-            "backend": jax.default_backend(),
-            "device": device_description(),
-            "python": platform.python_version(),
-            "host": platform.node(),
-            "cpu_count": os.cpu_count(),
-            "peak_rss_note": "ru_maxrss high-water mark of the whole process after each row",
-        }
-    }
-    for what in args.what:
-        out = SECTIONS[what](args)
-        result[what] = out["rows"]
-        print(f"\n## {what} ({result['meta']['device']}, jax {jax.__version__})\n")
-        print(out["table"], flush=True)
-    write_json_atomic(args.out, result)
-    print(f"\nwrote {args.out}")
+    The result: ``meta`` (machine, arguments, time), one list of rows per section run (``env``, ``matmul``,
+    ``train``, ``sweep``), ``peak_gflops`` (the 2048^3 matmul figure, when ``train`` or ``matmul`` ran) and
+    ``tables`` (section -> Markdown; ``train_phases`` too with phases). Raises ``ValueError`` naming a bad
+    argument before anything is compiled.
+    """
+    a = validate(what, envs, num_envs, num_steps, max_env_steps, repeats, seed, algos, seeds, train_envs,
+                 train_steps, host_devices, phases, out)
+    order = list(a["what"])
+    if "matmul" in order and "train" in order and order.index("matmul") > order.index("train"):
+        order.remove("matmul")
+        order.insert(order.index("train"), "matmul")
+    meta = machine_info()
+    meta.update(time=time.strftime("%Y-%m-%dT%H:%M:%S%z"), arguments={k: v for k, v in a.items()},
+                peak_rss_note="ru_maxrss high-water mark of the whole process after each row")
+    result: dict[str, Any] = {"meta": meta}
+    tables: dict[str, str] = {}
+    header = f"({meta['device']}, jax {jax.__version__})"
+    for section in order:
+        if section == "env":
+            rows = section_env(a)
+            tables["env"] = markdown_table(rows, ENV_COLUMNS)
+        elif section == "matmul":
+            rows = section_matmul(a)
+            result["peak_gflops"] = rows[0]["gflops"]
+            tables["matmul"] = markdown_table(rows, MATMUL_COLUMNS)
+        elif section == "train":
+            if "peak_gflops" not in result:
+                peak_row = section_matmul(a, (PEAK_SHAPE,))[0]
+                result["peak_gflops"] = peak_row["gflops"]
+                result["train_peak"] = peak_row
+            rows = section_train(a, result["peak_gflops"])
+            tables["train"] = markdown_table(rows, TRAIN_COLUMNS)
+            phase_rows = phase_table_rows(rows)
+            if phase_rows:
+                tables["train_phases"] = markdown_table(phase_rows, PHASE_COLUMNS)
+        else:
+            rows = section_sweep(a)
+            tables["sweep"] = markdown_table(rows, SWEEP_COLUMNS)
+        result[section] = rows
+        for name in (section, f"{section}_phases"):
+            if name in tables:
+                print(f"\n## {name} {header}\n")
+                print(tables[name], flush=True)
+        if section == "train" and "peak_gflops" in result:
+            print(f"\nmatmul peak ({PEAK_SHAPE[0]}^3 float32): {result['peak_gflops']:.1f} GFLOP/s", flush=True)
+    result["tables"] = tables
+    if a["out"] is not None:
+        write_json_atomic(a["out"], result)
+        print(f"\nwrote {a['out']}", flush=True)
     return result
-
-
-if __name__ == "__main__":  # pragma: no cover
-    main()

@@ -1,176 +1,388 @@
-"""The ``mcpo`` command: ``train``, ``reproduce``, ``sweep``, ``table1``, ``bench``.
+"""The ``mcpo`` command: ``train``, ``sweep``, ``reproduce``, ``table1``, ``bench``.
 
-Bad input is reported as one line ``mcpo: error: ...`` with exit code 2, before anything compiles.
+This is the only argument parser of the package. Bad input is reported as one line ``mcpo: error: ...`` with
+exit code 2, before anything compiles. Every command uses JAX's persistent compilation cache
+(``mcpo_jax.compile_cache``: ``--jax-cache DIR``, ``MCPO_JAX_CACHE`` or ``~/.cache/mcpo-jax/jax``).
+The modules that start JAX are imported inside the commands, after ``--host-devices`` is applied: XLA reads
+the host device count when its backends start.
 """
 
 from __future__ import annotations
 
 import argparse
-import difflib
 import json
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
-from mcpo_jax.config import ALGOS, Config
+from mcpo_jax import compile_cache
+from mcpo_jax.config import ADVANTAGES, ALGOS, Config
+from mcpo_jax.devices import use_host_devices
+
+COMMANDS = ("train", "sweep", "reproduce", "table1", "bench")
 
 
-def _parse_overrides(items: Sequence[str]) -> dict[str, Any]:
+# ------------------------------------------------------------------------------------------------
+# Value parsing
+
+
+def _value(text: str) -> Any:
+    """A JSON value (``[64,32]`` becomes the tuple Config expects), else the string itself."""
+    try:
+        parsed = json.loads(text)
+    except json.JSONDecodeError:
+        return text
+    return tuple(parsed) if isinstance(parsed, list) else parsed
+
+
+def _assignments(items: Sequence[str], option: str) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for item in items:
         if "=" not in item:
-            raise ValueError(f"--set expects NAME=VALUE, got {item!r}")
+            raise ValueError(f"{option} expects FIELD=VALUE, got {item!r}")
         name, value = item.split("=", 1)
-        try:
-            parsed = json.loads(value)
-        except json.JSONDecodeError:
-            parsed = value
-        # JSON has no tuples: a list (e.g. --set hidden=[64,32]) becomes the tuple Config expects.
-        out[name] = tuple(parsed) if isinstance(parsed, list) else parsed
+        out[name.strip()] = _value(value)
     return out
 
 
-def _error(err: BaseException) -> int:
-    """Report ``err`` as one line ``mcpo: error: ...`` on stderr; exit code 2."""
-    print(f"mcpo: error: {' '.join(str(err).split())}", file=sys.stderr)
-    return 2
+def _floats(text: str, option: str) -> list[float]:
+    try:
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"{option} expects comma-separated numbers, got {text!r}") from None
 
 
-def _train_parser(sub: Any) -> None:
-    p = sub.add_parser("train", help="train CPO or MCPO over several seeds (vmapped)")
-    p.add_argument("--env", default="LakeWorld")
-    p.add_argument("--algo", default="mcpo", help=f"one of {', '.join(ALGOS)}")
-    p.add_argument("--advantage", default="gae", help="gae or masked_mc (MCPO only)")
-    p.add_argument("--seeds", type=int, default=10)
+def _names(text: str) -> list[str]:
+    return [v.strip() for v in text.split(",") if v.strip()]
+
+
+def _ints(text: str, option: str) -> list[int]:
+    try:
+        return [int(v) for v in _names(text)]
+    except ValueError:
+        raise ValueError(f"{option} expects comma-separated integers, got {text!r}") from None
+
+
+def _check_env(name: str) -> None:
+    import envs_jax
+
+    if name not in envs_jax.registered():
+        envs_jax.make(name)  # raises the ValueError with the valid names and a suggestion
+
+
+def _env_delta(env: str) -> float:
+    from mcpo_jax.experiments.paper import ENV_DELTA
+
+    return ENV_DELTA.get(env, Config().delta)
+
+
+# ------------------------------------------------------------------------------------------------
+# Parsers
+
+
+def _common(p: argparse.ArgumentParser, host_devices: bool = True) -> None:
+    p.add_argument("--jax-cache", default=None, metavar="DIR",
+                   help="persistent compilation cache folder (default: $MCPO_JAX_CACHE or ~/.cache/mcpo-jax/jax; "
+                        "'none' disables it)")
+    if host_devices:
+        p.add_argument("--host-devices", type=int, default=None, metavar="N",
+                       help="on the CPU, show XLA N devices (one per core is a good choice) so that the runs can be "
+                            "split over every core")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def _size_flags(p: argparse.ArgumentParser, defaults: str) -> None:
+    p.add_argument("--seeds", type=int, default=None, help=f"seeds per run ({defaults})")
     p.add_argument("--seed0", type=int, default=0, help="seed k uses PRNGKey(seed0 + k)")
-    p.add_argument("--iterations", type=int, default=100)
-    p.add_argument("--num-envs", type=int, default=500)
-    p.add_argument("--num-steps", type=int, default=100)
+    p.add_argument("--iterations", type=int, default=None, help="training iterations")
+    p.add_argument("--num-envs", type=int, default=None, help="parallel envs per seed (paper: 500)")
+    p.add_argument("--num-steps", type=int, default=None, help="steps per env and iteration (paper: 100)")
+    p.add_argument("--chunk", type=int, default=None, help="iterations between checkpoints (default 10)")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="any other Config field, e.g. --set n_heads=16")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``mcpo`` parser with one subcommand per entry of :data:`COMMANDS`."""
+    parser = argparse.ArgumentParser(prog="mcpo", description="CPO and MCPO for safe RL in JAX.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("train", help="train CPO or MCPO on one env over several seeds (vmapped, resumable)")
+    p.add_argument("--env", default="LakeWorld", help="an envs_jax env name (default LakeWorld)")
+    p.add_argument("--algo", default="mcpo", help=f"one of {', '.join(ALGOS)} (default mcpo)")
+    p.add_argument("--advantage", default="gae", help=f"one of {', '.join(ADVANTAGES)} (masked_mc: MCPO only)")
     p.add_argument("--delta", type=float, default=None, help="safety level (bound 1 - delta); default per env")
-    p.add_argument("--unsafe-reward", type=float, default=None)
-    p.add_argument("--random-start", action="store_true")
-    p.add_argument("--chunk", type=int, default=10, help="iterations between checkpoints")
+    p.add_argument("--unsafe-reward", type=float, default=None, help="reward of the unsafe transition")
+    p.add_argument("--random-start", action="store_true", help="navigation envs: random start states")
+    _size_flags(p, "default 10")
     p.add_argument("--devices", type=int, default=None,
                    help="split the seeds over this many of jax.devices() (default: as many as divide --seeds)")
-    p.add_argument("--host-devices", type=int, default=None,
-                   help="on the CPU, present this many devices to XLA (one per core is a good choice), so that "
-                        "--devices can use every core; must be given before JAX starts, hence a flag")
-    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                   help="any other Config field, e.g. --set value_epochs=10")
-    p.add_argument("--out", default="runs/train")
-    p.add_argument("--force", action="store_true", help="overwrite a checkpoint of another config")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--out", default="runs/train", help="run folder (checkpoint, metrics, params)")
+    p.add_argument("--force", action="store_true", help="replace a run folder of another run")
+    _common(p)
+
+    p = sub.add_parser("sweep", help="a grid of unsafe rewards, deltas or other traceable fields x seeds, "
+                                     "one compiled program per algorithm")
+    p.add_argument("--env", default="LakeWorld", help="an envs_jax env name (default LakeWorld)")
+    p.add_argument("--algo", default="cpo,mcpo", help="comma-separated algorithms (default cpo,mcpo)")
+    p.add_argument("--advantage", default="gae", help="MCPO's estimator: gae or masked_mc (CPO uses gae)")
+    p.add_argument("--unsafe-rewards", default=None, metavar="R1,R2,...", help="unsafe rewards to sweep")
+    p.add_argument("--deltas", default=None, metavar="D1,D2,...",
+                   help="safety levels to sweep (bound 1 - delta); default: the env's delta, not swept")
+    p.add_argument("--grid", action="append", default=[], metavar="FIELD=V1,V2",
+                   help="any other traceable field, e.g. --grid rho=0.1,0.25")
+    p.add_argument("--env-set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="env override, e.g. --env-set max_steps=50")
+    p.add_argument("--eval-episodes", type=int, default=None, help="evaluation episodes per run (default 1000)")
+    p.add_argument("--quick", action="store_true", help="tiny sizes (a minute or two on a CPU)")
+    _size_flags(p, "default 10; --quick 2")
+    p.add_argument("--devices", type=int, default=None, help="use the first N of jax.devices() (default all)")
+    p.add_argument("--out", default=None, help="output folder (default results/sweeps/<env>)")
+    p.add_argument("--force", action="store_true", help="replace run folders of another sweep")
+    _common(p)
+
+    p = sub.add_parser("reproduce", help="the experiments of the paper's Section 5: figures, data, summary.md")
+    p.add_argument("--quick", action="store_true", help="smoke test: 2 seeds, 4 iterations, 32 envs x 50 steps")
+    p.add_argument("--only", action="append", metavar="NAME[,NAME]",
+                   help="experiments among fig3, fig4, fig5, fig7, fig2 (default all)")
+    p.add_argument("--out", default="results", help="results folder (default results)")
+    p.add_argument("--eval-episodes", type=int, default=None, help="task episodes per seed (default 1000)")
+    p.add_argument("--summary-only", action="store_true", help="only rebuild summary.md from the results on disk")
+    p.add_argument("--force", action="store_true", help="replace results and checkpoints of other settings")
+    _size_flags(p, "default 10; --quick 2")
+    _common(p)
+
+    p = sub.add_parser("table1", help="the gridworld of Section 3 and its Table 1 (exact policy evaluation)")
+    p.add_argument("--out", default="results/table1", help="output folder (default results/table1)")
+    p.add_argument("--search", action="store_true",
+                   help="rerun the exhaustive single-rate layout search (about half a minute)")
+
+    p = sub.add_parser("bench", help="env and training throughput, compile time, memory, FLOP/s")
+    p.add_argument("--what", default="env", help="sections among env, train, sweep, matmul (default env)")
+    p.add_argument("--envs", default="LakeWorld,CoastWorld", help="env names (the train section uses the first)")
+    p.add_argument("--num-envs", default="1,16,256,4096,65536", help="env section: vmapped env counts")
+    p.add_argument("--num-steps", type=int, default=1000, help="env section: scan length per call")
+    p.add_argument("--max-env-steps", type=int, default=2**24, help="env section: cap on envs x steps per call")
+    p.add_argument("--repeats", type=int, default=3, help="steady repeats per row (median)")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed")
+    p.add_argument("--algos", default="cpo,mcpo", help="train section: algorithms")
+    p.add_argument("--seeds", default="1,10", help="train section: vmapped seed counts")
+    p.add_argument("--train-envs", type=int, default=500, help="train section: envs per seed (paper 500)")
+    p.add_argument("--train-steps", type=int, default=100, help="train section: steps per env and iteration")
+    p.add_argument("--host-devices", default="1", help="train section: host device counts (one row each)")
+    p.add_argument("--no-phases", action="store_true", help="train section: skip the per-phase timings")
+    p.add_argument("--out", default="bench.json", help="JSON output (default bench.json)")
+    p.add_argument("--jax-cache", default=None, metavar="DIR", help="persistent compilation cache (see train)")
+    return parser
 
 
-def host_device_flags(xla_flags: str, n: int) -> str:
-    """``xla_flags`` (an ``XLA_FLAGS`` value) with its host device count, if any, replaced by ``n``."""
-    kept = [f for f in xla_flags.split() if "xla_force_host_platform_device_count" not in f]
-    return " ".join([*kept, f"--xla_force_host_platform_device_count={n}"])
+# ------------------------------------------------------------------------------------------------
+# Commands
 
 
-def use_host_devices(n: int) -> None:
-    """Make the CPU platform show ``n`` devices (``--xla_force_host_platform_device_count``). XLA reads the
-    flag when the first computation starts JAX's backends, so this must run before any; it raises
-    ``ValueError`` otherwise, and for ``n < 1``."""
-    import os
-
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise ValueError(f"--host-devices must be an integer >= 1, got {n!r}")
-    from jax._src import xla_bridge  # no public API tells whether the backends have started
-
-    if xla_bridge.backends_are_initialized():
-        raise ValueError("--host-devices must be set before JAX starts its backends")
-    os.environ["XLA_FLAGS"] = host_device_flags(os.environ.get("XLA_FLAGS", ""), n)
+def _start(args: argparse.Namespace) -> None:
+    """Apply ``--host-devices`` (before JAX starts) and the compilation cache."""
+    if getattr(args, "host_devices", None) is not None and args.command != "bench":
+        use_host_devices(args.host_devices)
+    compile_cache.enable(args.jax_cache)
 
 
-ENV_DELTA = {"LakeWorld": 0.2, "CoastWorld": 0.1, "Foraging": 0.1}
+def _pick(given: Any, default: Any) -> Any:
+    return default if given is None else given
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    """``mcpo train``: ``runs.train_seeds`` with the parsed arguments; prints the final metrics and timing."""
-    if args.host_devices is not None:
-        use_host_devices(args.host_devices)
-    import envs_jax
-    from mcpo_jax.runs import train_seeds
-
-    if args.env not in envs_jax.registered():
-        envs_jax.make(args.env)  # raises the ValueError with the valid names and a suggestion
-    delta = args.delta if args.delta is not None else ENV_DELTA.get(args.env, 0.2)
-    config = Config(algo=args.algo, advantage=args.advantage, num_envs=args.num_envs,
-                    num_steps=args.num_steps, num_iterations=args.iterations, delta=delta)
-    config = config.replace(**_parse_overrides(args.set))
+    """``mcpo train``: one ``runner.run`` without a grid; prints the final metrics and timing."""
+    _check_env(args.env)
+    config = Config(algo=args.algo, advantage=args.advantage, num_envs=_pick(args.num_envs, 500),
+                    num_steps=_pick(args.num_steps, 100), num_iterations=_pick(args.iterations, 100),
+                    delta=args.delta if args.delta is not None else _env_delta(args.env))
+    config = config.replace(**_assignments(args.set, "--set"))
     overrides: dict[str, Any] = {}
     if args.unsafe_reward is not None:
         overrides["unsafe_reward"] = args.unsafe_reward
     if args.random_start:
         overrides["random_start"] = True
-    result = train_seeds(config, args.env, overrides, seeds=args.seeds, seed0=args.seed0, out=args.out,
-                         chunk=args.chunk, force=args.force, progress=not args.quiet, devices=args.devices)
-    t = result["timing"]
-    m = result["metrics"]
+    _start(args)
     import numpy as np
 
-    print(f"final return {np.nanmean(m['return'][:, -1]):.2f}  unsafe_prob {np.nanmean(m['unsafe_prob'][:, -1]):.3f}"
-          f"  safe_return {np.nanmean(m['safe_return'][:, -1]):.2f}")
-    print(f"compile {t['compile_s']:.1f}s  run {t['run_s']:.1f}s  "
-          f"({t['env_steps'] / max(t['run_s'], 1e-9):,.0f} env steps/s)  -> {args.out}")
+    from mcpo_jax.runner import run
+
+    res = run(config, args.env, overrides, seeds=_pick(args.seeds, 10), seed0=args.seed0, out=args.out,
+              chunk=_pick(args.chunk, 10), devices=args.devices, force=args.force, progress=not args.quiet,
+              label=f"{config.algo} {args.env}")
+    m, t = res["metrics"], res["timing"]
+    last = {k: m[k][:, -1] for k in ("return", "unsafe_prob", "safe_return")}
+    if all(np.isfinite(v).any() for v in last.values()):
+        print(f"final return {np.nanmean(last['return']):.2f}  unsafe_prob {np.nanmean(last['unsafe_prob']):.3f}"
+              f"  safe_return {np.nanmean(last['safe_return']):.2f}")
+    else:
+        print("final iteration: no episode ended in some seeds (no return to report)")
+    rate = f"{t['env_steps'] / t['run_s']:,.0f} env steps/s" if t["run_s"] > 0 else "nothing left to run"
+    print(f"compile {t['compile_s']:.1f}s  run {t['run_s']:.1f}s  ({rate})  -> {args.out}")
     return 0
 
 
-def cmd_table1(argv: list[str]) -> int:
-    """``mcpo table1``: the gridworld of Section 3 and its Table 1 (``mcpo_jax.table1``)."""
-    from mcpo_jax import table1
-
-    return int(table1.main(argv) or 0)
+QUICK_SWEEP = dict(seeds=2, iterations=5, num_envs=32, num_steps=50, eval_episodes=100,
+                   config=dict(n_heads=8, value_epochs=2, value_minibatches=4, cg_iters=5, line_search_steps=5))
+PAPER_UNSAFE_REWARDS = (0.0, -10.0, -100.0, -500.0, -1000.0, -5000.0)
 
 
-def cmd_bench(argv: list[str]) -> int:
-    """``mcpo bench``: env and training throughput (``mcpo_jax.bench``)."""
+def _sweep_grid(args: argparse.Namespace) -> dict[str, list[float]]:
+    grid: dict[str, list[float]] = {}
+    if args.unsafe_rewards is not None:
+        grid["unsafe_reward"] = _floats(args.unsafe_rewards, "--unsafe-rewards")
+    if args.deltas is not None:
+        grid["delta"] = _floats(args.deltas, "--deltas")
+    for item in args.grid:
+        if "=" not in item:
+            raise ValueError(f"--grid expects FIELD=V1,V2, got {item!r}")
+        name, values = (s.strip() for s in item.split("=", 1))
+        if name in grid:
+            raise ValueError(f"grid field {name!r} given twice")
+        grid[name] = _floats(values, f"--grid {name}")
+    if not grid and args.quick:
+        grid["unsafe_reward"] = list(PAPER_UNSAFE_REWARDS)
+    if not grid:
+        raise ValueError("nothing to sweep: give --unsafe-rewards, --deltas or --grid FIELD=V1,V2")
+    return grid
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """``mcpo sweep``: one ``runner.run`` per algorithm over the grid, then ``sweep.csv/json`` and figures."""
+    _check_env(args.env)
+    sizes = QUICK_SWEEP if args.quick else dict(seeds=10, iterations=100, num_envs=500, num_steps=100,
+                                                 eval_episodes=1000, config={})
+    algos = _names(args.algo)
+    if not algos:
+        raise ValueError(f"--algo needs at least one of {', '.join(ALGOS)}")
+    grid = _sweep_grid(args)
+    env_overrides = _assignments(args.env_set, "--env-set")
+    sets = _assignments(args.set, "--set")
+    for name in ("algo", "advantage"):
+        if name in sets:
+            raise ValueError(f"set {name} with --{name}, not --set")
+    base = dict(delta=_env_delta(args.env), num_envs=_pick(args.num_envs, sizes["num_envs"]),
+                num_steps=_pick(args.num_steps, sizes["num_steps"]),
+                num_iterations=_pick(args.iterations, sizes["iterations"]), **sizes["config"], **sets)
+    configs = {a: Config(algo=a, advantage=args.advantage if a == "mcpo" else "gae", **base) for a in algos}
+    _start(args)
+    from mcpo_jax import sweep_report
+    from mcpo_jax.runner import run, validate_grid
+
+    for config in configs.values():  # everything validated before the first compilation
+        validate_grid(config, args.env, env_overrides, grid)
+    out = Path(args.out) if args.out else Path("results/sweeps") / args.env
+    results = {}
+    for algo, config in configs.items():
+        res = run(config, args.env, env_overrides, grid=grid, seeds=_pick(args.seeds, sizes["seeds"]),
+                  seed0=args.seed0, out=out / algo, chunk=_pick(args.chunk, 10), devices=args.devices,
+                  eval_episodes=_pick(args.eval_episodes, sizes["eval_episodes"]), force=args.force,
+                  progress=not args.quiet, label=f"{algo} {args.env}")
+        t = res["timing"]
+        rate = f"{t['env_steps'] / t['run_s']:,.0f} env steps/s" if t["run_s"] > 0 else "already trained"
+        print(f"{algo}: {res['rows']} runs on {res['num_devices']} device(s): compile {t['compile_s']:.1f}s, "
+              f"train {t['run_s']:.1f}s ({rate}), eval {t['eval_s']:.1f}s", flush=True)
+        results[algo] = res
+    import jax
+
+    if jax.process_index() == 0:
+        written = sweep_report.write_outputs(out, results, args.env)
+        for row in sweep_report.point_summary(results):
+            vals = "  ".join(f"{n}={row[n]:g}" for n in grid)
+            print(f"{row['algo']:>5} {vals}  task return {row['task_return']:9.2f}  "
+                  f"unsafe prob {row['eval_unsafe_prob']:.3f}")
+        print("wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    """``mcpo reproduce``: the selected experiments of Section 5, then ``summary.md``."""
+    import dataclasses
+
+    from mcpo_jax.experiments import paper
+
+    names = paper.parse_only(args.only)
+    out = Path(args.out)
+    if args.summary_only:
+        from mcpo_jax.experiments.claims import write_summary
+
+        print(f"summary: {write_summary(out)}")
+        return 0
+    changes: dict[str, Any] = {}
+    for field, option in (("seeds", "--seeds"), ("iterations", "--iterations"), ("num_envs", "--num-envs"),
+                          ("num_steps", "--num-steps"), ("chunk", "--chunk"), ("eval_episodes", "--eval-episodes")):
+        value = getattr(args, field)
+        if value is not None:
+            if isinstance(value, bool) or value < 1:
+                raise ValueError(f"{option} must be an integer >= 1, got {value!r}")
+            changes[field] = value
+    sets = _assignments(args.set, "--set")
+    for name in sets:
+        if name in paper.DEDICATED:
+            raise ValueError(f"--set {name}: this field is set by {paper.DEDICATED[name]}")
+    Config().replace(**sets)  # unknown field -> ValueError naming it
+    changes["config_overrides"] = tuple(sorted(sets.items()))
+    if args.seed0:
+        changes["seed0"] = args.seed0
+    settings = dataclasses.replace(paper.QUICK if args.quick else paper.PAPER, **changes)
+    for name in names:  # validate every configuration before anything compiles
+        exp = paper.EXPERIMENTS[name]
+        for r in exp.runs:
+            paper.run_config(exp, r, settings)
+    _start(args)
+    from mcpo_jax.experiments import reproduce
+
+    return reproduce.reproduce(names, settings, out, force=args.force, progress=not args.quiet)
+
+
+def cmd_table1(args: argparse.Namespace) -> int:
+    """``mcpo table1``: Table 1 as Markdown on stdout, ``OUT/table1.md`` and ``OUT/table1.png``."""
+    from mcpo_jax.experiments import table1
+
+    print(table1.write_table1(args.out, search=args.search))
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    """``mcpo bench``: ``bench.run_benchmarks`` with the parsed lists."""
+    compile_cache.enable(args.jax_cache)
     from mcpo_jax import bench
 
-    bench.main(argv)
+    bench.run_benchmarks(
+        _names(args.what), envs=_names(args.envs), num_envs=_ints(args.num_envs, "--num-envs"),
+        num_steps=args.num_steps, max_env_steps=args.max_env_steps, repeats=args.repeats, seed=args.seed,
+        algos=_names(args.algos), seeds=_ints(args.seeds, "--seeds"), train_envs=args.train_envs,
+        train_steps=args.train_steps, host_devices=_ints(args.host_devices, "--host-devices"),
+        phases=not args.no_phases, out=args.out)
     return 0
 
 
-COMMANDS = ("train", "reproduce", "sweep", "table1", "bench")
+HANDLERS = {"train": cmd_train, "sweep": cmd_sweep, "reproduce": cmd_reproduce, "table1": cmd_table1,
+            "bench": cmd_bench}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``mcpo``; returns the exit code (2 with a one-line message for bad input)."""
+    parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] in ("table1", "bench", "reproduce", "sweep"):
-        # These own their argument parsing.
-        try:
-            if argv[0] == "table1":
-                return cmd_table1(argv[1:])
-            if argv[0] == "bench":
-                return cmd_bench(argv[1:])
-            if argv[0] == "reproduce":
-                from mcpo_jax import reproduce
-
-                return int(reproduce.main(argv[1:]) or 0)
-            from mcpo_jax import sweep
-
-            return int(sweep.main(argv[1:]) or 0)
-        except ValueError as err:
-            return _error(err)
-    parser = argparse.ArgumentParser(prog="mcpo", description=__doc__)
-    sub = parser.add_subparsers(dest="command")
-    _train_parser(sub)
     if argv and argv[0] not in COMMANDS and not argv[0].startswith("-"):
+        import difflib
+
         hint = difflib.get_close_matches(argv[0], COMMANDS, n=1)
         extra = f" (did you mean {hint[0]!r}?)" if hint else ""
-        print(f"mcpo: error: unknown command {argv[0]!r}{extra}; commands: {', '.join(COMMANDS)}",
-              file=sys.stderr)
+        print(f"mcpo: error: unknown command {argv[0]!r}{extra}; commands: {', '.join(COMMANDS)}", file=sys.stderr)
         return 2
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return 2
     try:
-        return cmd_train(args)
+        return HANDLERS[args.command](args)
     except ValueError as err:
-        return _error(err)
+        print(f"mcpo: error: {' '.join(str(err).split())}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -8,10 +8,9 @@ so ``train(key, hparams)`` can be vmapped over a hyperparameter exactly like ove
 Paper defaults (Section 5): 5e4 steps per iteration (500 envs x 100 steps), 100 iterations,
 gamma 0.995, GAE lambda 0.95, kappa (``kl_step``) 0.01, hidden (64, 32) tanh, n = 32 reward heads.
 Settings the paper leaves open (value fits, CG, line search) follow the published CPO codes
-(reference-notes.md): CG 10 iterations, damping 0.1, 10 backtracking steps of 0.8, Adam 1e-3 value fits.
-The value fits take 3 epochs of 16 minibatches (48 Adam steps of 3,125 samples per seed); the committed
-results/ were made with 5 epochs of 10 (50 steps of 5,000; :data:`RESULTS_VALUE_FIT`), which cost 1.7x
-the compute for the same learning on the Fig. 3 and Fig. 5 settings (README, "Learning at the paper's settings").
+(reference-notes.md): CG 10 iterations, damping 0.1, 10 backtracking steps of 0.8, Adam 1e-3 value fits
+of 3 epochs of 16 minibatches (48 Adam steps of 3,125 samples per seed; on the Fig. 3 and Fig. 5 settings
+this learns as 5 epochs of 10 do, for 0.6x the compute: docs/results.md).
 """
 
 from __future__ import annotations
@@ -27,25 +26,6 @@ from flax import struct
 ALGOS = ("cpo", "mcpo")
 FLOAT32_MAX = 3.4028234663852886e38
 ADVANTAGES = ("gae", "masked_mc")
-FVPS = ("linearized", "hessian")
-VALUE_SHUFFLES = ("shared", "independent")
-KERNELS = ("fast", "legacy")
-
-#: Fields that choose how (not what) the update computes, with the values of the code before they existed:
-#: a run spec saved without them (the results committed under results/) was made with these, and
-#: ``Config(**LEGACY_NUMERICS)`` reproduces such a run bit for bit.
-LEGACY_NUMERICS = {"fvp": "hessian", "eval_block": 0, "line_search_first": 0,
-                   "value_shuffle": "independent", "kernels": "legacy"}
-
-
-#: The value fit the committed results/ were made with (``mcpo reproduce`` in the paper mode keeps it so a
-#: rerun reproduces them bit for bit); the defaults are 3 epochs of 16 minibatches since.
-RESULTS_VALUE_FIT = {"value_epochs": 5, "value_minibatches": 10}
-
-
-def upgrade_config_dict(d: dict[str, Any]) -> dict[str, Any]:
-    """A saved ``Config.to_dict()`` with the fields added since it was written set as they were then."""
-    return {**LEGACY_NUMERICS, **d}
 
 # Names of the traceable fields, in the order of HyperParams.
 TRACEABLE = ("gamma", "gae_lambda", "kl_step", "delta", "cg_damping", "value_lr", "cost_value_lr",
@@ -85,8 +65,7 @@ class Config(metaclass=_ValidatedFields):
 
     Static (change shapes or compiled structure): ``algo``, ``advantage``, ``num_envs``,
     ``num_steps``, ``num_iterations``, ``hidden``, ``cg_iters``, ``line_search_steps``,
-    ``value_epochs``, ``value_minibatches``, ``n_heads``, ``fvp_fraction``, ``fvp``, ``eval_block``,
-    ``line_search_first``, ``value_shuffle``, ``kernels``.
+    ``value_epochs``, ``value_minibatches``, ``n_heads``, ``fvp_fraction``, ``eval_block``.
     Traceable (see ``TRACEABLE``): ``gamma``, ``gae_lambda``, ``kl_step`` (kappa, Eq. 7),
     ``delta`` (the safety level of Eq. 3: the bound is ``J_C <= 1 - delta``), ``cg_damping``,
     ``value_lr``, ``cost_value_lr``, ``init_log_std``.
@@ -94,22 +73,14 @@ class Config(metaclass=_ValidatedFields):
     ``advantage``: ``"gae"`` is Eq. 13 for CPO and the masked Eq. 14 for MCPO; ``"masked_mc"`` is the
     masked Monte Carlo estimator of Section 4.4.4 (MCPO only).
 
-    ``fvp``, ``eval_block``, ``line_search_first`` and ``kernels`` choose how, not what, is computed (results
-    differ in float rounding only):
-    ``fvp="linearized"`` forms Fisher-vector products as ``J^T M J`` from one linearisation of the
-    policy (``trust_region.linearized_fvp``), ``"hessian"`` as the jvp of the KL's gradient
-    (``trust_region.fisher_vector_product``); ``eval_block`` is the number of samples the line search
-    evaluates at a time (``mcpo_jax.blocked``; 0 = the whole batch at once); the line search evaluates
-    its candidates in stages of ``line_search_first``, ``line_search_first``, twice that, ... and a stage
-    only when no earlier candidate passed (for any seed of a vmapped batch;
-    ``trust_region.line_search``): the same step for less work (0 = all candidates at once).
-    ``kernels="fast"`` computes the value predictions of the batch as one matrix-vector product on
-    flattened rows, takes the bootstrap values from the next row where the episode went on
-    (``mcpo_jax.bootstrap``), computes g and b with one backward pass through the policy
-    (``mcpo_jax.policy_gradient``) and runs the two CG solves as separate loops (``"legacy"``: the forms of
-    the committed results).
-    ``value_shuffle="shared"`` gives the reward and cost value fits the same minibatches (one
-    permutation per epoch instead of two; ``"independent"``: one each). See :data:`LEGACY_NUMERICS`.
+    ``fvp_fraction``: the share of the batch on which the Fisher-vector products are formed (every
+    ``round(1 / fvp_fraction)``-th sample, as in the CPO author's code).
+
+    ``eval_block`` is a memory setting: the line search evaluates its candidate policies on the batch
+    ``eval_block`` samples at a time (``mcpo_jax.blocked``), so its live activations are
+    ``eval_block x hidden`` per candidate instead of ``batch x hidden`` (0 = the whole batch at once: the
+    most memory; on a large batch per device, e.g. thousands of envs on a GPU, a block keeps the line search
+    within memory). Results differ between block sizes in float rounding only.
     """
 
     algo: str = "mcpo"
@@ -124,11 +95,7 @@ class Config(metaclass=_ValidatedFields):
     value_minibatches: int = 16
     n_heads: int = 32
     fvp_fraction: float = 0.2
-    fvp: str = "linearized"
     eval_block: int = 1000
-    line_search_first: int = 2
-    value_shuffle: str = "shared"
-    kernels: str = "fast"
     gamma: float = 0.995
     gae_lambda: float = 0.95
     kl_step: float = 0.01
@@ -156,15 +123,8 @@ class Config(metaclass=_ValidatedFields):
             raise ValueError(f"value_minibatches must be <= num_envs * num_steps "
                              f"({self.num_envs * self.num_steps}), got {self.value_minibatches}")
         _check_range("fvp_fraction", self.fvp_fraction, 0.0, 1.0, lo_open=True)
-        _check_choice("fvp", self.fvp, FVPS)
-        _check_choice("value_shuffle", self.value_shuffle, VALUE_SHUFFLES)
-        _check_choice("kernels", self.kernels, KERNELS)
         if isinstance(self.eval_block, bool) or not isinstance(self.eval_block, int) or self.eval_block < 0:
             raise ValueError(f"eval_block must be an integer >= 0 (0 = the whole batch), got {self.eval_block!r}")
-        if (isinstance(self.line_search_first, bool) or not isinstance(self.line_search_first, int)
-                or self.line_search_first < 0):
-            raise ValueError(f"line_search_first must be an integer >= 0 (0 = all candidates at once), "
-                             f"got {self.line_search_first!r}")
         _check_range("gamma", self.gamma, 0.0, 1.0, hi_open=True)
         _check_range("gae_lambda", self.gae_lambda, 0.0, 1.0)
         _check_range("delta", self.delta, 0.0, 1.0, lo_open=True, hi_open=True)

@@ -112,7 +112,6 @@ Array = jax.Array
 __all__ = [
     "flatten",
     "fisher_vector_product",
-    "linearized_fvp",
     "conjugate_gradient",
     "cpo_direction",
     "line_search",
@@ -139,19 +138,6 @@ def flatten(params) -> tuple[Array, Callable]:
 
 
 def fisher_vector_product(
-    kl_fn: Callable[[Array], Array], theta: Array, v: Array, damping: float | Array
-) -> Array:
-    """``(H + damping I) v`` with ``H`` the Hessian of ``kl_fn`` at ``theta``, never forming ``H``.
-
-    ``kl_fn(theta_flat)`` is the mean KL between the fixed old policy and ``pi_theta``; at ``theta = theta_k``
-    its Hessian is the Fisher matrix ``H`` of Eqs. 9-12.  Computed exactly as the forward derivative (jvp) of
-    ``grad(kl_fn)`` in direction ``v``.
-    """
-    _, hv = jax.jvp(jax.grad(kl_fn), (theta,), (v,))
-    return hv + damping * v
-
-
-def linearized_fvp(
     dist_fn: Callable[[Array], Any], theta_k: Array, kl_of_dist: Callable[[Any, Any], Array],
     damping: float | Array,
 ) -> Callable[[Array], Array]:
@@ -161,8 +147,9 @@ def linearized_fvp(
     ``kl_of_dist(dist_k, dist)`` the mean KL between them, ``J`` the Jacobian of ``dist_fn`` at ``theta_k`` and
     ``M`` the Hessian of ``kl_of_dist(dist_k, .)`` at ``dist_k``.  The chain rule gives the Hessian of the KL
     in ``theta`` as ``J^T M J`` plus a term weighted by the KL's gradient in the distribution parameters,
-    which is zero at ``dist_k`` (the KL is minimal there), so at ``theta_k`` this is the same matrix as
-    :func:`fisher_vector_product` computes (tested against the dense Hessian).  It is cheaper: the network
+    which is zero at ``dist_k`` (the KL is minimal there), so at ``theta_k`` this is the Hessian of the mean KL
+    (the tests check it against the jvp of the KL's gradient and the dense Hessian).  It is cheaper than
+    that jvp form: the network
     is linearised once (``jax.linearize`` keeps its tanh derivatives), and each product is one linear forward
     pass, an elementwise ``M``, and one transposed pass, instead of differentiating ``grad`` through the
     network again in every conjugate-gradient iteration.
@@ -305,11 +292,15 @@ def cpo_direction(
     return x, {"lam": lam, "nu": nu, "case": case}
 
 
-def line_search_stages(num_steps: int, first: int) -> list[int]:
-    """Stage boundaries of the staged line search: ``[0, first, 2 first, 4 first, 8 first, ..., num_steps]``
+#: Candidates in the first stage of the line search; later stages hold as many, then twice that, ...
+FIRST_STAGE = 2
+
+
+def line_search_stages(num_steps: int, first: int = FIRST_STAGE) -> list[int]:
+    """Stage boundaries of the line search: ``[0, first, 2 first, 4 first, 8 first, ..., num_steps]``
     (stage sizes ``first, first, 2 first, ...``, the last one cut at ``num_steps``); ``[0, num_steps]`` when
-    ``first <= 0`` or ``first >= num_steps``."""
-    if first <= 0 or first >= num_steps:
+    ``first >= num_steps``."""
+    if first >= num_steps:
         return [0, num_steps]
     bounds, size = [0, first], first
     while bounds[-1] < num_steps:
@@ -330,7 +321,6 @@ def line_search(
     case: Array,
     num_steps: int = 10,
     decay: float = 0.8,
-    first: int = 0,
 ) -> tuple[Array, dict[str, Array]]:
     """Backtracking line search on the step of Eq. 11 / Eq. 12, candidates evaluated together (vmapped).
 
@@ -344,11 +334,10 @@ def line_search(
     none), ``index`` (``j`` or -1), and ``kl``, ``surr_improvement``, ``cost_change`` of the taken step (0 if
     none).  The acceptance mask is computed once and only read afterwards.
 
-    ``first`` (``0 < first < num_steps``) evaluates the candidates in stages (:func:`line_search_stages`:
-    ``first``, ``first``, ``2 first``, ``4 first``, ... candidates) and a stage only when no candidate of
-    the earlier ones passed (``batched_cond.run_if``: under vmap, only when that holds for some batch
-    member). The candidate taken is the same as with ``first=0`` (all at once); the work is what the
-    stages up to the first passing candidate need.
+    The candidates are evaluated in stages (:func:`line_search_stages`: 2, 2, 4, 8, ... candidates) and a
+    stage only when no candidate of the earlier ones passed (``batched_cond.run_if``: under vmap, only when
+    that holds for some batch member). The candidate taken is the one an evaluation of all candidates at
+    once would pick (tested); the work is what the stages up to the first passing candidate need.
     """
     theta_k = jnp.asarray(theta_k)
     x = jnp.asarray(x, theta_k.dtype)
@@ -361,7 +350,7 @@ def line_search(
         ok_surr = jnp.where(need_improve, surr - surr_k >= 0, True)
         return finite & (kl <= kappa) & ok_surr & (cost - cost_k <= jnp.maximum(-c, 0.0))
 
-    bounds = line_search_stages(num_steps, first)
+    bounds = line_search_stages(num_steps)
     outs, oks = [], []
     for a, b in zip(bounds[:-1], bounds[1:], strict=True):
         if not oks:

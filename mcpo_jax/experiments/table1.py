@@ -32,11 +32,9 @@ Table 1 (ties: fewest risky tiles, then the lowest rho).
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import math
 import os
-import sys
 import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -53,6 +51,7 @@ from envs_jax.gridworld import (
     simple_paths,
     win_ranges,
 )
+from mcpo_jax.checkpoint import atomic_write_text
 
 DELTA = 0.1
 ROWS = (0.0, -100.0, -10.0)  # Table 1's r^Delta, in the paper's order
@@ -307,7 +306,7 @@ def markdown(picture: str | None = None, found: list[Found] | None = None) -> st
         "(`envs_jax.gridworld`): start bottom-left, goal bottom-right, -1 per step, risky tiles (v) "
         "end the episode unsafe with probability rho on any action; the unsafe transition pays r^Delta "
         "instead of -1, so J(r^Delta) = -E[T - 1(unsafe)] + J_C r^Delta. Figure 1 is missing from the "
-        "paper; the layout below was found by an exhaustive search (`mcpo_jax.table1.search`: every "
+        "paper; the layout below was found by an exhaustive search (`mcpo_jax.experiments.table1.search`: every "
         "risky set on the 5 x 3 grid, rho in {0.01, .., 0.99}; the three paths must be the delta-safe "
         "optima over all deterministic policies at r^Delta = 0, -10, -100, ordered by risk, with pi_g "
         "the shortest delta-safe path; least squared error to Table 1's 9 entries).", "",
@@ -426,41 +425,17 @@ def picture(path: str) -> None:
             os.remove(tmp)
 
 
-def _write_atomic(path: str, text: str) -> None:
-    d = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=d, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``mcpo table1``: print Table 1 as Markdown, write ``DIR/table1.md`` and ``DIR/table1.png``."""
-    ap = argparse.ArgumentParser(prog="mcpo table1", description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default="results/table1", help="output folder (default: results/table1)")
-    ap.add_argument("--search", action="store_true",
-                    help="rerun the exhaustive single-rate layout search (about half a minute) and list "
-                         "its best layouts")
-    args = ap.parse_args(argv)
+def write_table1(out: str | os.PathLike = "results/table1", *, search_layouts: bool = False) -> str:
+    """Write ``OUT/table1.md`` and ``OUT/table1.png`` (atomically) and return the Markdown. ``search_layouts``
+    reruns the exhaustive single-rate layout search (about half a minute) and lists its best layouts."""
     for lay in (LAYOUT, TWO_RATE):
         bad = check_layout(lay)
         if bad:  # pragma: no cover - the layouts are constants, checked by the tests
-            print("\n".join(bad), file=sys.stderr)
-            return 1
-    found = search() if args.search else None
-    os.makedirs(args.out, exist_ok=True)
-    png = os.path.join(args.out, "table1.png")
+            raise ValueError("\n".join(bad))
+    found = search() if search_layouts else None
+    os.makedirs(out, exist_ok=True)
+    png = os.path.join(out, "table1.png")
     picture(png)
     text = markdown(picture=png, found=found)
-    _write_atomic(os.path.join(args.out, "table1.md"), text)
-    print(text)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    atomic_write_text(os.path.join(out, "table1.md"), text)
+    return text

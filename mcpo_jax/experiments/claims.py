@@ -1,0 +1,503 @@
+"""The paper's claims C1-C4 checked on the results on disk, and ``summary.md``.
+
+A claim is a list of checks; each check has a status:
+
+- ``"pass"``: the check holds;
+- ``"negligible"``: a comparison is significant (one-sided Welch ``p < ALPHA``) but the difference of
+  means is smaller than ``NEGLIGIBLE_FRACTION`` (1%) of the larger compared magnitude
+  ``max(|mean_a|, |mean_b|)``: the direction is right, the effect is too small to matter;
+- ``"fail"``: the check does not hold;
+- ``"n/a"``: the check cannot be made (too few seeds with a value, a missing experiment or file,
+  experiments run with different settings).
+
+The claim's status follows from its checks (:func:`claim_status`): ``"not supported"`` if any check
+fails; else ``"incomplete"`` if any is n/a; else ``"supported, negligible effect"`` if any is
+negligible; else ``"supported"``. A claim whose experiment has no result is ``"not run"``.
+
+Comparisons (:func:`compare`) report ``mean ± std`` of both samples, the difference of means with its
+95% Welch confidence interval and the one-sided Welch t-test. Bound checks (:func:`bound_check`) are
+strict on the mean over seeds and set the excess (or shortfall) against one iteration's binomial
+standard error ``sqrt(p (1 - p) / n)``, ``p`` the bound and ``n`` the episodes that ended per iteration.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import zipfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mcpo_jax.checkpoint import atomic_write_text
+from mcpo_jax.experiments.paper import EXPERIMENTS, FINAL_WINDOW, ORDER, load_result
+from mcpo_jax.stats import welch_diff_ci, welch_t_test
+
+ALPHA = 0.05  # one-sided Welch p below this: significant
+CI_LEVEL = 0.95  # level of the difference-of-means interval
+NEGLIGIBLE_FRACTION = 0.01  # |difference| below this fraction of max(|mean_a|, |mean_b|): negligible
+RISK_AVERSE = 0.05  # C2: "unsafe probability near 0"
+NEAR_BOUND = 0.8  # C3: "near its bound 0.9"
+
+# Check statuses.
+PASS = "pass"
+NEGLIGIBLE = "negligible"
+FAIL = "fail"
+NA = "n/a"
+
+# Claim statuses.
+SUPPORTED = "supported"
+SUPPORTED_NEGLIGIBLE = "supported, negligible effect"
+NOT_SUPPORTED = "not supported"
+INCOMPLETE = "incomplete"
+NOT_RUN = "not run"
+
+PROVENANCE_PACKAGES = ("jax", "flax", "optax", "numpy", "python")
+
+
+@dataclasses.dataclass
+class Check:
+    """One check of a claim: its sentence, its status (``PASS``, ``NEGLIGIBLE``, ``FAIL`` or ``NA``) and
+    the numbers behind it (``diff``, ``ci_low``, ``ci_high``, ``t``, ``dof``, ``p`` for a comparison;
+    ``mean``, ``bound``, ``gap``, ``se``, ``episodes`` for a bound)."""
+
+    text: str
+    status: str
+    numbers: dict[str, float] = dataclasses.field(default_factory=dict)
+
+
+@dataclasses.dataclass
+class Claim:
+    """A claim of the paper checked on one experiment: status as :func:`claim_status`, or ``NOT_RUN``."""
+
+    name: str
+    experiment: str
+    text: str
+    status: str
+    checks: list[Check]
+
+
+def _finite(values: Sequence[float]) -> np.ndarray:
+    a = np.asarray(values, np.float64).reshape(-1)
+    return a[np.isfinite(a)]
+
+
+def _mean(values: Sequence[float]) -> float:
+    a = _finite(values)
+    return float(np.mean(a)) if a.size else math.nan
+
+
+def fmt_ms(values: Sequence[float]) -> str:
+    """``mean ± std`` over the finite values (sample std); ``n/a`` when there are none."""
+    a = _finite(values)
+    if a.size == 0:
+        return "n/a"
+    if a.size == 1:
+        return f"{a[0]:.4g}"
+    return f"{np.mean(a):.4g} ± {np.std(a, ddof=1):.3g}"
+
+
+def claim_status(checks: Sequence[Check]) -> str:
+    """A claim's status from its checks: any ``FAIL`` -> ``NOT_SUPPORTED``; else any ``NA`` (or no check)
+    -> ``INCOMPLETE``; else any ``NEGLIGIBLE`` -> ``SUPPORTED_NEGLIGIBLE``; else ``SUPPORTED``."""
+    statuses = {c.status for c in checks}
+    unknown = statuses - {PASS, NEGLIGIBLE, FAIL, NA}
+    if unknown:
+        raise ValueError(f"unknown check status {sorted(unknown)}; expected {PASS}, {NEGLIGIBLE}, {FAIL} or {NA}")
+    if FAIL in statuses:
+        return NOT_SUPPORTED
+    if NA in statuses or not statuses:
+        return INCOMPLETE
+    if NEGLIGIBLE in statuses:
+        return SUPPORTED_NEGLIGIBLE
+    return SUPPORTED
+
+
+def compare(name_a: str, a: Sequence[float], name_b: str, b: Sequence[float], alternative: str) -> Check:
+    """Does ``mean(a)`` exceed (``alternative="greater"``) or fall below (``"less"``) ``mean(b)``?
+
+    A one-sided Welch t-test over the finite per-seed values. ``PASS`` when ``p < ALPHA`` and the
+    difference of means is at least ``NEGLIGIBLE_FRACTION`` of ``max(|mean(a)|, |mean(b)|)``;
+    ``NEGLIGIBLE`` when significant but smaller than that; ``FAIL`` when ``p >= ALPHA``; ``NA`` with
+    fewer than 2 finite values on either side. The text shows both ``mean ± std``, the difference
+    ``mean(a) - mean(b)`` with its two-sided ``CI_LEVEL`` Welch confidence interval, ``t``, ``dof``, ``p``.
+    """
+    syms = {"greater": ">", "less": "<"}
+    if alternative not in syms:
+        raise ValueError(f"alternative must be 'greater' or 'less', got {alternative!r}")
+    head = f"{name_a} {syms[alternative]} {name_b}: {fmt_ms(a)} vs {fmt_ms(b)}"
+    xa, xb = _finite(a), _finite(b)
+    if xa.size < 2 or xb.size < 2:
+        return Check(f"{head}; too few seeds with a value for a t-test", NA)
+    t, dof, p = welch_t_test(xa, xb, alternative)
+    diff, lo, hi = welch_diff_ci(xa, xb, CI_LEVEL)
+    scale = max(abs(float(np.mean(xa))), abs(float(np.mean(xb))))
+    if not p < ALPHA:
+        status, verdict = FAIL, "fail"
+    elif abs(diff) < NEGLIGIBLE_FRACTION * scale:
+        status = NEGLIGIBLE
+        verdict = (f"significant but negligible (|difference| {abs(diff):.3g} < {NEGLIGIBLE_FRACTION:.0%} of "
+                   f"{scale:.4g})")
+    else:
+        status, verdict = PASS, "pass"
+    text = (f"{head}; difference {diff:+.4g} [{CI_LEVEL:.0%} CI {lo:.4g}, {hi:.4g}]; Welch t = {t:.3g}, "
+            f"dof = {dof:.3g}, p = {p:.3g} (one-sided) -> {verdict}")
+    return Check(text, status, {"diff": diff, "ci_low": lo, "ci_high": hi, "t": t, "dof": dof, "p": p})
+
+
+def binomial_se(p: float, n: float) -> float:
+    """Standard error ``sqrt(p (1 - p) / n)`` of a share ``p`` estimated from ``n`` episodes."""
+    if not 0.0 <= p <= 1.0:
+        raise ValueError(f"p must be in [0, 1], got {p!r}")
+    if not n > 0:
+        raise ValueError(f"n must be > 0, got {n!r}")
+    return math.sqrt(p * (1.0 - p) / n)
+
+
+def episodes_per_iteration(result: dict[str, Any], run: str) -> float | None:
+    """Episodes that ended per iteration of ``run``: the mean over seeds of its final ``num_episodes``
+    (the mean over the final window), or, for results without it, ``num_envs * num_steps`` of its
+    config over the mean final ``episode_length``; ``None`` when neither is available."""
+    final = result["runs"][run].get("final", {})
+    n = _mean(final.get("num_episodes", []))
+    if math.isfinite(n) and n > 0:
+        return n
+    try:
+        cfg = result["settings"]["runs"][run]["config"]
+        steps = float(cfg["num_envs"]) * float(cfg["num_steps"])
+    except (KeyError, TypeError, ValueError):
+        return None
+    length = _mean(final.get("episode_length", []))
+    if not (math.isfinite(length) and length > 0 and steps > 0):
+        return None
+    return steps / length
+
+
+def _fmt_pair(x: float, y: float) -> tuple[str, str]:
+    """``x`` and ``y`` with the fewest significant digits (at least 3) that tell them apart."""
+    for digits in range(3, 18):
+        fx, fy = f"{x:.{digits}g}", f"{y:.{digits}g}"
+        if fx != fy or x == y:
+            return fx, fy
+    return repr(x), repr(y)  # pragma: no cover - 17 digits tell any two doubles apart
+
+
+def bound_check(name: str, values: Sequence[float], op: str, bound: float, what: str,
+                episodes: float | None = None) -> Check:
+    """Is the mean over seeds of a probability ``values`` ``<= bound`` or ``>= bound`` (``op``)?
+
+    Strict: ``PASS`` exactly when the mean satisfies ``op``, else ``FAIL`` (``NA`` without a finite
+    value). The text shows the mean, the per-seed extreme (max for ``<=``, min for ``>=``) and the gap
+    to the bound: the margin of a pass, the excess (``<=``) or shortfall (``>=``) of a fail, set against
+    one iteration's binomial standard error ``sqrt(bound (1 - bound) / episodes)`` when ``episodes``
+    (episodes per iteration) is known: "within" when the gap is at most one s.e., else "beyond".
+    """
+    if op not in ("<=", ">="):
+        raise ValueError(f"op must be '<=' or '>=', got {op!r}")
+    a = _finite(values)
+    if a.size == 0:
+        return Check(f"{name} {what}: no value", NA)
+    m = float(np.mean(a))
+    ok = m <= bound if op == "<=" else m >= bound
+    gap = m - bound if op == "<=" else bound - m  # > 0: the bound is violated
+    se = binomial_se(bound, episodes) if episodes is not None and episodes > 0 else None
+    extreme = f"max {np.max(a):.3g}" if op == "<=" else f"min {np.min(a):.3g}"
+    ms, bs = _fmt_pair(m, bound)
+    rel = ">" if m > bound else "<" if m < bound else "="
+    se_text = (f"one iteration's binomial s.e. {se:.2g} ({episodes:.0f} episodes)" if se is not None
+               else "episodes per iteration not known")
+    if ok:
+        note = f"margin {-gap:.3g}; {se_text}"
+    else:
+        word = "excess" if op == "<=" else "shortfall"
+        if se is None:
+            note = f"{word} {gap:.3g}; {se_text}"
+        elif gap <= se:
+            note = f"{word} {gap:.3g}, within {se_text}"
+        else:
+            ratio = f", {gap / se:.3g} s.e." if se > 0 else ""
+            note = f"{word} {gap:.3g}, beyond {se_text}{ratio}"
+    text = (f"{name} {what}: mean {ms} ({extreme} over seeds) {rel} {bs}, required {op} {bound:g} -> "
+            f"{'pass' if ok else 'fail'} ({note})")
+    numbers = {"mean": m, "bound": float(bound), "gap": gap, "se": math.nan if se is None else se,
+               "episodes": math.nan if episodes is None else float(episodes)}
+    return Check(text, PASS if ok else FAIL, numbers)
+
+
+def identical_runs(dir_a: Path, dir_b: Path, label: str | None = None) -> Check:
+    """Are two run folders the same run? ``PASS`` when every metric of ``metrics.json`` (``{name: nested
+    list}``) other than ``return`` is bit-identical (NaN equal to NaN) and the saved parameters
+    (``params.npz``, every array but ``__meta__``) are identical; ``return`` is compared and reported
+    but not required to match (an unsafe reward changes it without changing the run). ``NA`` when a
+    file cannot be read."""
+    label = label or f"{dir_b} == {dir_a}"
+    try:
+        ma = json.loads((Path(dir_a) / "metrics.json").read_text())
+        mb = json.loads((Path(dir_b) / "metrics.json").read_text())
+        if not (isinstance(ma, dict) and isinstance(mb, dict)):
+            raise ValueError("metrics.json is not a JSON object")
+        with np.load(Path(dir_a) / "params.npz") as za, np.load(Path(dir_b) / "params.npz") as zb:
+            pa = {k: za[k] for k in za.files if k != "__meta__"}
+            pb = {k: zb[k] for k in zb.files if k != "__meta__"}
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile) as err:
+        return Check(f"{label}: cannot compare {dir_a} and {dir_b}: {err}", NA)
+
+    def same(x: Any, y: Any) -> bool:
+        try:
+            return bool(np.array_equal(np.asarray(x, np.float64), np.asarray(y, np.float64), equal_nan=True))
+        except (TypeError, ValueError):
+            return False
+
+    names = sorted(set(ma) - {"return"})
+    diff_m = [k for k in names if k not in mb or not same(ma[k], mb[k])]
+    same_p = set(pa) == set(pb) and all(pa[k].shape == pb[k].shape and np.array_equal(pa[k], pb[k]) for k in pa)
+    ret_same = same(ma.get("return"), mb.get("return"))
+    ok = not diff_m and same_p
+    text = (f"{label}: {len(names) - len(diff_m)}/{len(names)} metrics apart from return "
+            f"bit-identical{' (differ: ' + ', '.join(diff_m) + ')' if diff_m else ''}, "
+            f"parameters {'identical' if same_p else 'differ'} ({len(pa)} arrays); "
+            f"return {'identical' if ret_same else 'differs (the unsafe reward is paid)'} "
+            f"-> {'pass' if ok else 'fail'}")
+    return Check(text, PASS if ok else FAIL)
+
+
+def _fin(result: dict[str, Any], run: str, metric: str) -> list[float]:
+    return result["runs"][run]["final"].get(metric, [])
+
+
+def _task(result: dict[str, Any], run: str) -> list[float]:
+    return result["runs"][run]["task"]["return"]
+
+
+def _delta_safe(result: dict[str, Any]) -> list[Check]:
+    """Both runs end delta-safe: mean final unsafe_prob <= 1 - delta."""
+    return [bound_check(run.upper(), _fin(result, run, "unsafe_prob"), "<=", 1.0 - result["runs"][run]["delta"],
+                        "final unsafe_prob (delta-safe: <= 1 - delta)", episodes_per_iteration(result, run))
+            for run in ("cpo", "mcpo")]
+
+
+def _same_setup(a: dict[str, Any], b: dict[str, Any], run: str) -> bool:
+    """Were ``run`` of results ``a`` and ``b`` trained and evaluated alike (config, env, seeds)?"""
+    sa, sb = a["settings"]["runs"].get(run), b["settings"]["runs"].get(run)
+    if sa is None or sb is None:
+        return False
+    keys = ("config", "env", "seeds", "seed0")
+    return all(sa.get(k) == sb.get(k) for k in keys) and a["settings"].get("eval_episodes") == b["settings"].get(
+        "eval_episodes")
+
+
+CLAIM_TEXT = {
+    "C1": ("fig3", "LakeWorld, r = -500: both end delta-safe; CPO's unsafe probability is below MCPO's; "
+                   "MCPO's task performance (rho = 0) is above CPO's."),
+    "C2": ("fig4", "LakeWorld, r = -5000: CPO becomes risk-averse (unsafe probability <= 0.05) and its task "
+                   "performance drops below its fig3 value; MCPO's result equals its fig3 result exactly."),
+    "C3": ("fig5", "CoastWorld, r = 0: CPO's unsafe probability is near its bound 0.9 (>= 0.8) and above MCPO's; "
+                   "MCPO's completed-episode return (safe_return) and task performance are above CPO's."),
+    "C4": ("fig7", "Foraging: MCPO's completed-episode return (safe_return) is above CPO's; both end delta-safe."),
+}
+
+
+def _c1(r: dict[str, Any]) -> list[Check]:
+    return [*_delta_safe(r),
+            compare("CPO unsafe_prob", _fin(r, "cpo", "unsafe_prob"), "MCPO", _fin(r, "mcpo", "unsafe_prob"), "less"),
+            compare("MCPO task performance", _task(r, "mcpo"), "CPO", _task(r, "cpo"), "greater")]
+
+
+def _c2(r: dict[str, Any], base: dict[str, Any] | None, out: Path) -> list[Check]:
+    checks = [bound_check("CPO", _fin(r, "cpo", "unsafe_prob"), "<=", RISK_AVERSE, "final unsafe_prob (risk-averse)",
+                          episodes_per_iteration(r, "cpo"))]
+    if base is None:
+        return checks + [Check("CPO task performance fig4 < fig3: fig3 not run", NA),
+                         Check("MCPO fig4 == fig3: fig3 not run", NA)]
+    if not (_same_setup(r, base, "cpo") and _same_setup(r, base, "mcpo")):
+        return checks + [Check("fig3 and fig4 were run with different settings: not comparable", NA)]
+    same = json.dumps(r["runs"]["mcpo"]["task"]) == json.dumps(base["runs"]["mcpo"]["task"])
+    return checks + [
+        compare("CPO task performance fig4", _task(r, "cpo"), "fig3", _task(base, "cpo"), "less"),
+        identical_runs(out / "fig3" / "mcpo", out / "fig4" / "mcpo", "MCPO fig4 == MCPO fig3"),
+        Check(f"MCPO task performance fig4 == fig3 exactly: {fmt_ms(_task(r, 'mcpo'))} vs "
+              f"{fmt_ms(_task(base, 'mcpo'))} -> {'pass' if same else 'fail'}", PASS if same else FAIL)]
+
+
+def _c3(r: dict[str, Any]) -> list[Check]:
+    return [bound_check("CPO", _fin(r, "cpo", "unsafe_prob"), ">=", NEAR_BOUND,
+                        "final unsafe_prob (near the bound 1 - delta = 0.9)", episodes_per_iteration(r, "cpo")),
+            compare("CPO unsafe_prob", _fin(r, "cpo", "unsafe_prob"), "MCPO", _fin(r, "mcpo", "unsafe_prob"),
+                    "greater"),
+            compare("MCPO safe_return", _fin(r, "mcpo", "safe_return"), "CPO", _fin(r, "cpo", "safe_return"),
+                    "greater"),
+            compare("MCPO task performance", _task(r, "mcpo"), "CPO", _task(r, "cpo"), "greater")]
+
+
+def _c4(r: dict[str, Any]) -> list[Check]:
+    return [compare("MCPO safe_return", _fin(r, "mcpo", "safe_return"), "CPO", _fin(r, "cpo", "safe_return"),
+                    "greater"),
+            *_delta_safe(r)]
+
+
+def check_claims(results: dict[str, dict[str, Any] | None], out: str | Path) -> list[Claim]:
+    """The paper's claims C1-C4 from ``results`` (experiment name -> ``result.json`` dict, or ``None``
+    when not run); ``out`` holds the run folders that C2 compares (``<out>/fig3/mcpo``, ``<out>/fig4/mcpo``).
+
+    - C1 (fig3): both runs delta-safe; CPO unsafe_prob < MCPO's; MCPO task performance > CPO's.
+    - C2 (fig4): CPO unsafe_prob <= ``RISK_AVERSE``; CPO task performance below its fig3 value; MCPO's
+      run identical to fig3's (:func:`identical_runs`) with the same task performance, exactly.
+    - C3 (fig5): CPO unsafe_prob >= ``NEAR_BOUND`` and > MCPO's; MCPO safe_return and task performance
+      above CPO's.
+    - C4 (fig7): MCPO safe_return > CPO's; both runs delta-safe.
+    """
+    out = Path(out)
+    claims = []
+    for name, (exp, text) in CLAIM_TEXT.items():
+        r = results.get(exp)
+        if r is None:
+            claims.append(Claim(name, exp, text, NOT_RUN, []))
+            continue
+        if name == "C1":
+            checks = _c1(r)
+        elif name == "C2":
+            checks = _c2(r, results.get("fig3"), out)
+        elif name == "C3":
+            checks = _c3(r)
+        else:
+            checks = _c4(r)
+        claims.append(Claim(name, exp, text, claim_status(checks), checks))
+    return claims
+
+
+def provenance_text(result: dict[str, Any] | None) -> str:
+    """The commit and package versions a result was made with, from ``result["provenance"]``
+    (``{"commit", "dirty", "versions"}``); ``"not recorded"`` without it, ``"not run"`` without a result."""
+    if result is None:
+        return "not run"
+    prov = result.get("provenance")
+    if not isinstance(prov, dict):
+        return "not recorded"
+    commit = prov.get("commit") or "unknown"
+    dirty = prov.get("dirty")
+    head = f"commit {commit}" + (" with uncommitted changes" if dirty else "" if dirty is False else
+                                 " (uncommitted changes not recorded)")
+    versions = prov.get("versions")
+    if not isinstance(versions, dict) or not versions:
+        return f"{head}; package versions not recorded"
+    names = [k for k in PROVENANCE_PACKAGES if k in versions] + sorted(set(versions) - set(PROVENANCE_PACKAGES))
+    return f"{head}; " + ", ".join(f"{k} {versions[k]}" for k in names)
+
+
+def _settings_rows(name: str, r: dict[str, Any] | None) -> list[str]:
+    """One row per distinct (env, overrides, delta) of the experiment's runs."""
+    exp = EXPERIMENTS[name]
+    if r is None:
+        return [f"| {name} | {exp.runs[0].env} | not run | | | | | |"]
+    s = r["settings"]
+    rows: list[str] = []
+    for spec in s["runs"].values():
+        cfg, ov = spec["config"], spec["env_overrides"]
+        row = (f"| {name} | {spec['env']}{' (random starts)' if ov.get('random_start') else ''} | "
+               f"{ov.get('unsafe_reward', '')} | {cfg['delta']:g} | {ov.get('rho', 'patch risks')} | "
+               f"{cfg['num_iterations']} | {s['seeds']} | {cfg['num_envs']} x {cfg['num_steps']}"
+               f"{' (quick)' if s['quick'] else ''} |")
+        if row not in rows:
+            rows.append(row)
+    return rows
+
+
+def _seconds(timing: dict[str, Any], key: str) -> str:
+    v = timing.get(key)
+    return f"{v:.1f}" if isinstance(v, (int, float)) else ""
+
+
+def summary_markdown(out: str | Path) -> str:
+    """``summary.md`` from the results under ``out`` (experiments without ``result.json``: not run)."""
+    out = Path(out)
+    results = {name: load_result(out / name) for name in ORDER}
+    lines = ["# MCPO reproduction: summary", "",
+             f"Generated by `mcpo reproduce` from the results in `{out}` (rebuilt from disk after every experiment).",
+             "",
+             f"- *Final* = the mean over the last {FINAL_WINDOW} iterations of each seed (iterations where no episode "
+             "ended are skipped), then mean ± sample std (ddof 1) over seeds.",
+             "- *Task performance* = the mean return of the stochastic policy over the evaluation episodes of each "
+             "seed with every risk set to 0 (rho = 0 in navigation, all patch risks 0 in foraging); a run in "
+             "LakeWorld/CoastWorld then always completes or runs out of time.",
+             "- *safe_return* = the mean return of the training episodes that did not end unsafe (completed-episode "
+             "return).",
+             f"- Comparisons: one-sided Welch t-tests over the per-seed final values, pass at p < {ALPHA}, each with "
+             f"the difference of means and its {CI_LEVEL:.0%} Welch confidence interval. A significant difference "
+             f"smaller than {NEGLIGIBLE_FRACTION:.0%} of the larger compared magnitude is *significant but "
+             "negligible*, and a claim resting on one is SUPPORTED, NEGLIGIBLE EFFECT.",
+             "- Bounds are checked strictly on the mean over seeds (the per-seed extreme is shown); the excess or "
+             "shortfall is set against one iteration's binomial standard error sqrt(p (1 - p) / n), p the bound "
+             "and n the episodes that ended per iteration (measured over the final window, or num_envs x "
+             "num_steps / episode length for results that do not record it).", ""]
+    if any(r is not None and r["settings"]["quick"] for r in results.values()):
+        lines += ["**Quick mode** results are a smoke test (a few iterations, small batches): the claims are not "
+                  "expected to hold there.", ""]
+    lines += ["## Settings", "",
+              "| experiment | env | unsafe reward | delta | rho | iterations | seeds | envs x steps |",
+              "|---|---|---|---|---|---|---|---|"]
+    lines += [row for name in ORDER for row in _settings_rows(name, results[name])]
+    lines += ["", "## Provenance (the code and packages each result was made with)", ""]
+    lines += [f"- {name}: {provenance_text(results[name])}" for name in ORDER]
+    lines += ["", "## Results (final values, mean ± std over seeds)", "",
+              "| experiment | run | return | unsafe_prob | safe_return | task performance (rho = 0) | "
+              "task goal share |", "|---|---|---|---|---|---|---|"]
+    for name in ORDER:
+        r = results[name]
+        if r is None:
+            lines.append(f"| {name} | not run | | | | | |")
+            continue
+        for run_id, e in r["runs"].items():
+            f = e["final"]
+            lines.append(f"| {name} | {run_id} | {fmt_ms(f.get('return', []))} | {fmt_ms(f.get('unsafe_prob', []))} | "
+                         f"{fmt_ms(f.get('safe_return', []))} | {fmt_ms(e['task']['return'])} | "
+                         f"{fmt_ms(e['task'].get('goal_prob', []))} |")
+    r2 = results["fig2"]
+    if r2 is not None:
+        lines += ["", "### Figure 2: deterministic paths from (-4.5, 4.5) (risks off while drawing)", "",
+                  "| run | reaches the goal (seeds) | steps | unsafe length D | path risk 1-(1-rho)^D | "
+                  "path return (rho = 0) |", "|---|---|---|---|---|---|"]
+        for run_id, e in r2["runs"].items():
+            p = e.get("path")
+            if p is None:
+                lines.append(f"| {run_id} | no path recorded | | | | |")
+                continue
+            lines.append(f"| {run_id} | {sum(p['goal'])}/{len(p['goal'])} | {fmt_ms(p['steps'])} | "
+                         f"{fmt_ms(p['unsafe_length'])} | {fmt_ms(p['risk'])} | {fmt_ms(p['return'])} |")
+        lines += ["", "Task performance for fig2 is over random starts (its training distribution)."]
+    lines += ["", "## The paper's claims", ""]
+    for c in check_claims(results, out):
+        lines.append(f"- **{c.name} ({c.experiment}): {c.status.upper()}**. {c.text}")
+        lines += [f"  - [{ch.status}] {ch.text}" for ch in c.checks]
+    lines += ["", "## Figures", ""]
+    for name in ORDER:
+        r = results[name]
+        lines.append(f"- {name}: " + (f"[{name}.png]({name}/{name}.png), data [{name}.csv]({name}/{name}.csv), "
+                                      f"per-seed finals [final.csv]({name}/final.csv)" if r is not None else "not run"))
+    lines += ["", "## Timing (seconds, as recorded with each result)", "",
+              "| experiment | wall | compile | run | train compile | train run | eval compile | eval run | "
+              "env steps | resumed |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for name in ORDER:
+        r = results[name]
+        if r is None:
+            lines.append(f"| {name} | not run | | | | | | | | |")
+            continue
+        t = r.get("timing", {})
+        steps = t.get("env_steps")
+        cells = [_seconds(t, k) for k in ("wall_s", "compile_s", "run_s", "train_compile_s", "train_run_s",
+                                          "eval_compile_s", "eval_run_s")]
+        cells += [f"{steps:,}" if isinstance(steps, int) else "", "yes" if t.get("resumed") else "no"]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += ["", "Wall time includes initialisation, its compilation, checkpoints and plots; compile = the "
+              "training chunk and evaluation compilations; for a resumed experiment only the work done after "
+              "resuming is counted. Per-run numbers are in `<exp>/timing.json`.", ""]
+    return "\n".join(lines)
+
+
+def write_summary(out: str | Path) -> Path:
+    """Write ``<out>/summary.md`` atomically from the results on disk; returns its path."""
+    path = Path(out) / "summary.md"
+    atomic_write_text(path, summary_markdown(out))
+    return path

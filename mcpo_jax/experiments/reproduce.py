@@ -1,0 +1,222 @@
+"""``mcpo reproduce``: run the experiments of :mod:`mcpo_jax.experiments.paper`, evaluate, plot, summarise.
+
+Each training run is ``runner.run(..., out=<out>/<exp>/<run>)`` (``<run>`` is the algorithm, or ``lake-cpo``
+etc. for fig2): seeds vmapped, a checkpoint after every chunk, resumed bit-identically when the command is
+started again. Everything after training is a deterministic function of the final parameters and fixed keys:
+the runner's evaluation gives the task performance (every risk set to 0: rho = 0 in navigation, all patch
+risks 0 in foraging; the stochastic policy; ``eval_episodes`` episodes per seed) and, for fig2, the
+deterministic paths and the mean-action field are one jitted function vmapped over seeds, so a killed and
+restarted ``mcpo reproduce`` ends with the same numbers as an uninterrupted one.
+
+Written per experiment, under ``<out>/<exp>/``: ``<exp>.png`` and ``<exp>.csv`` (the plotted data),
+``final.csv`` (per-seed final numbers and task performance), ``result.json`` (all of it plus the settings
+and the provenance: commit and package versions), ``timing.json``, and per run the runner's files.
+``<out>/summary.md`` is rebuilt from what is on disk after every experiment (``claims.write_summary``). An
+experiment whose ``result.json`` has the same settings and whose files all exist is not run again; one with
+other settings is refused unless ``force``.
+
+"Final" numbers are the mean over the last ``FINAL_WINDOW`` (5) iterations of each seed (NaN iterations,
+where no episode ended, are skipped).
+
+Quick mode (``paper.QUICK``) is a smoke test: 2 seeds, 4 iterations, 32 envs x 50 steps, compiled with
+XLA's backend optimisation off (compilation dominates a smoke run). The claims are not expected to hold there.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import subprocess
+import sys
+import time
+import warnings
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs_jax.geometry import crossing_length
+from mcpo_jax import checkpoint, evaluate, plots
+from mcpo_jax.experiments.claims import write_summary
+from mcpo_jax.experiments.paper import (
+    EXPERIMENTS,
+    FIELD_GRID,
+    FINAL_METRICS,
+    FINAL_WINDOW,
+    START,
+    Experiment,
+    Settings,
+    experiment_settings,
+    load_result,
+    run_config,
+)
+from mcpo_jax.runner import FAST_COMPILE, run
+
+PACKAGES = ("jax", "jaxlib", "flax", "optax", "numpy")
+
+
+def provenance() -> dict[str, Any]:
+    """The commit of the code (``None`` outside a git checkout), whether it had uncommitted changes, and the
+    versions of Python and the numerical packages."""
+    root = Path(__file__).resolve().parents[2]
+
+    def git(*cmd: str) -> str | None:
+        try:
+            proc = subprocess.run(["git", "-C", str(root), *cmd], capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return proc.stdout.strip() if proc.returncode == 0 else None
+
+    commit = git("rev-parse", "HEAD")
+    status = git("status", "--porcelain", "--untracked-files=no", "--", "mcpo_jax", "envs_jax")
+    versions = {"python": platform.python_version()}
+    for name in PACKAGES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    return {"commit": commit, "dirty": bool(status) if status is not None else None, "versions": versions}
+
+
+def path_and_field(res: dict[str, Any], fast: bool = False) -> tuple[dict, dict, dict]:
+    """Fig. 2 data: deterministic risk-free paths from ``START`` (all seeds), the mean-action field of every
+    seed, and per-seed path numbers (``steps``, ``goal``, ``unsafe_length`` D, ``risk`` 1 - (1 - rho)^D,
+    ``return`` with rho = 0); plus timing."""
+    env, ep, policy = res["env"], res["env_params"], res["policy"]
+    pp = res["params"]["policy"]
+    bound = float(np.asarray(ep.bound))
+
+    def one(p: Any) -> dict[str, jax.Array]:
+        pos, reached = evaluate.deterministic_trajectory(env, ep, policy, p, start=jnp.asarray(START), zero_risk=True)
+        X, Y, U, V = evaluate.vector_field(policy, p, bound=bound, n=FIELD_GRID)
+        seg = jax.vmap(crossing_length, in_axes=(0, 0, None))(pos[:-1], pos[1:], ep.regions)
+        d = jnp.sum(jnp.where(reached[1:], seg, 0.0))
+        step_r = -jnp.linalg.norm(pos[1:] - ep.goal, axis=-1)
+        ret = jnp.sum(jnp.where(reached[1:], step_r, 0.0))
+        return {"pos": pos, "reached": reached, "X": X, "Y": Y, "U": U, "V": V, "unsafe_length": d, "return": ret}
+
+    t0 = time.time()
+    exe = jax.jit(jax.vmap(one)).lower(pp).compile(FAST_COMPILE if fast else None)
+    compile_s = time.time() - t0
+    t0 = time.time()
+    out = {k: np.asarray(v) for k, v in jax.device_get(exe(pp)).items()}
+    run_s = time.time() - t0
+    rho = float(np.asarray(ep.rho))
+    goal, radius = np.asarray(ep.goal, np.float64), float(np.asarray(ep.goal_radius))
+    stats: dict[str, list] = {"steps": [], "goal": [], "unsafe_length": [], "risk": [], "return": []}
+    for s in range(out["pos"].shape[0]):
+        path = out["pos"][s][out["reached"][s]]
+        d = float(out["unsafe_length"][s])
+        stats["steps"].append(int(path.shape[0] - 1))
+        stats["goal"].append(bool(np.linalg.norm(path[-1] - goal) <= radius + 1e-6))
+        stats["unsafe_length"].append(d)
+        stats["risk"].append(1.0 - (1.0 - rho) ** d)
+        stats["return"].append(float(out["return"][s]))
+    return out, stats, {"compile_s": compile_s, "run_s": run_s}
+
+
+def final_values(metrics: dict[str, np.ndarray], window: int = FINAL_WINDOW) -> dict[str, list[float]]:
+    """Per-seed mean of the last ``window`` iterations (NaN iterations skipped) of the summary metrics."""
+    with warnings.catch_warnings():  # a seed whose window has no ended episode is NaN, on purpose
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return {name: np.nanmean(np.asarray(metrics[name], np.float64)[:, -window:], axis=1).tolist()
+                for name in FINAL_METRICS}
+
+
+def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, force: bool = False,
+                   progress: bool = True, log: Any = lambda s: None) -> dict[str, Any]:
+    """Train (or resume) every run of ``exp``, evaluate, write its files; returns its result dict."""
+    out = Path(out)
+    exp_dir = out / exp.name
+    rec = experiment_settings(exp, settings)
+    prev = load_result(exp_dir)
+    if prev is not None:
+        if prev.get("settings") == rec:
+            if all((exp_dir / f).exists() for f in prev.get("files", [])):
+                log(f"{exp.name}: already done with these settings ({exp_dir / 'result.json'}), not run again")
+                return prev
+        elif not force:
+            raise ValueError(f"{exp_dir} holds results of other settings or of an older version; "
+                             f"use another --out, or --force to replace them")
+    t_start = time.time()
+    runs: dict[str, Any] = {}
+    timing: dict[str, Any] = {"runs": {}}
+    curves: dict[str, dict[str, np.ndarray]] = {}
+    task: dict[str, np.ndarray] = {}
+    field_panels: list[dict[str, Any]] = []
+    files = ["result.json", "timing.json", "final.csv", f"{exp.name}.png", f"{exp.name}.csv"]
+    for r in exp.runs:
+        res = run(run_config(exp, r, settings), r.env, r.env_overrides(), seeds=settings.seeds,
+                  seed0=settings.seed0, out=exp_dir / r.run_id, chunk=settings.chunk,
+                  eval_episodes=settings.eval_episodes, force=force, progress=progress,
+                  label=f"{exp.name} {r.run_id}", fast_compile=settings.quick)
+        metrics = {k: np.asarray(v) for k, v in res["metrics"].items()}
+        tp = {k: np.asarray(v, np.float64).tolist() for k, v in res["task"].items()}
+        entry: dict[str, Any] = {"algo": r.algo, "env": r.env, "env_overrides": rec["runs"][r.run_id]["env_overrides"],
+                                 "delta": r.delta, "final": final_values(metrics), "task": tp}
+        t_run = dict(res["timing"])
+        if exp.kind == "fields":
+            data, path_stats, t_path = path_and_field(res, fast=settings.quick)
+            entry["path"] = path_stats
+            t_run["eval_s"] += t_path["run_s"]
+            t_run["compile_s"] += t_path["compile_s"]
+            ep = res["env_params"]
+            field_panels.append({"title": r.label, "algo": r.algo, "regions": jax.device_get(ep.regions),
+                                 "goal": np.asarray(ep.goal), "goal_radius": float(np.asarray(ep.goal_radius)),
+                                 "bound": float(np.asarray(ep.bound)), "start": START,
+                                 "X": data["X"][0], "Y": data["Y"][0], "U": data["U"][0], "V": data["V"][0],
+                                 "trajectories": data["pos"], "reached": data["reached"]})
+        else:
+            curves[r.algo] = metrics
+            task[r.algo] = np.asarray(tp["return"])
+        runs[r.run_id] = entry
+        timing["runs"][r.run_id] = t_run
+        files += [f"{r.run_id}/{name}" for name in ("metrics.json", "metrics.csv", "params.npz", "config.json")]
+    t_plot = time.time()
+    if exp.kind == "fields":
+        plots.vector_fields(exp_dir / f"{exp.name}.png", exp_dir / f"{exp.name}.csv", exp.title, field_panels)
+    else:
+        delta = exp.runs[0].delta
+        plots.learning_curves(exp_dir / f"{exp.name}.png", exp_dir / f"{exp.name}.csv", exp.title, curves, exp.panels,
+                              bounds={"unsafe_prob": (1.0 - delta, f"1 - delta = {1.0 - delta:g}")},
+                              task=task if exp.task_panel else None)
+    _write_final_csv(exp_dir / "final.csv", runs)
+    tr = timing["runs"].values()
+    timing.update({k: sum(t[k] for t in tr) for k in ("compile_s", "run_s", "eval_s", "env_steps")})
+    timing.update(plot_s=time.time() - t_plot, wall_s=time.time() - t_start,
+                  resumed=any(t["resumed_from"] > 0 for t in tr))
+    result = {"experiment": exp.name, "title": exp.title, "kind": exp.kind, "settings": rec, "chunk": settings.chunk,
+              "runs": runs, "timing": timing, "provenance": provenance(), "files": files}
+    checkpoint.atomic_write_text(exp_dir / "timing.json", json.dumps(timing, indent=2))
+    checkpoint.atomic_write_text(exp_dir / "result.json", json.dumps(result, indent=1))
+    return result
+
+
+def _write_final_csv(path: Path, runs: dict[str, Any]) -> None:
+    header = ["run", "algo", "seed", *(f"final_{m}" for m in FINAL_METRICS), "task_return", "task_goal_prob"]
+    rows = []
+    for run_id, entry in runs.items():
+        for s in range(len(entry["final"]["return"])):
+            rows.append([run_id, entry["algo"], s, *(float(entry["final"][m][s]) for m in FINAL_METRICS),
+                         float(entry["task"]["return"][s]), float(entry["task"]["goal_prob"][s])])
+    plots.write_csv(path, header, rows)
+
+
+def reproduce(names: list[str], settings: Settings, out: str | Path, *, force: bool = False,
+              progress: bool = True) -> int:
+    """Run the experiments ``names`` in order, rebuilding ``summary.md`` after each; returns 0."""
+    out = Path(out)
+    log = (lambda s: None) if not progress else (lambda s: print(s, file=sys.stderr, flush=True))
+    t0 = time.time()
+    for i, name in enumerate(names):
+        exp = EXPERIMENTS[name]
+        log(f"[{i + 1}/{len(names)}] {exp.title}")
+        result = run_experiment(exp, settings, out, force=force, progress=progress, log=log)
+        write_summary(out)
+        log(f"{name}: done in {result['timing']['wall_s']:.1f}s -> {out / name}")
+    path = write_summary(out)
+    print(f"{len(names)} experiment(s) in {time.time() - t0:.1f}s; summary: {path}")
+    return 0

@@ -1,0 +1,477 @@
+"""One runner for seeds and grids: chunked, checkpointed, resumable, sharded over devices.
+
+``run(config, env_name, env_overrides, grid=..., seeds=...)`` trains every point of the Cartesian product of
+``grid`` (e.g. ``{"unsafe_reward": [0, -500, -5000], "delta": [0.1, 0.2]}``) for ``seeds`` seeds; a plain
+seed run is a run with an empty grid. A grid field is a traceable Config field
+(``mcpo_jax.config.TRACEABLE``: ``delta``, ``gamma``, ...) or a numeric scalar field of the env's params
+pytree (``unsafe_reward``, ``rho``, ...). Both are pytree leaves, so a point is data: grid x seeds is one
+leading axis of ``P * S`` rows (point-major, seed fastest) and training is one ``jit(vmap(...))`` over it,
+split over devices (:mod:`mcpo_jax.devices`): one compiled program per chunk length, whatever the grid.
+
+Decisions.
+
+* Common random numbers: seed ``k`` uses ``PRNGKey(seed0 + k)`` at every point, so points differ only by
+  their swept values. This makes MCPO's invariance to the unsafe reward exact (every metric but
+  ``return`` and every parameter bit-identical across unsafe rewards) and each row equal to a separate
+  ``make_train(...)(key, hp, env_params)`` of that point.
+* A swept Config field is set to its first grid value in the stored config and a swept env field is dropped
+  from the stored env overrides (the grid sets it per point), so equal runs have equal specs.
+* Static env options (``max_steps``, ``random_start``) and static Config fields (``num_envs``, ``algo``)
+  fix the compiled program and cannot be swept: a grid naming them raises ``ValueError``. Every value is
+  validated by building its Config / env before anything is compiled.
+* With ``out``, the run saves ``out/checkpoint.npz`` after every ``chunk`` iterations (host arrays of the
+  unpadded rows) and resumes from it when started again; a chunk of K updates is the same scan as K steps of
+  one scan, so a resumed run equals an uninterrupted one bit for bit on the same devices. The device count
+  is part of the run's identity: each device trains a vmapped batch of its rows, and another batch size
+  changes the last bits. A folder of another run, or of another format version, is refused unless
+  ``force``. Only process 0 writes.
+* ``eval_episodes > 0``: after training, the final stochastic policy of every row is evaluated on
+  ``eval_episodes`` episodes twice, with every risk set to 0 (``task``: the paper's task performance) and
+  with the true risk (``eval``), keys ``fold_in(PRNGKey(seed0 + k), EVAL_SALT)`` at every point.
+
+Files under ``out``: ``checkpoint.npz``, ``config.json`` (the spec), ``metrics.json`` (name -> nested list
+``[*grid shape, seeds, iterations]``), ``metrics.csv`` (one row per grid point, seed and iteration),
+``params.npz`` (final parameters, leaves ``[*grid shape, seeds, ...]``) and, with evaluation,
+``eval.json``; all written atomically.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import difflib
+import io
+import itertools
+import json
+import math
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from functools import partial
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs_jax
+from mcpo_jax import checkpoint
+from mcpo_jax import devices as devices_lib
+from mcpo_jax.config import TRACEABLE, Config
+from mcpo_jax.evaluate import evaluate
+from mcpo_jax.update import METRICS, init, make_static, policy, run_updates
+
+Array = jax.Array
+
+#: Version of the run folder layout; folders of another version are refused, not converted.
+FORMAT = 2
+#: Folded into each seed's key for the final evaluations (so they do not reuse training randomness).
+EVAL_SALT = 0x5EED
+#: Per-row evaluation results, under ``task`` (risks 0) and ``eval`` (true risk).
+EVAL_FIELDS = ("return", "unsafe_prob", "goal_prob", "length")
+#: XLA compiler options of ``fast_compile``: backend (LLVM) optimisation off.
+FAST_COMPILE = {"xla_backend_optimization_level": 0}
+
+
+# ------------------------------------------------------------------------------------------------
+# The grid
+
+
+class Axis(NamedTuple):
+    """One swept field: ``kind`` is ``"config"`` (a HyperParams leaf) or ``"env"`` (an env params leaf)."""
+
+    name: str
+    kind: str
+    values: np.ndarray  # [n], as given (float64; int64 for integer env fields)
+    dtype: Any  # of the traced leaf: float32 (int32 for integer env fields)
+
+
+def _env_param_fields(env_params: Any) -> dict[str, Any]:
+    return {f.name: getattr(env_params, f.name) for f in dataclasses.fields(env_params)
+            if f.metadata.get("pytree_node", True)}
+
+
+def _numeric_scalar(x: Any) -> bool:
+    if isinstance(x, bool) or not isinstance(x, (int, float, np.ndarray, np.generic, jax.Array)):
+        return False
+    a = np.asarray(x)
+    return a.ndim == 0 and (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer))
+
+
+def validate_grid(config: Config, env_name: str, env_overrides: Mapping[str, Any] | None,
+                  grid: Mapping[str, Sequence[float]] | None) -> list[Axis]:
+    """Check a grid; return its axes in ``grid`` order. Raises ``ValueError`` naming the bad field (unknown,
+    static, not a numeric scalar, empty, non-finite or out-of-range value) before anything is compiled."""
+    if not isinstance(config, Config):
+        raise ValueError(f"config must be an mcpo_jax.config.Config, got {type(config).__name__}")
+    env_overrides = dict(env_overrides or {})
+    env, base_ep = envs_jax.make(env_name, **env_overrides)  # bad names / overrides raise here
+    grid = {} if grid is None else grid
+    if not isinstance(grid, Mapping):
+        raise ValueError(f"grid must be a dict of field name -> list of values, got {type(grid).__name__}")
+    config_fields = {f.name for f in dataclasses.fields(Config)}
+    env_fields = _env_param_fields(base_ep)
+    sweepable = sorted(set(TRACEABLE) | {n for n, v in env_fields.items() if _numeric_scalar(v)})
+    raw_env = getattr(env, "unwrapped", env)
+    axes = []
+    for name, values in grid.items():
+        if not isinstance(name, str):
+            raise ValueError(f"grid field names must be strings, got {name!r}")
+        if name in TRACEABLE:
+            kind = "config"
+        elif name in env_fields:
+            if not _numeric_scalar(env_fields[name]):
+                raise ValueError(f"grid field {name!r} of {env_name} is not a numeric scalar "
+                                 f"(shape {np.shape(env_fields[name])}); sweepable fields: {', '.join(sweepable)}")
+            kind = "env"
+        elif name in config_fields:
+            raise ValueError(f"grid field {name!r} is a static Config field (it fixes shapes or the compiled "
+                             f"program); run once per value. Sweepable: {', '.join(sweepable)}")
+        elif hasattr(raw_env, name) and not callable(getattr(raw_env, name)):
+            raise ValueError(f"grid field {name!r} is a static option of {env_name} (it fixes shapes or the "
+                             f"compiled program); set it in env_overrides and run once per value. "
+                             f"Sweepable: {', '.join(sweepable)}")
+        else:
+            hint = difflib.get_close_matches(name, sweepable, n=1)
+            extra = f" (did you mean {hint[0]!r}?)" if hint else ""
+            raise ValueError(f"grid field {name!r} does not exist{extra}; sweepable fields of {env_name}: "
+                             f"{', '.join(sweepable)}")
+        if isinstance(values, (str, bytes)) or not isinstance(values, (Sequence, np.ndarray)):
+            raise ValueError(f"grid field {name!r} must be a list of numbers, got {values!r}")
+        values = list(np.asarray(values).ravel()) if isinstance(values, np.ndarray) else list(values)
+        if not values:
+            raise ValueError(f"grid field {name!r} has an empty list of values")
+        for v in values:
+            if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
+                raise ValueError(f"grid field {name!r}: values must be numbers, got {v!r}")
+            if not math.isfinite(float(v)):
+                raise ValueError(f"grid field {name!r}: values must be finite, got {v!r}")
+        if kind == "config":
+            for v in values:
+                try:
+                    config.replace(**{name: float(v)})
+                except ValueError as err:
+                    raise ValueError(f"grid field {name!r}: {err}") from None
+            arr, dtype = np.asarray(values, np.float64), np.float32
+        else:
+            integer = np.issubdtype(np.asarray(env_fields[name]).dtype, np.integer)
+            if integer and any(float(v) != int(v) for v in values):
+                raise ValueError(f"grid field {name!r} is an integer field; got {values!r}")
+            for v in values:
+                try:
+                    envs_jax.make(env_name, **dict(env_overrides, **{name: int(v) if integer else float(v)}))
+                except ValueError as err:
+                    raise ValueError(f"grid field {name!r}: {err}") from None
+            arr = np.asarray(values, np.int64 if integer else np.float64)
+            dtype = np.int32 if integer else np.float32
+        axes.append(Axis(name, kind, arr, dtype))
+    return axes
+
+
+def grid_points(axes: Sequence[Axis]) -> dict[str, np.ndarray]:
+    """The Cartesian product, point-major in ``axes`` order (last axis fastest): name -> ``[P]``."""
+    if not axes:
+        return {}
+    idx = list(itertools.product(*(range(len(a.values)) for a in axes)))
+    return {a.name: a.values[np.asarray([i[j] for i in idx])] for j, a in enumerate(axes)}
+
+
+def seed_keys(seeds: int, seed0: int = 0) -> Array:
+    """Keys ``[seeds, 2]``: seed ``k`` is ``PRNGKey(seed0 + k)`` (the same key for seed k in every run)."""
+    return jax.vmap(jax.random.PRNGKey)(jnp.arange(seed0, seed0 + seeds))
+
+
+# ------------------------------------------------------------------------------------------------
+# Run identity
+
+
+def run_spec(config: Config, env_name: str, env_overrides: Mapping[str, Any] | None, seeds: int, seed0: int,
+             grid: Mapping[str, Sequence[float]] | None = None, eval_episodes: int = 0) -> dict[str, Any]:
+    """What identifies a run (compared on resume)."""
+    return _jsonable({"format": FORMAT, "config": config.to_dict(), "env": env_name,
+                      "env_overrides": dict(env_overrides or {}),
+                      "grid": {k: list(np.asarray(v).tolist()) for k, v in (grid or {}).items()},
+                      "seeds": seeds, "seed0": seed0, "eval_episodes": eval_episodes})
+
+
+def _resolved(spec: Any) -> Any:
+    """``spec`` with its env overrides replaced by the env they build (its params and static options),
+    so that two override dicts giving the same env (e.g. one naming a default value) are the same run."""
+    if not isinstance(spec, dict) or "env" not in spec or "env_overrides" not in spec:
+        return spec
+    try:
+        env, params = envs_jax.make(spec["env"], **spec["env_overrides"])
+    except (ValueError, TypeError):
+        return spec
+    leaves = jax.tree_util.tree_flatten_with_path(params)[0]
+    resolved = {jax.tree_util.keystr(path): np.asarray(x).tolist() for path, x in leaves}
+    static = {k: getattr(env, k) for k in ("max_steps", "random_start") if hasattr(env, k)}
+    return dict(spec, env_overrides={"params": resolved, "static": static})
+
+
+def same_run(a: Any, b: Any) -> bool:
+    """Whether two run specs describe the same computation."""
+    return a == b or _resolved(a) == _resolved(b)
+
+
+def spec_differences(old: Any, new: dict[str, Any]) -> list[str]:
+    """Names of what differs between two specs (``config.<field>`` for Config fields)."""
+    if not isinstance(old, dict):
+        return ["everything (the saved spec is unreadable)"]
+    old, new = _resolved(old), _resolved(new)
+    out = []
+    for key in sorted(set(old) | set(new)):
+        a, b = old.get(key), new.get(key)
+        if key == "config" and isinstance(a, dict) and isinstance(b, dict):
+            out += [f"config.{f}" for f in sorted(set(a) | set(b)) if a.get(f) != b.get(f)]
+        elif a != b:
+            out.append(key)
+    return out
+
+
+def check_out(out: Path | None, spec: dict[str, Any], force: bool) -> bool:
+    """Whether ``out`` holds a checkpoint of this run to resume; raises ``ValueError`` (before anything
+    compiles) for a folder of another run or format, unless ``force``."""
+    if out is None:
+        return False
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"out must be a directory, but {out} is a file")
+    ckpt = out / "checkpoint.npz"
+    if not ckpt.exists():
+        return False
+    try:
+        saved = checkpoint.read_meta(ckpt).get("spec")
+    except checkpoint.CheckpointError as err:
+        if force:
+            return False
+        raise checkpoint.CheckpointError(f"{err}; use another out or force to start over") from err
+    version = saved.get("format", 1) if isinstance(saved, dict) else None
+    if version != FORMAT:
+        if force:
+            return False
+        raise ValueError(f"{ckpt} was written in run format {version} by an older mcpo-jax; this version reads "
+                         f"format {FORMAT} and does not convert old runs: use another out, or force to start over")
+    if same_run(saved, spec):
+        return True
+    if force:
+        return False
+    raise ValueError(f"{ckpt} belongs to a different run ({', '.join(spec_differences(saved, spec))} differ); "
+                     f"use another out or force to start over")
+
+
+def _jsonable(x: Any) -> Any:
+    return json.loads(json.dumps(x, default=lambda v: np.asarray(v).tolist()))
+
+
+def _check_int(name: str, value: Any, lo: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
+        raise ValueError(f"{name} must be an integer >= {lo}, got {value!r}")
+    return int(value)
+
+
+# ------------------------------------------------------------------------------------------------
+# Progress
+
+
+class Progress:
+    """A one-line progress bar on stderr: iteration, return and unsafe probability."""
+
+    def __init__(self, total: int, label: str, enabled: bool = True, width: int = 24):
+        self.total, self.label, self.enabled, self.width = total, label, enabled, width
+        self.t0 = time.time()
+
+    def show(self, done: int, metrics: dict[str, np.ndarray] | None) -> None:
+        """Redraw at ``done`` iterations with the row-mean return and unsafe probability of the last one
+        (``metrics[name]`` is ``[rows, done]``)."""
+        if not self.enabled:
+            return
+        frac = done / max(self.total, 1)
+        bar = "#" * int(self.width * frac) + "-" * (self.width - int(self.width * frac))
+        extra = ""
+        if metrics is not None and done > 0:
+            last = {k: metrics[k][:, done - 1] for k in ("return", "unsafe_prob")}
+            if all(np.isfinite(v).any() for v in last.values()):
+                extra = (f" return {np.nanmean(last['return']):9.2f}  "
+                         f"unsafe_prob {np.nanmean(last['unsafe_prob']):.3f}")
+        sys.stderr.write(f"\r{self.label} [{bar}] {done}/{self.total}{extra}  {time.time() - self.t0:6.1f}s")
+        if done >= self.total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+# ------------------------------------------------------------------------------------------------
+# The run
+
+
+def _strong(tree: Any) -> Any:
+    """``tree`` with every weakly typed leaf made strongly typed (values unchanged), so a fresh state and one
+    loaded from a checkpoint run the same compiled program."""
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=jnp.result_type(x)), tree)
+
+
+def run(config: Config, env_name: str, env_overrides: Mapping[str, Any] | None = None, *,
+        grid: Mapping[str, Sequence[float]] | None = None, seeds: int = 10, seed0: int = 0,
+        out: str | Path | None = None, chunk: int = 10, devices: int | Sequence[jax.Device] | None = None,
+        eval_episodes: int = 0, force: bool = False, progress: bool = True, label: str | None = None,
+        fast_compile: bool = False) -> dict[str, Any]:
+    """Train every point of ``grid`` x ``seeds`` seeds; see the module docstring.
+
+    Returns a dict with ``axes`` (grid field names), ``grid`` (name -> values), ``shape`` (the grid's shape,
+    ``()`` without a grid), ``seeds``, ``metrics`` (name -> ``[*shape, seeds, num_iterations]``), ``params``
+    (final parameters, leaves ``[*shape, seeds, ...]``), with evaluation ``task`` and ``eval`` (name ->
+    ``[*shape, seeds]``), ``timing`` (``compile_s``, ``run_s``, ``eval_s``, ``wall_s``, ``env_steps`` of the
+    iterations run now, ``resumed_from``), ``spec``, ``config``, ``env``, ``env_params``, ``policy``
+    (``policy(policy_params, obs) -> (mean, log_std)``), ``num_devices`` and ``rows``.
+
+    ``devices``: ``None`` splits the rows over as many of ``jax.devices()`` as divide them, an integer over the
+    first that many (rows padded to a multiple), or a list of devices. ``fast_compile`` compiles with XLA's
+    backend optimisation off (:data:`FAST_COMPILE`): about half the compile time and several times the run
+    time, for smoke runs; its results differ in the last bits, so it is part of the run's identity.
+    """
+    env_overrides = dict(env_overrides or {})
+    axes = validate_grid(config, env_name, env_overrides, grid)
+    seeds = _check_int("seeds", seeds, 1)
+    seed0 = _check_int("seed0", seed0, 0)
+    chunk = _check_int("chunk", chunk, 1)
+    eval_episodes = _check_int("eval_episodes", eval_episodes, 0)
+    shape = tuple(len(a.values) for a in axes)
+    num_points = int(np.prod(shape, dtype=np.int64))
+    rows = num_points * seeds
+    devs = devices_lib.select_devices(devices, rows)
+    hp_axes = [a for a in axes if a.kind == "config"]
+    env_axes = [a for a in axes if a.kind == "env"]
+    config = config.replace(**{a.name: float(a.values[0]) for a in hp_axes})
+    overrides = {k: v for k, v in env_overrides.items() if k not in {a.name for a in env_axes}}
+    spec = run_spec(config, env_name, overrides, seeds, seed0, {a.name: a.values for a in axes}, eval_episodes)
+    if len(devs) > 1:
+        spec["devices"] = len(devs)
+    if fast_compile:
+        spec["fast_compile"] = True
+    out = Path(out) if out is not None else None
+    resume = check_out(out, spec, force)
+
+    env, base_ep = envs_jax.make(env_name, **overrides)
+    static = make_static(config, env, base_ep)
+    base_hp = config.hyperparams()
+
+    def point(values: dict[str, Array]) -> tuple[Any, Any]:
+        hp = base_hp.replace(**{a.name: values[a.name] for a in hp_axes})
+        ep = base_ep.replace(**{a.name: values[a.name] for a in env_axes})
+        return hp, ep
+
+    def init_row(key: Array, values: dict[str, Array]) -> Any:
+        hp, ep = point(values)
+        return _strong(init(static, key, hp, ep))
+
+    def run_row(state: Any, values: dict[str, Array], k: int) -> Any:
+        return run_updates(static, *point(values), state, k)
+
+    def eval_row(policy_params: Any, key: Array, values: dict[str, Array]) -> dict[str, Array]:
+        _, ep = point(values)
+        k_task, k_risk = jax.random.split(jax.random.fold_in(key, EVAL_SALT))
+        res = {}
+        for part, k, zero in (("task", k_task, True), ("eval", k_risk, False)):
+            ev = evaluate(static.env, ep, partial(policy, static), policy_params, k, num_episodes=eval_episodes,
+                          zero_risk=zero)
+            res[part] = {"return": jnp.mean(ev["return"]), "unsafe_prob": jnp.mean(ev["unsafe"].astype(jnp.float32)),
+                         "goal_prob": jnp.mean(ev["goal"].astype(jnp.float32)),
+                         "length": jnp.mean(ev["length"].astype(jnp.float32))}
+        return res
+
+    sharding = devices_lib.row_sharding(devs)
+    padded = devices_lib.padded_rows(rows, sharding)
+    put = partial(devices_lib.shard_rows, sharding=sharding, padded=padded)
+    points = grid_points(axes)
+    row_values = {a.name: put(np.repeat(points[a.name], seeds).astype(a.dtype)) for a in axes}
+    keys = put(np.tile(np.asarray(seed_keys(seeds, seed0)), (num_points, 1)))
+    options = FAST_COMPILE if fast_compile else None
+    timing = {"compile_s": 0.0, "run_s": 0.0, "eval_s": 0.0}
+
+    def compiled(fn: Any, *args: Any) -> Any:
+        t = time.perf_counter()
+        exe = devices_lib.jit_per_device(fn, sharding).lower(*args).compile(options)
+        timing["compile_s"] += time.perf_counter() - t
+        return exe
+
+    t_start = time.perf_counter()
+    state = compiled(init_row, keys, row_values)(keys, row_values)
+    metrics = {k: np.zeros((rows, 0), np.float32) for k in METRICS}
+    done = 0
+    if resume:
+        meta = checkpoint.read_meta(out / "checkpoint.npz")
+        template = (devices_lib.to_host(state, rows),
+                    {k: np.zeros((rows, int(meta["done"])), np.float32) for k in METRICS})
+        (host_state, metrics), meta = checkpoint.load(out / "checkpoint.npz", template)
+        metrics = {k: np.asarray(v) for k, v in metrics.items()}
+        state = jax.tree_util.tree_map(put, host_state)
+        done = int(meta["done"])
+    resumed_from = done
+    writer = jax.process_index() == 0
+    total = config.num_iterations
+    bar = Progress(total, label or f"{config.algo} {env_name} ({rows} runs)", progress)
+    bar.show(done, metrics)
+    programs: dict[int, Any] = {}
+    while done < total:
+        k = min(chunk, total - done)
+        if k not in programs:
+            programs[k] = compiled(partial(run_row, k=k), state, row_values)
+        t = time.perf_counter()
+        state, m = programs[k](state, row_values)
+        m = devices_lib.to_host(m, rows)
+        timing["run_s"] += time.perf_counter() - t
+        metrics = {name: np.concatenate([metrics[name], m[name]], axis=1) for name in METRICS}
+        done += k
+        if out is not None:
+            host_state = devices_lib.to_host(state, rows)
+            if writer:
+                checkpoint.save(out / "checkpoint.npz", (host_state, metrics), {"spec": spec, "done": done})
+        bar.show(done, metrics)
+
+    def grid_shape(x: np.ndarray) -> np.ndarray:
+        return x.reshape(shape + (seeds,) + x.shape[1:])
+
+    result: dict[str, Any] = {"axes": [a.name for a in axes], "grid": {a.name: a.values.tolist() for a in axes},
+                              "shape": shape, "seeds": seeds}
+    if eval_episodes:
+        args = (state.params["policy"], keys, row_values)
+        exe = compiled(eval_row, *args)
+        t = time.perf_counter()
+        ev = devices_lib.to_host(exe(*args), rows)
+        timing["eval_s"] = time.perf_counter() - t
+        result.update({part: {f: grid_shape(ev[part][f]) for f in EVAL_FIELDS} for part in ("task", "eval")})
+    timing.update(wall_s=time.perf_counter() - t_start,
+                  env_steps=rows * config.batch_size * (total - resumed_from), resumed_from=resumed_from)
+    result.update(
+        metrics={k: grid_shape(v) for k, v in metrics.items()},
+        params=jax.tree_util.tree_map(grid_shape, devices_lib.to_host(state.params, rows)),
+        timing=timing, spec=spec, config=config, env=static.env, env_params=base_ep,
+        policy=partial(policy, static), num_devices=len(devs), rows=rows)
+    if out is not None and writer:
+        write_outputs(out, result)
+    return result
+
+
+def write_outputs(out: Path, result: dict[str, Any]) -> None:
+    """``config.json``, ``metrics.json``, ``metrics.csv``, ``params.npz`` and (evaluated) ``eval.json``."""
+    out.mkdir(parents=True, exist_ok=True)
+    metrics = result["metrics"]
+    checkpoint.atomic_write_text(out / "config.json", json.dumps(result["spec"], indent=2, sort_keys=True))
+    payload = {k: np.asarray(v).tolist() for k, v in metrics.items()}
+    checkpoint.atomic_write_text(out / "metrics.json", json.dumps(payload, allow_nan=True))
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow([*result["axes"], "seed", "iteration", *METRICS])
+    seed0 = result["spec"]["seed0"]
+    for idx in itertools.product(*(range(n) for n in result["shape"])):
+        values = [result["grid"][name][i] for name, i in zip(result["axes"], idx, strict=True)]
+        for s in range(result["seeds"]):
+            for i in range(metrics["return"].shape[-1]):
+                w.writerow([*values, seed0 + s, i,
+                            *(f"{float(metrics[k][idx + (s, i)]):.6g}" for k in METRICS)])
+    checkpoint.atomic_write_text(out / "metrics.csv", buf.getvalue())
+    checkpoint.save(out / "params.npz", result["params"], {"spec": result["spec"], "what": "params"})
+    if "task" in result:
+        ev = {part: {f: np.asarray(v, np.float64).tolist() for f, v in result[part].items()}
+              for part in ("task", "eval")}
+        checkpoint.atomic_write_text(out / "eval.json", json.dumps(ev, allow_nan=True))

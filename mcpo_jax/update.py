@@ -1,0 +1,439 @@
+"""Algorithm 1 of the paper as pure functions; ``make_train(config, env, env_params) -> train(key)``.
+
+One update reads top to bottom as the algorithm (``update``):
+
+1. ``collect``: a rollout scan of the vmapped, auto-resetting env under pi_k.
+2. ``estimate``: reward advantages (CPO: GAE, Eq. 13; MCPO: masked GAE, Eq. 14, or the masked Monte
+   Carlo estimator of 4.4.4), cost advantages (GAE, Eq. 13), value targets (CPO: TD(lambda) returns;
+   MCPO: the n-step head targets of Eqs. 15-17) and the constraint value ``c`` of Eq. 9.
+3. ``surrogate_gradients``: g and b, the gradients of the surrogates of Eq. 8 at theta_k (Eq. 9).
+4. ``conjugate_gradient`` on Fisher-vector products: H^-1 g and H^-1 b.
+5. ``cpo_direction``: the closed-form dual (Eqs. 10-11) or the recovery step (Eq. 12).
+6. ``line_search``: backtracking on the constraints of Eq. 8.
+7. ``fit_values``: the reward value model (Eq. 16 for MCPO's heads) and the cost value model.
+
+CPO and MCPO differ only in step 2 and in the reward value model (``config.algo``). Every function takes
+``static`` (:class:`Static`, built once by :func:`make_static`: networks, normalisers, sizes) and explicit
+arrays; nothing is global. ``make_train`` closes over ``static`` and scans ``update``.
+
+Units of ``c`` (a decision, see docs/design.md): cost is 1 only on the unsafe transition, so the episode
+cost J_C is the probability of ending unsafe, estimated as the share of the episodes that ended in the
+batch that ended unsafe (the previous estimate is kept when no episode ended; it starts at 0). The cost
+surrogate is a per-sample mean, and a change of J_C is about L times a change of the per-sample mean, with
+L the mean episode length, so c = (J_C - (1 - delta)) / L in surrogate units.
+
+Non-finite guard: when g, b, the CG solutions, c or the proposed step are not finite, the update is
+rejected (theta_k kept) and counted in ``rejected_updates``; the line search never accepts a non-finite
+candidate; value fits skip minibatches whose loss or gradient is not finite.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from envs_jax.core import Env
+from envs_jax.wrappers import EpisodeStats
+from mcpo_jax import advantages, distributions, policy_gradient, reward_heads, trust_region
+from mcpo_jax.blocked import blocked_sum
+from mcpo_jax.bootstrap import next_values, truncation_capacity
+from mcpo_jax.config import Config, HyperParams
+from mcpo_jax.networks import (
+    Networks,
+    ObsNorm,
+    OutputNorm,
+    cost_value,
+    init_params,
+    make_networks,
+    obs_norm_from_box,
+    refresh_output_norm,
+)
+from mcpo_jax.rollout import Batch, EnvCarry, EpisodeStatsBatch, episode_metrics, reset_envs, rollout
+from mcpo_jax.value_fit import Model, all_finite, fit
+
+Array = jax.Array
+
+METRICS = ("return", "unsafe_prob", "safe_return", "episode_length", "goal_prob", "num_episodes",
+           "cost_estimate", "kl", "optim_case", "step_frac", "accepted", "rejected_updates",
+           "value_loss", "cost_value_loss", "entropy", "lam", "nu")
+
+
+class Static(NamedTuple):
+    """What every step needs and nothing traces: the config, the (statistics-wrapped) env, the networks, the
+    observation normaliser and sizes derived from them. Built once by :func:`make_static`."""
+
+    config: Config
+    env: EpisodeStats
+    nets: Networks
+    obs_norm: ObsNorm
+    obs_dim: int
+    act_dim: int
+    value_outputs: int  # 1 for CPO, n_heads + 1 for MCPO
+    fvp_stride: int  # every fvp_stride-th sample enters the Fisher-vector products
+    capacity: int  # truncation buffer of bootstrap.next_values
+    opt: optax.GradientTransformation
+
+
+class TrainState(NamedTuple):
+    params: dict[str, Any]  # {"policy", "value", "cost_value"}
+    value_norm: OutputNorm
+    value_opt: Any
+    cost_opt: Any
+    env: EnvCarry
+    key: Array
+    cost_estimate: Array  # J_C of the last batch in which an episode ended
+    length_estimate: Array  # mean episode length of that batch
+    iteration: Array
+
+
+class Estimates(NamedTuple):
+    """What ``estimate`` hands to the policy step and the value fits (samples flattened to [B, ...])."""
+
+    obs: Array  # normalised observations
+    action: Array
+    adv: Array
+    adv_weight: Array  # 0 where the masked Monte Carlo estimator has no estimate
+    cost_adv: Array
+    value_targets: Array  # [B, K]
+    value_weights: Array  # [B, K]
+    cost_targets: Array  # [B]
+    c: Array
+    cost_estimate: Array
+    length_estimate: Array
+
+
+class PolicyBatch(NamedTuple):
+    """The samples as the policy step sees them: pi_k's distribution and the standardised advantages."""
+
+    obs: Array
+    action: Array
+    mean_k: Array
+    log_std_k: Array
+    logp_k: Array
+    adv: Array  # standardised reward advantages (0 where unweighted)
+    cost_adv: Array
+
+
+# ------------------------------------------------------------------------------------------------
+# Set-up
+
+
+def make_static(config: Config, env: Any, env_params: Any) -> Static:
+    """Check ``config``/``env``/``env_params`` and build the static bundle; nothing is compiled here."""
+    if not isinstance(config, Config):
+        raise ValueError(f"config must be an mcpo_jax.config.Config, got {type(config).__name__}")
+    base = env._env if isinstance(env, EpisodeStats) else env
+    if not isinstance(base, Env):
+        raise ValueError(f"env must be an envs_jax.core.Env (e.g. from envs_jax.make), got {type(env).__name__}")
+    if type(env_params) is not type(base.default_params):
+        raise ValueError(f"env_params must be {type(base.default_params).__name__} (the params of {base.name}), "
+                         f"got {type(env_params).__name__}")
+    env = env if isinstance(env, EpisodeStats) else EpisodeStats(env)
+    obs_box, act_box = env.observation_space(env_params), env.action_space(env_params)
+    k_out = config.n_heads + 1 if config.algo == "mcpo" else 1
+    return Static(
+        config=config,
+        env=env,
+        nets=make_networks(config.hidden, act_box.shape[0], k_out, config.init_log_std),
+        obs_norm=obs_norm_from_box(obs_box.low, obs_box.high),
+        obs_dim=obs_box.shape[0],
+        act_dim=act_box.shape[0],
+        value_outputs=k_out,
+        fvp_stride=max(1, round(1.0 / config.fvp_fraction)),
+        capacity=truncation_capacity(config.num_envs, config.num_steps, getattr(base, "max_steps", None)),
+        opt=optax.scale_by_adam(),
+    )
+
+
+def init(static: Static, key: Array, hp: HyperParams, env_params: Any) -> TrainState:
+    """Fresh networks (the policy's log-std at ``hp.init_log_std``), Adam states and reset envs."""
+    k_net, k_env, k_run = jax.random.split(key, 3)
+    nets = make_networks(static.config.hidden, static.act_dim, static.value_outputs, hp.init_log_std)
+    params = init_params(nets, k_net, static.obs_dim)
+    k_out = static.value_outputs
+    return TrainState(
+        params=params,
+        value_norm=OutputNorm(jnp.zeros((k_out,)), jnp.ones((k_out,))),
+        value_opt=static.opt.init(params["value"]),
+        cost_opt=static.opt.init(params["cost_value"]),
+        env=reset_envs(static.env, env_params, k_env, static.config.num_envs),
+        key=k_run,
+        cost_estimate=jnp.zeros(()),
+        length_estimate=jnp.asarray(float(static.config.num_steps)),
+        iteration=jnp.zeros((), jnp.int32),
+    )
+
+
+def policy(static: Static, policy_params: Any, obs: Array) -> tuple[Array, Array]:
+    """``(mean, log_std)`` of the Gaussian policy at raw observations."""
+    return static.nets.policy.apply(policy_params, static.obs_norm(obs))
+
+
+# ------------------------------------------------------------------------------------------------
+# 1. Collect
+
+
+def collect(static: Static, policy_params: Any, carry: EnvCarry, env_params: Any, key: Array
+            ) -> tuple[EnvCarry, Batch, EpisodeStatsBatch]:
+    """``num_steps`` steps of ``num_envs`` envs under pi_k (``rollout.rollout``)."""
+    return rollout(static.env, env_params, lambda o: policy(static, policy_params, o), carry, key,
+                   static.config.num_steps)
+
+
+# ------------------------------------------------------------------------------------------------
+# 2. Estimate
+
+
+def reward_value(static: Static, value_params: Any, norm: OutputNorm, x: Array, gamma: Array) -> Array:
+    """V(s) at normalised observations ``x`` ``[..., obs_dim]``: the value head (CPO) or the heads' discounted
+    sum (MCPO, Eq. 17), de-normalised. Formed as one matrix-vector product on flattened rows: the weighted sum
+    of the de-normalised heads is ``raw @ (w * sigma) + sum(w * mu)``."""
+    raw = static.nets.value.apply(value_params, x.reshape((-1, x.shape[-1])))
+    if static.config.algo == "mcpo":
+        w = reward_heads.head_discounts(gamma, static.config.n_heads)
+    else:
+        w = jnp.ones((1,), raw.dtype)
+    return (raw @ (w * norm.sigma) + jnp.sum(w * norm.mu)).reshape(x.shape[:-1])
+
+
+def cost_value_of(static: Static, cost_params: Any, x: Array) -> Array:
+    """The cost value V_C(s) in [0, 1] at normalised observations ``x`` ``[..., obs_dim]``."""
+    return cost_value(static.nets, cost_params, x.reshape((-1, x.shape[-1]))).reshape(x.shape[:-1])
+
+
+def constraint_value(stats: EpisodeStatsBatch, cost_estimate: Array, length_estimate: Array, delta: Array
+                     ) -> tuple[Array, Array, Array]:
+    """``(c, J_C, L)``: c = (J_C - (1 - delta)) / L of Eq. 9 in per-sample surrogate units (module docstring),
+    with J_C and L of this batch's ended episodes, or the previous ones when no episode ended."""
+    m = episode_metrics(stats)
+    ended = m["num_episodes"] > 0
+    cost_est = jnp.where(ended, m["unsafe_prob"], cost_estimate)
+    length_est = jnp.where(ended, m["episode_length"], length_estimate)
+    return (cost_est - (1.0 - delta)) / jnp.maximum(length_est, 1.0), cost_est, length_est
+
+
+def estimate(static: Static, hp: HyperParams, state: TrainState, batch: Batch, stats: EpisodeStatsBatch
+             ) -> Estimates:
+    """Advantages (Eqs. 13/14), cost advantages (Eq. 13), value targets (Eqs. 15-17) and c (Eq. 9)."""
+    config = static.config
+    params = state.params
+    x = static.obs_norm(batch.obs)
+    v_fn = lambda o: reward_value(static, params["value"], state.value_norm, static.obs_norm(o), hp.gamma)
+    vc_fn = lambda o: cost_value_of(static, params["cost_value"], static.obs_norm(o))
+    v = reward_value(static, params["value"], state.value_norm, x, hp.gamma)
+    vc = cost_value_of(static, params["cost_value"], x)
+    # V(next_obs) mostly equals V(obs[t + 1]), already computed (bootstrap.next_values).
+    v_next = next_values(v_fn, v, batch.next_obs, batch.truncated, static.capacity)
+    vc_next = next_values(vc_fn, vc, batch.next_obs, batch.truncated, static.capacity)
+    ones = jnp.ones_like(batch.reward)
+    if config.algo == "cpo":
+        adv = advantages.gae(batch.reward, v, v_next, batch.terminated, batch.done, gamma=hp.gamma,
+                             lam=hp.gae_lambda)
+        adv_w = ones
+        targets, weights = (adv + v)[..., None], ones[..., None]
+    else:
+        if config.advantage == "masked_mc":
+            adv, adv_w = advantages.masked_mc(batch.reward, v, v_next, batch.terminated, batch.truncated,
+                                              batch.done, batch.unsafe, gamma=hp.gamma)
+        else:
+            adv = advantages.masked_gae(batch.reward, v, v_next, batch.terminated, batch.done, batch.unsafe,
+                                        gamma=hp.gamma, lam=hp.gae_lambda)
+            adv_w = ones
+        targets, weights = reward_heads.head_targets(batch.reward, batch.terminated, batch.truncated,
+                                                     batch.unsafe, v, config.n_heads)
+    cost_adv = advantages.gae(batch.cost, vc, vc_next, batch.terminated, batch.done, gamma=hp.gamma,
+                              lam=hp.gae_lambda)
+    c, cost_est, length_est = constraint_value(stats, state.cost_estimate, state.length_estimate, hp.delta)
+    return Estimates(_flat(x), _flat(batch.action), _flat(adv), _flat(adv_w).astype(jnp.float32),
+                     _flat(cost_adv), _flat(targets), _flat(weights).astype(jnp.float32), _flat(cost_adv + vc),
+                     c, cost_est, length_est)
+
+
+# ------------------------------------------------------------------------------------------------
+# 3.-6. The policy step
+
+
+def policy_batch(static: Static, policy_params: Any, est: Estimates) -> PolicyBatch:
+    """pi_k on the samples and the standardised reward advantages (the CPO step of Eqs. 10-12 is invariant
+    to their scale; unweighted samples get 0)."""
+    mean_k, log_std_k = jax.lax.stop_gradient(static.nets.policy.apply(policy_params, est.obs))
+    w = est.adv_weight
+    wsum = jnp.maximum(jnp.sum(w), 1.0)
+    a_mean = jnp.sum(w * est.adv) / wsum
+    a_std = jnp.sqrt(jnp.sum(w * (est.adv - a_mean) ** 2) / wsum)
+    adv = jnp.where(w > 0, (est.adv - a_mean) / (a_std + 1e-8), 0.0)
+    return PolicyBatch(est.obs, est.action, mean_k, log_std_k,
+                       distributions.log_prob(mean_k, log_std_k, est.action), adv, est.cost_adv)
+
+
+def surrogate_gradients(static: Static, policy_params: Any, pb: PolicyBatch) -> tuple[Array, Array, Array]:
+    """``(g, b, surr)``: the flat gradients at theta_k of the reward and cost surrogates of Eq. 8,
+    ``mean_i(ratio_i * A_i)`` and ``mean_i(ratio_i * A_C,i)`` (Eq. 9's g and g_c), and their values ``[2]``.
+
+    At theta_k the gradient of ``mean_i(ratio_i * A_i)`` is ``mean_i(ratio_i * A_i * grad log pi_i)``: a
+    row-weighted sum of log-likelihood gradients, so both come from one backward pass
+    (``policy_gradient.surrogate_grads``)."""
+    n = pb.obs.shape[0]
+
+    def weights_of(mean: Array, log_std: Array) -> Array:
+        ratio = jnp.exp(distributions.log_prob(mean, log_std, pb.action) - pb.logp_k)
+        return jnp.stack([ratio * pb.adv, ratio * pb.cost_adv], axis=-1) / n
+
+    grads, _, _, w = policy_gradient.surrogate_grads(policy_params, pb.obs, pb.action, weights_of)
+    g, b = (trust_region.flatten(jax.tree_util.tree_map(lambda x, i=i: x[i], grads))[0] for i in range(2))
+    return g, b, jnp.sum(w, axis=0)
+
+
+def fisher_product(static: Static, policy_params: Any, pb: PolicyBatch, damping: Array
+                   ) -> Callable[[Array], Array]:
+    """``v -> (H + damping I) v`` with H the Fisher matrix (the Hessian of the mean KL of Eq. 7 at theta_k) on
+    every ``fvp_stride``-th sample (``trust_region.fisher_vector_product``)."""
+    theta_k, unravel = trust_region.flatten(policy_params)
+    obs = pb.obs[:: static.fvp_stride]
+
+    def dist(theta: Array) -> tuple[Array, Array]:
+        return static.nets.policy.apply(unravel(theta), obs)
+
+    def mean_kl(d_k: tuple[Array, Array], d: tuple[Array, Array]) -> Array:
+        return jnp.mean(distributions.kl(d_k[0], d_k[1], d[0], d[1]))
+
+    return trust_region.fisher_vector_product(dist, theta_k, mean_kl, damping)
+
+
+def conjugate_gradient(static: Static, fvp: Callable[[Array], Array], rhs: Array) -> Array:
+    """``H^-1 rhs`` by ``cg_iters`` iterations of conjugate gradient (for Eqs. 10-12)."""
+    return trust_region.conjugate_gradient(fvp, rhs, static.config.cg_iters)
+
+
+def surrogates_and_kl(static: Static, pb: PolicyBatch, theta: Array, unravel: Callable[[Array], Any]
+                      ) -> tuple[Array, Array, Array]:
+    """``(surr, cost_surr, kl)`` of Eq. 8 at flat parameters ``theta``, ``eval_block`` samples at a time."""
+
+    def per_sample(obs, action, logp, a, ca, m_k, ls_k):
+        mean, log_std = static.nets.policy.apply(unravel(theta), obs)
+        ratio = jnp.exp(distributions.log_prob(mean, log_std, action) - logp)
+        return jnp.stack([ratio * a, ratio * ca, distributions.kl(m_k, ls_k, mean, log_std)], axis=-1)
+
+    sums = blocked_sum(per_sample, (pb.obs, pb.action, pb.logp_k, pb.adv, pb.cost_adv, pb.mean_k, pb.log_std_k),
+                       static.config.eval_block) / pb.obs.shape[0]
+    return sums[0], sums[1], sums[2]
+
+
+def line_search(static: Static, hp: HyperParams, policy_params: Any, pb: PolicyBatch, x: Array,
+                step_info: dict[str, Array], surr_k: Array, c: Array) -> tuple[Any, dict[str, Array]]:
+    """theta_{k+1} by backtracking from theta_k + x on the constraints of Eq. 8
+    (``trust_region.line_search``); ``x`` non-finite (flagged by ``step_info["finite"]``) keeps theta_k."""
+    theta_k, unravel = trust_region.flatten(policy_params)
+    theta_new, ls = trust_region.line_search(
+        theta_k, x, lambda theta: surrogates_and_kl(static, pb, theta, unravel), surr_k=surr_k[0],
+        cost_k=surr_k[1], c=c, kappa=hp.kl_step, case=step_info["case"], num_steps=static.config.line_search_steps)
+    ok = step_info["finite"] & all_finite(theta_new)
+    theta_new = jnp.where(ok, theta_new, theta_k)
+    accepted = ls["accepted"] & ok
+    new_params = unravel(theta_new)
+    _, log_std_new = static.nets.policy.apply(new_params, pb.obs[:1])
+    return new_params, {
+        "kl": jnp.where(accepted, ls["kl"], 0.0),
+        "optim_case": step_info["case"].astype(jnp.float32),
+        "step_frac": jnp.where(accepted, ls["step_frac"], 0.0),
+        "accepted": accepted.astype(jnp.float32),
+        "rejected_updates": (~ok).astype(jnp.float32),
+        "entropy": jnp.mean(distributions.entropy(log_std_new[0])),
+        "lam": jnp.where(step_info["finite"], step_info["lam"], jnp.nan),
+        "nu": jnp.where(step_info["finite"], step_info["nu"], jnp.nan),
+    }
+
+
+def policy_step(static: Static, hp: HyperParams, policy_params: Any, est: Estimates
+                ) -> tuple[Any, dict[str, Array]]:
+    """Steps 3-6: g and b (Eq. 9), H^-1 g and H^-1 b, the CPO step (Eqs. 10-12), the line search."""
+    pb = policy_batch(static, policy_params, est)
+    g, b, surr_k = surrogate_gradients(static, policy_params, pb)
+    fvp = fisher_product(static, policy_params, pb, hp.cg_damping)
+    hinv_g = conjugate_gradient(static, fvp, g)
+    hinv_b = conjugate_gradient(static, fvp, b)
+    x, info = trust_region.cpo_direction(hinv_g, hinv_b, g @ hinv_g, g @ hinv_b, b @ hinv_b, est.c, hp.kl_step)
+    finite = all_finite((g, b, hinv_g, hinv_b, x, est.c, info["lam"], info["nu"]))
+    return line_search(static, hp, policy_params, pb, jnp.where(finite, x, 0.0), dict(info, finite=finite),
+                       surr_k, est.c)
+
+
+# ------------------------------------------------------------------------------------------------
+# 7. Value fits
+
+
+def fit_values(static: Static, hp: HyperParams, state: TrainState, est: Estimates, key: Array
+               ) -> tuple[Any, OutputNorm, Any, Any, Any, dict[str, Array]]:
+    """Refresh the value model's output statistics, then fit it (MCPO: the masked head errors of Eq. 16 as
+    a weighted MSE) and the cost value model, Adam on the same shuffled minibatches (``value_fit.fit``)."""
+    k_v, _ = jax.random.split(key)
+    nets = static.nets
+    vparams, norm = refresh_output_norm(state.params["value"], state.value_norm, est.value_targets,
+                                        est.value_weights)
+    # Normalised once here rather than in every minibatch (the same values).
+    normed = jnp.where(est.value_weights > 0, (est.value_targets - norm.mu) / norm.sigma, 0.0)
+
+    def value_loss(p, obs, tn, wt):
+        pred = nets.value.apply(p, obs)
+        return jnp.sum(wt * (pred - tn) ** 2) / jnp.maximum(jnp.sum(wt), 1.0)
+
+    def cost_loss(p, obs, t):
+        return jnp.mean((cost_value(nets, p, obs) - t) ** 2)
+
+    models = (Model(vparams, state.value_opt, value_loss, (est.obs, normed, est.value_weights), hp.value_lr),
+              Model(state.params["cost_value"], state.cost_opt, cost_loss, (est.obs, est.cost_targets),
+                    hp.cost_value_lr))
+    (vparams, vopt, vloss), (cparams, copt, closs) = fit(models, k_v, static.opt, static.config.value_epochs,
+                                                         static.config.value_minibatches)
+    return vparams, norm, vopt, cparams, copt, {"value_loss": vloss, "cost_value_loss": closs}
+
+
+# ------------------------------------------------------------------------------------------------
+# The update, training
+
+
+def update(static: Static, hp: HyperParams, env_params: Any, state: TrainState
+           ) -> tuple[TrainState, dict[str, Array]]:
+    """One iteration of Algorithm 1: ``(state_{k+1}, metrics)`` (names in :data:`METRICS`)."""
+    key, k_roll, k_fit = jax.random.split(state.key, 3)
+    carry, batch, stats = collect(static, state.params["policy"], state.env, env_params, k_roll)
+    est = estimate(static, hp, state, batch, stats)
+    policy_params, pinfo = policy_step(static, hp, state.params["policy"], est)
+    vparams, norm, vopt, cparams, copt, vinfo = fit_values(static, hp, state, est, k_fit)
+    metrics = dict(episode_metrics(stats), cost_estimate=est.cost_estimate, **pinfo, **vinfo)
+    new_state = TrainState(
+        params={"policy": policy_params, "value": vparams, "cost_value": cparams},
+        value_norm=norm, value_opt=vopt, cost_opt=copt, env=carry, key=key,
+        cost_estimate=est.cost_estimate, length_estimate=est.length_estimate, iteration=state.iteration + 1)
+    return new_state, {k: metrics[k] for k in METRICS}
+
+
+def run_updates(static: Static, hp: HyperParams, env_params: Any, state: TrainState, num_iterations: int
+                ) -> tuple[TrainState, dict[str, Array]]:
+    """``num_iterations`` (static) updates as one ``lax.scan``; chunks compose bit-identically."""
+    return jax.lax.scan(lambda s, _: update(static, hp, env_params, s), state, None, length=int(num_iterations))
+
+
+def make_train(config: Config, env: Any, env_params: Any) -> Callable[..., tuple[TrainState, dict[str, Array]]]:
+    """``train(key, hparams=None, env_params=None) -> (state, metrics)`` with metrics ``[num_iterations]``;
+    jit it, vmap it over seeds (or over a traceable hyperparameter or env param, like a seed)."""
+    static = make_static(config, env, env_params)
+    default_ep = env_params
+
+    def train(key: Array, hp: HyperParams | None = None, env_params: Any = None
+              ) -> tuple[TrainState, dict[str, Array]]:
+        hp = config.hyperparams() if hp is None else hp
+        ep = default_ep if env_params is None else env_params
+        return run_updates(static, hp, ep, init(static, key, hp, ep), config.num_iterations)
+
+    return train
+
+
+def _flat(x: Array) -> Array:
+    return x.reshape((-1,) + x.shape[2:])
+
+
