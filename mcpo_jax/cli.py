@@ -181,13 +181,6 @@ def build_parser() -> argparse.ArgumentParser:
 # Commands
 
 
-def _start(args: argparse.Namespace) -> None:
-    """Apply ``--host-devices`` (before JAX starts) and the compilation cache."""
-    if getattr(args, "host_devices", None) is not None and args.command != "bench":
-        use_host_devices(args.host_devices)
-    compile_cache.enable(args.jax_cache)
-
-
 def _pick(given: Any, default: Any) -> Any:
     return default if given is None else given
 
@@ -204,7 +197,6 @@ def cmd_train(args: argparse.Namespace) -> int:
         overrides["unsafe_reward"] = args.unsafe_reward
     if args.random_start:
         overrides["random_start"] = True
-    _start(args)
     import numpy as np
 
     from mcpo_jax.runner import run
@@ -267,7 +259,6 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                 num_steps=_pick(args.num_steps, sizes["num_steps"]),
                 num_iterations=_pick(args.iterations, sizes["iterations"]), **sizes["config"], **sets)
     configs = {a: Config(algo=a, advantage=args.advantage if a == "mcpo" else "gae", **base) for a in algos}
-    _start(args)
     from mcpo_jax import sweep_report
     from mcpo_jax.runner import run, validate_grid
 
@@ -331,7 +322,6 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         exp = paper.EXPERIMENTS[name]
         for r in exp.runs:
             paper.run_config(exp, r, settings)
-    _start(args)
     from mcpo_jax.experiments import reproduce
 
     return reproduce.reproduce(names, settings, out, force=args.force, progress=not args.quiet)
@@ -347,7 +337,6 @@ def cmd_table1(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     """``mcpo bench``: ``bench.run_benchmarks`` with the parsed lists."""
-    compile_cache.enable(args.jax_cache)
     from mcpo_jax import bench
 
     bench.run_benchmarks(
@@ -379,6 +368,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
+        # Before anything starts JAX's backends: XLA reads the host device count then.
+        if getattr(args, "host_devices", None) is not None and args.command != "bench":
+            use_host_devices(args.host_devices)
+        if args.command != "table1":
+            compile_cache.enable(args.jax_cache)
         return HANDLERS[args.command](args)
     except ValueError as err:
         print(f"mcpo: error: {' '.join(str(err).split())}", file=sys.stderr)
