@@ -26,9 +26,8 @@ import numpy as np
 
 import envs_jax
 from envs_jax.navigation import straight_path_risk
-from mcpo_jax.config import Config
+from mcpo_jax import Config, run
 from mcpo_jax.evaluate import deterministic_trajectory, evaluate, vector_field
-from mcpo_jax.runs import train_seeds
 
 FAST = os.environ.get("MCPO_QUICKSTART_FAST") == "1"  # the test suite's setting: a few seconds of training
 HERE = Path(__file__).resolve().parent if "__file__" in globals() else Path.cwd()
@@ -57,9 +56,10 @@ print("one step:", obs, float(reward), float(cost), bool(done))
 # ## Train MCPO
 #
 # `Config` holds the algorithm's settings (validated: a bad value raises `ValueError` naming the field).
-# `train_seeds` vmaps the seeds, compiles one chunk of `chunk` iterations and runs it until done; with
-# `out=...` it also checkpoints after every chunk and resumes when called again (that is what `mcpo train`
-# does). The paper uses 500 envs x 100 steps per iteration and 100 iterations; this run is much smaller.
+# `run` vmaps the seeds, compiles one chunk of `chunk` iterations and runs it until done; with `out=...` it
+# also checkpoints after every chunk and resumes when called again (that is what `mcpo train` does), and with
+# `grid={"unsafe_reward": [...], "delta": [...]}` it trains every point of a grid the same way (`mcpo sweep`).
+# The paper uses 500 envs x 100 steps per iteration and 100 iterations; this run is much smaller.
 
 # %%
 if FAST:
@@ -70,7 +70,7 @@ else:
     seeds, chunk = 3, 10
 
 t0 = time.time()
-result = train_seeds(config, "LakeWorld", seeds=seeds, chunk=chunk, progress=True)
+result = run(config, "LakeWorld", seeds=seeds, chunk=chunk)
 metrics = result["metrics"]  # name -> [seeds, iterations]
 timing = result["timing"]
 print(f"compile {timing['compile_s']:.1f}s, run {timing['run_s']:.1f}s "
@@ -110,8 +110,8 @@ fig.savefig(FIGURES / "learning_curves.png", dpi=110)
 # the paper's *task performance* (did the policy learn to reach the goal, whatever the path?).
 
 # %%
-policy = result["trainer"].policy  # (policy_params, obs) -> (mean, log_std)
-policy_params = result["state"].params["policy"]  # leaves have a leading seed axis
+policy = result["policy"]  # (policy_params, obs) -> (mean, log_std)
+policy_params = result["params"]["policy"]  # final parameters; leaves have a leading seed axis
 num_episodes = 64 if FAST else 500
 keys = jax.random.split(jax.random.PRNGKey(123), seeds)
 

@@ -22,16 +22,7 @@ import jax
 import jax.numpy as jnp
 from jax.typing import ArrayLike
 
-
-def _mask(x: ArrayLike) -> jax.Array:
-    """A bool mask from a bool or float array (non-zero is True)."""
-    x = jnp.asarray(x)
-    return x if x.dtype == jnp.bool_ else x != 0
-
-
-def _float_dtype(*xs: jax.Array) -> jnp.dtype:
-    dtype = jnp.result_type(*xs)
-    return dtype if jnp.issubdtype(dtype, jnp.floating) else jnp.result_type(float)
+from mcpo_jax.arrays import as_mask, float_dtype
 
 
 def _td_residuals(rewards, values, next_values, terminated, gamma):
@@ -42,9 +33,9 @@ def _td_residuals(rewards, values, next_values, terminated, gamma):
     rewards = jnp.asarray(rewards)
     values = jnp.asarray(values)
     next_values = jnp.asarray(next_values)
-    dtype = _float_dtype(rewards, values, next_values)
+    dtype = float_dtype(rewards, values, next_values)
     rewards, values, next_values = (a.astype(dtype) for a in (rewards, values, next_values))
-    bootstrap = jnp.where(_mask(terminated), jnp.zeros((), dtype), gamma * next_values)
+    bootstrap = jnp.where(as_mask(terminated), jnp.zeros((), dtype), gamma * next_values)
     return rewards + bootstrap - values
 
 
@@ -81,7 +72,7 @@ def gae(
     The bootstrap past the segment cut and past truncations lives in ``next_values``.
     """
     deltas = _td_residuals(rewards, values, next_values, terminated, gamma)
-    return _discounted_reverse_sum(deltas, _mask(done), gamma * lam)
+    return _discounted_reverse_sum(deltas, as_mask(done), gamma * lam)
 
 
 @jax.jit
@@ -104,8 +95,8 @@ def masked_gae(
     even a NaN or infinite unsafe reward leaves the output bit-for-bit unchanged.
     """
     deltas = _td_residuals(rewards, values, next_values, terminated, gamma)
-    deltas = jnp.where(_mask(unsafe), jnp.zeros((), deltas.dtype), deltas)
-    return _discounted_reverse_sum(deltas, _mask(done), gamma * lam)
+    deltas = jnp.where(as_mask(unsafe), jnp.zeros((), deltas.dtype), deltas)
+    return _discounted_reverse_sum(deltas, as_mask(done), gamma * lam)
 
 
 @jax.jit
@@ -149,11 +140,11 @@ def masked_mc(
     rewards = jnp.asarray(rewards)
     values = jnp.asarray(values)
     next_values = jnp.asarray(next_values)
-    dtype = _float_dtype(rewards, values, next_values)
+    dtype = float_dtype(rewards, values, next_values)
     rewards, values, next_values = (a.astype(dtype) for a in (rewards, values, next_values))
-    term = _mask(terminated)
-    end = _mask(done) | term | _mask(truncated)
-    unsafe = _mask(unsafe)
+    term = as_mask(terminated)
+    end = as_mask(done) | term | as_mask(truncated)
+    unsafe = as_mask(unsafe)
     gamma = jnp.asarray(gamma, dtype)
     zero = jnp.zeros((), dtype)
 

@@ -86,7 +86,8 @@ the body (nested loops). For a ``cond`` it replaces XLA's ``max_i X(branch_i)`` 
 once and listed in ``uncorrected``. The body compiled alone keeps all it returns, so work XLA would drop or
 hoist out of the loop in context is counted at every trip (a small overcount, if any).
 ``tests/run/test_bench.py`` checks the correction against hand counts (a scan of ``L`` matrix products
-counts ``2 m n k L``).
+counts ``2 m n k L``; nested, unrolled and vmapped loops; the value fit's Adam steps) and the phases'
+sum against the corrected count of the whole ``update.update`` compiled as one program (within 5 %).
 
 Per phase, what the correction multiplies (``S`` seeds, vmapped, everywhere):
 
@@ -106,7 +107,7 @@ Per phase, what the correction multiplies (``S`` seeds, vmapped, everywhere):
   The phase is counted twice: with no optional stage taken (``flops_min``, the first stage's candidates)
   and with all taken (``flops_all_candidates``, ``line_search_steps`` candidates); since a stage costs in
   proportion to its candidates, ``flops = flops_min + (flops_all_candidates - flops_min) * (cand - first) /
-  (line_search_steps - first)`` with ``cand`` the candidates this phase evaluated (``ls_candidates``, its
+  (line_search_steps - first)`` with ``cand`` the candidates this phase evaluated (``candidates``, its
   neediest seed's) and ``first`` the first stage's size; transcendentals alike.
 * ``fit_values``: the permutations (sorts) once, then the epoch scan (``value_epochs`` trips) of the
   minibatch scan (``value_minibatches`` trips) of one gather and one Adam step of both value models:
@@ -123,6 +124,7 @@ import resource
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -134,10 +136,13 @@ import numpy as np
 from jax.extend import core as jcore
 
 import envs_jax
-from mcpo_jax import devices as devices_lib, trust_region, update as upd
+from mcpo_jax import devices as devices_lib
+from mcpo_jax import trust_region
+from mcpo_jax import update as upd
 from mcpo_jax.checkpoint import atomic_write_text
 from mcpo_jax.config import ALGOS, Config
-from mcpo_jax.runner import run as runner_run, seed_keys
+from mcpo_jax.runner import run as runner_run
+from mcpo_jax.runner import seed_keys
 
 SECTIONS = ("env", "train", "sweep", "matmul")
 DEFAULT_NUM_ENVS = (1, 16, 256, 4096, 65536)
@@ -148,6 +153,10 @@ PEAK_SHAPE = MATMUL_SHAPES[0]
 MATMUL_TARGET_FLOPS = 4e9
 #: Updates per compiled chunk in the train section.
 TRAIN_ITERATIONS = 2
+#: XLA compiler options of every program this module compiles in its own process (``None``: XLA's defaults).
+#: The tests turn the backend optimisation off (``{"xla_backend_optimization_level": 0}``) to compile faster;
+#: that changes run times, not the FLOP counts.
+COMPILER_OPTIONS: dict[str, Any] | None = None
 PHASES = ("collect", "estimate", "surrogate_gradients", "conjugate_gradient", "line_search", "fit_values")
 
 
@@ -270,6 +279,8 @@ class Cost(NamedTuple):
 
 
 ZERO = Cost(0.0, 0.0)
+#: XLA's counts of loop bodies and branches compiled alone, by jaxpr text (:func:`jaxpr_xla_cost`).
+_BODY_COSTS: dict[str, Cost] = {}
 
 
 def xla_cost(compiled: Any) -> Cost:
@@ -287,18 +298,19 @@ def _closed(jaxpr: Any) -> Any:
     return jaxpr if isinstance(jaxpr, jcore.ClosedJaxpr) else jcore.ClosedJaxpr(jaxpr, [])
 
 
-def jaxpr_xla_cost(closed: Any, cache: dict[int, Cost] | None = None) -> Cost:
-    """XLA's count (loop bodies once) of a closed jaxpr compiled on its own."""
+def jaxpr_xla_cost(closed: Any, cache: dict[str, Cost] | None = None) -> Cost:
+    """XLA's count (loop bodies once) of a closed jaxpr compiled on its own. ``cache`` (default: this
+    module's, for the whole process) is keyed by the jaxpr's text (equations and shapes; constants' values do
+    not change the count) and the compiler options, so equal bodies, e.g. of the two CG solves or of two
+    traces of one function, compile once."""
     closed = _closed(closed)
-    if cache is not None and id(closed) in cache:
-        return cache[id(closed)]
-    args = [jax.ShapeDtypeStruct(v.aval.shape, v.aval.dtype, weak_type=getattr(v.aval, "weak_type", False))
-            for v in closed.jaxpr.invars]
-    cost = xla_cost(jax.jit(jcore.jaxpr_as_fun(closed)).lower(*args).compile())
-    if cache is not None:
-        cache[id(closed)] = cost
-        cache.setdefault(-1 - id(closed), closed)  # type: ignore[arg-type]  # keep it alive: ids stay unique
-    return cost
+    cache = _BODY_COSTS if cache is None else cache
+    key = f"{COMPILER_OPTIONS!r}\n{closed}"
+    if key not in cache:
+        args = [jax.ShapeDtypeStruct(v.aval.shape, v.aval.dtype, weak_type=getattr(v.aval, "weak_type", False))
+                for v in closed.jaxpr.invars]
+        cache[key] = xla_cost(jax.jit(jcore.jaxpr_as_fun(closed)).lower(*args).compile(COMPILER_OPTIONS))
+    return cache[key]
 
 
 def counted_trips(length: int, unroll: Any) -> int:
@@ -317,14 +329,14 @@ def _sub_jaxprs(value: Any) -> list[Any]:
     return []
 
 
-def loop_correction(jaxpr: Any, conds: str = "max", cache: dict[int, Cost] | None = None,
+def loop_correction(jaxpr: Any, conds: str = "max", cache: dict[str, Cost] | None = None,
                     notes: list[str] | None = None) -> Cost:
     """``T - X`` for ``jaxpr``: what executing its loops ``trip count`` times (and its conds by ``conds``:
     ``"max"`` every costliest branch, ``"min"`` every cheapest) adds to XLA's count ``X``. See the module
     docstring. ``notes`` collects one line per loop or cond found."""
     if conds not in ("max", "min"):
         raise ValueError(f"conds must be 'max' or 'min', got {conds!r}")
-    cache = {} if cache is None else cache
+    cache = _BODY_COSTS if cache is None else cache
     notes = [] if notes is None else notes
     inner = jaxpr.jaxpr if isinstance(jaxpr, jcore.ClosedJaxpr) else jaxpr
     extra = ZERO
@@ -358,19 +370,21 @@ def loop_correction(jaxpr: Any, conds: str = "max", cache: dict[int, Cost] | Non
 
 
 def corrected_cost(fn: Callable[..., Any], *args: Any, conds: str = "max", compiled: Any = None,
-                   cache: dict[int, Cost] | None = None) -> dict[str, Any]:
+                   traced: Any = None, cache: dict[str, Cost] | None = None) -> dict[str, Any]:
     """FLOPs and transcendentals of ``jax.jit(fn)(*args)`` with every loop counted at its trip count.
 
     Returns ``flops``, ``transcendentals`` (corrected), ``xla_flops``, ``xla_transcendentals`` (XLA's count
     of the whole program, loop bodies once), ``loops`` (the loops and conds found, e.g. ``"scan x100"``) and
-    ``uncorrected`` (``while`` loops of unknown trip count). ``compiled``: the compiled ``jax.jit(fn)`` for
-    ``args``, if already at hand (it is compiled otherwise)."""
-    traced = jax.jit(fn).trace(*args)
+    ``uncorrected`` (``while`` loops of unknown trip count). ``traced`` (``jax.jit(fn).trace(*args)``) and
+    ``compiled`` (its compiled program), if at hand, are used instead of tracing and compiling again;
+    ``cache``: body counts already known (:func:`jaxpr_xla_cost`)."""
+    if traced is None:
+        traced = jax.jit(fn).trace(*args)
     if compiled is None:
-        compiled = traced.lower().compile()
+        compiled = traced.lower().compile(COMPILER_OPTIONS)
     base = xla_cost(compiled)
     notes: list[str] = []
-    extra = loop_correction(traced.jaxpr, conds, {} if cache is None else cache, notes)
+    extra = loop_correction(traced.jaxpr, conds, cache, notes)
     total = base + extra
     return {"flops": total.flops, "transcendentals": total.transcendentals, "xla_flops": base.flops,
             "xla_transcendentals": base.transcendentals, "loops": _summarise(notes),
@@ -441,10 +455,10 @@ def bench_env(env_name: str, num_envs_list: Sequence[int] = DEFAULT_NUM_ENVS, nu
         t0 = time.perf_counter()
         lowered = jax.jit(make_env_scan(env, params, n, steps)).lower(key)
         t1 = time.perf_counter()
-        compiled = lowered.compile()
+        compiled = lowered.compile(COMPILER_OPTIONS)
         t2 = time.perf_counter()
-        calls = iter(range(1, 10**9))
-        first, steady = _steady(lambda: compiled(jax.random.fold_in(key, next(calls))), repeats)
+        call_keys = iter([jax.random.fold_in(key, i) for i in range(repeats + 1)])
+        first, steady = _steady(lambda c=compiled, ks=call_keys: c(next(ks)), repeats)
         rows.append({
             "env": env_name, "num_envs": n, "num_steps": steps, "env_steps": n * steps, "lower_s": t1 - t0,
             "compile_s": t2 - t0, "first_call_s": first, "steady_s": steady, "steps_per_s": n * steps / steady,
@@ -490,7 +504,7 @@ def bench_matmul(m: int, k: int, n: int, *, repeats: int = 3, seed: int = 0,
         return jax.lax.fori_loop(0, inner, body, jnp.zeros((m, n), jnp.float32))
 
     t0 = time.perf_counter()
-    compiled = jax.jit(products).lower(x, w).compile()
+    compiled = jax.jit(products).lower(x, w).compile(COMPILER_OPTIONS)
     compile_s = time.perf_counter() - t0
     first, steady = _steady(lambda: compiled(x, w), repeats)
     flops = 2.0 * m * n * k * inner
@@ -569,21 +583,25 @@ def phase_functions(static: upd.Static, hp: Any, env_params: Any) -> dict[str, C
 
 
 def bench_phases(static: upd.Static, hp: Any, env_params: Any, state: upd.TrainState, repeats: int,
-                 peak_gflops: float | None) -> list[dict[str, Any]]:
-    """Time and count each phase of one update (module docstring), vmapped over the seeds of ``state``."""
+                 peak_gflops: float | None, cache: dict[str, Cost] | None = None) -> list[dict[str, Any]]:
+    """Time and count each phase of one update (module docstring), vmapped over the seeds of ``state``, one
+    row per phase (:data:`PHASES`). ``cache``: loop-body counts shared with other calls
+    (:func:`jaxpr_xla_cost`)."""
     config = static.config
     fns = phase_functions(static, hp, env_params)
-    cache: dict[int, Cost] = {}
     rows: list[dict[str, Any]] = []
+    programs: dict[str, Any] = {}
 
     def phase(name: str, *args: Any, conds: str = "max") -> Any:
         fn = jax.vmap(fns[name])
         t0 = time.perf_counter()
-        compiled = jax.jit(fn).lower(*args).compile()
+        traced = jax.jit(fn).trace(*args)
+        compiled = traced.lower().compile(COMPILER_OPTIONS)
         compile_s = time.perf_counter() - t0
         out = jax.block_until_ready(compiled(*args))
         _, s = _steady(lambda: compiled(*args), repeats)
-        cost = corrected_cost(fn, *args, conds=conds, compiled=compiled, cache=cache)
+        cost = corrected_cost(fn, *args, conds=conds, compiled=compiled, traced=traced, cache=cache)
+        programs[name] = (traced, compiled)
         rows.append({"phase": name, "compile_s": compile_s, "s": s, **cost})
         return out
 
@@ -600,7 +618,8 @@ def bench_phases(static: upd.Static, hp: Any, env_params: Any, state: upd.TrainS
 
     # The line search: interpolate between no optional stage and all of them by the candidates evaluated.
     ls = rows[PHASES.index("line_search")]
-    low = corrected_cost(jax.vmap(fns["line_search"]), *ls_args, conds="min", cache=cache)
+    traced, compiled = programs["line_search"]
+    low = corrected_cost(fns["line_search"], conds="min", compiled=compiled, traced=traced, cache=cache)
     steps = config.line_search_steps
     first = min(trust_region.FIRST_STAGE, steps)
     cand = line_search_evaluations(info["step_frac"], info["accepted"], steps)
@@ -630,7 +649,7 @@ def bench_train(algo: str, env_name: str, seeds: int, *, num_envs: int = 500, nu
     state = devices_lib.jit_per_device(lambda k: _strong(upd.init(static, k, hp, env_params)), sharding)(keys)
     chunk = devices_lib.jit_per_device(lambda s: upd.run_updates(static, hp, env_params, s, iterations), sharding)
     t0 = time.perf_counter()
-    compiled = chunk.lower(state).compile()
+    compiled = chunk.lower(state).compile(COMPILER_OPTIONS)
     compile_s = time.perf_counter() - t0
     _, metrics = jax.block_until_ready(compiled(state))
     metrics = devices_lib.to_host(metrics, seeds)
@@ -645,11 +664,11 @@ def bench_train(algo: str, env_name: str, seeds: int, *, num_envs: int = 500, nu
         "ls_candidates": line_search_evaluations(metrics["step_frac"], metrics["accepted"],
                                                  config.line_search_steps, len(devs)),
         "peak_rss_mib": peak_rss_mib(), "peak_device_mib": peak_device_mib(), "device": device_description(),
-        "peak_gflops": peak_gflops, "phases": None,
+        "peak_gflops": peak_gflops, "phases": None, "phases_s": None, "update_flops": None,
+        "update_transcendentals": None, "update_gflops": None, "update_peak_share": None,
     }
     if phases and len(devs) == 1:
-        host_state = jax.device_put(devices_lib.to_host(state, seeds), devs[0])
-        rows = bench_phases(static, hp, env_params, host_state, repeats, peak_gflops)
+        rows = bench_phases(static, hp, env_params, state, repeats, peak_gflops)
         total = sum((Cost(r["flops"], r["transcendentals"]) for r in rows), ZERO)
         row.update(phases=rows, phases_s=sum(r["s"] for r in rows), update_flops=total.flops,
                    update_transcendentals=total.transcendentals, update_gflops=total.flops / iter_s / 1e9,
@@ -745,22 +764,33 @@ SWEEP_BENCH: dict[str, Any] = dict(algo="mcpo", unsafe_rewards=(0.0, -10.0, -100
 def sweep_throughput(spec: dict[str, Any]) -> dict[str, Any]:
     """In this process: one ``runner.run`` over ``spec``'s grid on all devices (it compiles), then
     ``spec["repeats"]`` more of the same; ``steps_per_s`` counts the env steps of every point and seed of the
-    training chunks (init, compilation and evaluation excluded), median over the repeats."""
+    training chunks (init, compilation and evaluation excluded), median over the repeats.
+
+    Each ``runner.run`` builds its programs anew; so that the repeats load them instead of compiling again,
+    JAX's persistent compilation cache is turned on in a temporary folder unless one is configured already
+    (run this in a fresh process: JAX reads the setting at its first compile). ``spec["fast_compile"]``
+    goes to ``runner.run`` (the tests use it)."""
     config = Config(algo=spec["algo"], num_envs=spec["num_envs"], num_steps=spec["num_steps"],
                     num_iterations=spec["iterations"], **spec["config"])
 
     def call() -> dict[str, Any]:
         return runner_run(config, spec["env"], {}, grid={"unsafe_reward": list(spec["unsafe_rewards"])},
                           seeds=spec["seeds"], chunk=spec["iterations"], devices=None,
-                          eval_episodes=spec.get("eval_episodes", 0), progress=False)
+                          eval_episodes=spec.get("eval_episodes", 0), progress=False,
+                          fast_compile=bool(spec.get("fast_compile", False)))
 
-    first = call()
-    runs = [call()["timing"]["run_s"] for _ in range(spec["repeats"])]
-    run_s = statistics.median(runs)
+    with tempfile.TemporaryDirectory(prefix="mcpo-bench-cache-") as folder:
+        if not jax.config.jax_compilation_cache_dir:
+            jax.config.update("jax_compilation_cache_dir", folder)
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        first = call()
+        runs = [call()["timing"] for _ in range(spec["repeats"])]
+    run_s = statistics.median(t["run_s"] for t in runs)
     steps = first["timing"]["env_steps"]
     return {"env": spec["env"], "algo": spec["algo"], "device": device_description(),
             "devices": first["num_devices"], "points": len(spec["unsafe_rewards"]), "seeds": spec["seeds"],
             "rows": first["rows"], "env_steps": steps, "compile_s": first["timing"]["compile_s"],
+            "repeat_compile_s": statistics.median(t["compile_s"] for t in runs),
             "first_run_s": first["timing"]["run_s"], "run_s": run_s, "steps_per_s": steps / run_s,
             "eval_s": first["timing"]["eval_s"], "peak_rss_mib": peak_rss_mib(),
             "peak_device_mib": peak_device_mib()}

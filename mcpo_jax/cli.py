@@ -331,7 +331,7 @@ def cmd_table1(args: argparse.Namespace) -> int:
     """``mcpo table1``: Table 1 as Markdown on stdout, ``OUT/table1.md`` and ``OUT/table1.png``."""
     from mcpo_jax.experiments import table1
 
-    print(table1.write_table1(args.out, search=args.search))
+    print(table1.write_table1(args.out, search_layouts=args.search))
     return 0
 
 

@@ -62,7 +62,7 @@ import jax
 import jax.numpy as jnp
 from jax.typing import ArrayLike
 
-from mcpo_jax.advantages import _float_dtype, _mask
+from mcpo_jax.arrays import as_mask, float_dtype
 
 
 @functools.partial(jax.jit, static_argnames="n")
@@ -91,12 +91,12 @@ def head_targets(
         raise ValueError(f"n must be a static Python int >= 1, got {n!r}")
     rewards = jnp.asarray(rewards)
     old_values = jnp.asarray(old_values)
-    dtype = _float_dtype(rewards, old_values)
+    dtype = float_dtype(rewards, old_values)
     rewards = rewards.astype(dtype)
     old_values = old_values.astype(dtype)
-    unsafe = _mask(unsafe)
-    goal = _mask(terminated) & ~unsafe
-    end = goal | unsafe | _mask(truncated)
+    unsafe = as_mask(unsafe)
+    goal = as_mask(terminated) & ~unsafe
+    end = goal | unsafe | as_mask(truncated)
 
     T = rewards.shape[0]
     rest = rewards.shape[1:]
@@ -147,7 +147,7 @@ def value_from_heads(heads: ArrayLike, gamma: float | ArrayLike, n: int) -> jax.
     heads = jnp.asarray(heads)
     if heads.shape[-1] != n + 1:
         raise ValueError(f"heads must have n + 1 = {n + 1} entries on the last axis, got shape {heads.shape}")
-    dtype = _float_dtype(heads)
+    dtype = float_dtype(heads)
     return jnp.sum(heads.astype(dtype) * head_discounts(gamma, n, dtype), axis=-1)
 
 
@@ -166,7 +166,7 @@ def head_loss(pred_heads: ArrayLike, targets: ArrayLike, weights: ArrayLike) -> 
     pred_heads = jnp.asarray(pred_heads)
     targets = jnp.asarray(targets)
     weights = jnp.asarray(weights)
-    dtype = _float_dtype(pred_heads, targets, weights)
+    dtype = float_dtype(pred_heads, targets, weights)
     w = weights.astype(dtype)
     keep = w != 0
     diff = jnp.where(keep, pred_heads.astype(dtype) - targets.astype(dtype), jnp.zeros((), dtype))

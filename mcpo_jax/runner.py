@@ -13,7 +13,8 @@ Decisions.
 * Common random numbers: seed ``k`` uses ``PRNGKey(seed0 + k)`` at every point, so points differ only by
   their swept values. This makes MCPO's invariance to the unsafe reward exact (every metric but
   ``return`` and every parameter bit-identical across unsafe rewards) and each row equal to a separate
-  ``make_train(...)(key, hp, env_params)`` of that point.
+  ``make_train(...)(key, hp, env_params)`` of that point up to float rounding (bit for bit when the vmapped
+  batch per device has the same number of rows: XLA's kernels for another batch size may round differently).
 * A swept Config field is set to its first grid value in the stored config and a swept env field is dropped
   from the stored env overrides (the grid sets it per point), so equal runs have equal specs.
 * Static env options (``max_steps``, ``random_start``) and static Config fields (``num_envs``, ``algo``)
@@ -245,19 +246,20 @@ def check_out(out: Path | None, spec: dict[str, Any], force: bool) -> bool:
     except checkpoint.CheckpointError as err:
         if force:
             return False
-        raise checkpoint.CheckpointError(f"{err}; use another out or force to start over") from err
+        raise checkpoint.CheckpointError(f"{err}; use another out, or force (--force) to start over") from err
     version = saved.get("format", 1) if isinstance(saved, dict) else None
     if version != FORMAT:
         if force:
             return False
         raise ValueError(f"{ckpt} was written in run format {version} by an older mcpo-jax; this version reads "
-                         f"format {FORMAT} and does not convert old runs: use another out, or force to start over")
+                         f"format {FORMAT} and does not convert old runs: use another out, or force (--force) to "
+                         f"start over")
     if same_run(saved, spec):
         return True
     if force:
         return False
     raise ValueError(f"{ckpt} belongs to a different run ({', '.join(spec_differences(saved, spec))} differ); "
-                     f"use another out or force to start over")
+                     f"use another out, or force (--force) to start over")
 
 
 def _jsonable(x: Any) -> Any:

@@ -299,7 +299,9 @@ FIRST_STAGE = 2
 def line_search_stages(num_steps: int, first: int = FIRST_STAGE) -> list[int]:
     """Stage boundaries of the line search: ``[0, first, 2 first, 4 first, 8 first, ..., num_steps]``
     (stage sizes ``first, first, 2 first, ...``, the last one cut at ``num_steps``); ``[0, num_steps]`` when
-    ``first >= num_steps``."""
+    ``first >= num_steps``. ``first`` must be >= 1."""
+    if isinstance(first, bool) or not isinstance(first, int) or first < 1:
+        raise ValueError(f"first must be an integer >= 1, got {first!r}")
     if first >= num_steps:
         return [0, num_steps]
     bounds, size = [0, first], first

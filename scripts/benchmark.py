@@ -1,6 +1,9 @@
-"""Benchmark entry point: ``python scripts/benchmark.py --what env --out bench.json`` (see mcpo_jax.bench)."""
+"""Benchmark entry point: ``python scripts/benchmark.py --what env --out bench.json`` is ``mcpo bench ...``
+(options parsed by ``mcpo_jax.cli``; what is measured: ``mcpo_jax.bench``)."""
 
-from mcpo_jax.bench import main
+import sys
+
+from mcpo_jax.cli import main
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main(["bench", *sys.argv[1:]]))

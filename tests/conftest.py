@@ -3,22 +3,51 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 
 
 @pytest.fixture(scope="session")
-def sub_env(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
-    """Environment of the ``mcpo`` subprocesses of the tests: one persistent compilation cache for all
-    of them (pytest's cache folder, or a temporary one under ``-p no:cacheprovider``), so a program that
-    one test compiled is a cache hit in another, and XLA's backend optimisation off (compiles about
-    twice as fast; every comparison is between runs with the same flags)."""
+def jax_cache_dir(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One persistent JAX compilation cache folder for the whole test session: pytest's cache folder (kept
+    between sessions), or a temporary one under ``-p no:cacheprovider``."""
     cache_provider = getattr(request.config, "cache", None)
-    cache = (cache_provider.mkdir("jax-compilation-cache") if cache_provider is not None
-             else tmp_path_factory.mktemp("jax-compilation-cache"))
+    return Path(cache_provider.mkdir("jax-compilation-cache") if cache_provider is not None
+                else tmp_path_factory.mktemp("jax-compilation-cache"))
+
+
+@pytest.fixture(scope="session")
+def sub_env(jax_cache_dir: Path) -> dict[str, str]:
+    """Environment of the ``mcpo`` subprocesses of the tests: the session's persistent compilation cache, so
+    that a program one test compiled is a cache hit in another, and XLA's backend optimisation off (compiles
+    about twice as fast; every comparison is between runs with the same flags)."""
     env = dict(os.environ)
-    env.update(JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+    env.update(JAX_COMPILATION_CACHE_DIR=str(jax_cache_dir), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
                JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
                XLA_FLAGS=(env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip(),
                MPLBACKEND="Agg")
     return env
+
+
+@pytest.fixture(scope="module")
+def persistent_cache(jax_cache_dir: Path) -> Iterator[Path]:
+    """The session's persistent compilation cache in this process, for one test module: a run that a test
+    repeats (interrupted and resumed, the API and the command) loads its programs instead of compiling them
+    again. The previous settings are restored afterwards, so other modules are unaffected."""
+    import jax
+    from jax.experimental.compilation_cache import compilation_cache
+
+    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
+             "jax_persistent_cache_min_entry_size_bytes")
+    before = {name: getattr(jax.config, name) for name in names}
+    for name, value in zip(names, (str(jax_cache_dir), 0.0, 0), strict=True):
+        jax.config.update(name, value)
+    compilation_cache.reset_cache()  # picked up at the next compilation
+    try:
+        yield jax_cache_dir
+    finally:
+        for name, value in before.items():
+            jax.config.update(name, value)
+        compilation_cache.reset_cache()

@@ -477,22 +477,22 @@ def summary_markdown(out: str | Path) -> str:
         lines.append(f"- {name}: " + (f"[{name}.png]({name}/{name}.png), data [{name}.csv]({name}/{name}.csv), "
                                       f"per-seed finals [final.csv]({name}/final.csv)" if r is not None else "not run"))
     lines += ["", "## Timing (seconds, as recorded with each result)", "",
-              "| experiment | wall | compile | run | train compile | train run | eval compile | eval run | "
-              "env steps | resumed |", "|---|---|---|---|---|---|---|---|---|---|"]
+              "| experiment | wall | compile | train | evaluation | plots | env steps trained | resumed |",
+              "|---|---|---|---|---|---|---|---|"]
     for name in ORDER:
         r = results[name]
         if r is None:
-            lines.append(f"| {name} | not run | | | | | | | | |")
+            lines.append(f"| {name} | not run | | | | | | |")
             continue
         t = r.get("timing", {})
         steps = t.get("env_steps")
-        cells = [_seconds(t, k) for k in ("wall_s", "compile_s", "run_s", "train_compile_s", "train_run_s",
-                                          "eval_compile_s", "eval_run_s")]
+        cells = [_seconds(t, k) for k in ("wall_s", "compile_s", "run_s", "eval_s", "plot_s")]
         cells += [f"{steps:,}" if isinstance(steps, int) else "", "yes" if t.get("resumed") else "no"]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    lines += ["", "Wall time includes initialisation, its compilation, checkpoints and plots; compile = the "
-              "training chunk and evaluation compilations; for a resumed experiment only the work done after "
-              "resuming is counted. Per-run numbers are in `<exp>/timing.json`.", ""]
+    lines += ["", "Wall time includes initialisation, checkpoints and plots; compile = every compilation of the "
+              "experiment (init, training chunks, evaluation; a persistent-cache hit counts as its load time); "
+              "for a resumed experiment only the work done after resuming is counted. Per-run numbers are in "
+              "`<exp>/timing.json`.", ""]
     return "\n".join(lines)
 
 

@@ -25,6 +25,7 @@ from mcpo_jax.runner import run_spec
 #: The safety level delta of each env in the paper (the bound is 1 - delta).
 ENV_DELTA = {"LakeWorld": 0.2, "CoastWorld": 0.1, "Foraging": 0.1}
 FINAL_WINDOW = 5
+#: Recorded in each result's settings. The evaluation keys themselves come from the seeds (``runner.EVAL_SALT``).
 EVAL_SEED = 20200
 START = (-4.5, 4.5)
 FIELD_GRID = 21

@@ -30,6 +30,7 @@ import subprocess
 import sys
 import time
 import warnings
+from collections.abc import Callable
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -127,8 +128,10 @@ def final_values(metrics: dict[str, np.ndarray], window: int = FINAL_WINDOW) -> 
 
 
 def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, force: bool = False,
-                   progress: bool = True, log: Any = lambda s: None) -> dict[str, Any]:
-    """Train (or resume) every run of ``exp``, evaluate, write its files; returns its result dict."""
+                   progress: bool = True, log: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Train (or resume) every run of ``exp``, evaluate, write its files; returns its result dict. ``log``
+    receives one-line messages (default: none)."""
+    log = log or (lambda s: None)
     out = Path(out)
     exp_dir = out / exp.name
     rec = experiment_settings(exp, settings)

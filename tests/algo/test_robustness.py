@@ -3,7 +3,7 @@ value fits skip non-finite minibatches; CG and the CPO dual stay finite on degen
 validation (random env overrides and config values either run one tiny iteration or raise a ``ValueError``
 that names a bad field; nothing fails inside JAX).
 
-One tiny CPO trainer is compiled once per module: its iteration takes the traceable hyperparameters and the
+One tiny CPO update is compiled once per module: its iteration takes the traceable hyperparameters and the
 env params as arguments, so every drawn case that passes validation reuses the same program. Drawn static
 fields (shapes, counts, choices) are therefore either the base value or invalid.
 """
@@ -24,9 +24,10 @@ from hypothesis import strategies as st
 import envs_jax
 from envs_jax.geometry import Regions
 from mcpo_jax import evaluate as ev
-from mcpo_jax import trust_region
+from mcpo_jax import trust_region, update
 from mcpo_jax.config import Config
-from mcpo_jax.train import METRICS, _fit, _Model, make_trainer
+from mcpo_jax.update import METRICS
+from mcpo_jax.value_fit import Model, fit
 
 BASE = Config(algo="cpo", num_envs=16, num_steps=32, num_iterations=1, n_heads=4, value_epochs=1,
               value_minibatches=2, cg_iters=4, line_search_steps=4)
@@ -36,7 +37,7 @@ def _finite(tree: Any) -> bool:
     return all(bool(np.all(np.isfinite(np.asarray(x)))) for x in jax.tree_util.tree_leaves(tree))
 
 
-# XLA's backend optimisations off: the module's one trainer compiles in about half the time. The tests check
+# XLA's backend optimisations off: the module's one update program compiles in about half the time. The tests check
 # guards and validation, which do not depend on how well the code is optimised.
 FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
@@ -54,15 +55,15 @@ def _compile(fn: Any, *args: Any) -> Any:
 def base() -> dict[str, Any]:
     """The base env and one jitted iteration ``(key, hparams, env_params) -> (params_0, state, metrics)``."""
     env, params = envs_jax.make("LakeWorld")
-    trainer = make_trainer(BASE, env, params)
+    static = update.make_static(BASE, env, params)
 
     def one_iteration(key: jax.Array, hp: Any, ep: Any) -> tuple[Any, Any, dict[str, jax.Array]]:
-        state = trainer.init(key, hp, ep)
-        new_state, metrics = trainer.update(state, hp, ep)
+        state = update.init(static, key, hp, ep)
+        new_state, metrics = update.update(static, hp, ep, state)
         return state.params, new_state, metrics
 
     run = _compile(one_iteration, jax.random.PRNGKey(0), BASE.hyperparams(), params)
-    return {"env": env, "params": params, "trainer": trainer, "run": run}
+    return {"env": env, "params": params, "static": static, "run": run}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -96,9 +97,8 @@ def _quadratic_fit(targets: np.ndarray, minibatches: int = 4, epochs: int = 3) -
     opt = optax.scale_by_adam()
     opt_state = opt.init(params)
     loss_fn = lambda p, t: jnp.mean((p["w"] - t) ** 2)
-    fit = lambda p, o, t: _fit((_Model(p, o, loss_fn, (t,), 0.1),), jax.random.PRNGKey(0)[None], opt, epochs,
-                               minibatches)[0]
-    out = jax.jit(fit)(params, opt_state, jnp.asarray(targets, jnp.float32))
+    run = lambda p, o, t: fit((Model(p, o, loss_fn, (t,), 0.1),), jax.random.PRNGKey(0), opt, epochs, minibatches)[0]
+    out = jax.jit(run)(params, opt_state, jnp.asarray(targets, jnp.float32))
     return params, opt_state, out, opt
 
 
@@ -118,9 +118,11 @@ def test_value_fit_skips_non_finite_minibatches() -> None:
 
 
 def _singular_fvp(v: jax.Array) -> jax.Array:
-    """Fisher-vector product, no damping, of a KL that ignores theta[2]: a singular Fisher direction."""
-    kl = lambda theta: 0.5 * (theta[0] ** 2 + 3.0 * theta[1] ** 2) + 0.0 * theta[2]
-    return trust_region.fisher_vector_product(kl, jnp.zeros(3), v, 0.0)
+    """Fisher-vector product, no damping, of a policy whose distribution ignores theta[2] (KL
+    0.5 (d_0^2 + 3 d_1^2) in its parameters d = theta[:2]): the Fisher diag(1, 3, 0), singular along theta[2]."""
+    dist = lambda theta: theta[:2]
+    kl_of_dist = lambda d_k, d: 0.5 * ((d[0] - d_k[0]) ** 2 + 3.0 * (d[1] - d_k[1]) ** 2)
+    return trust_region.fisher_vector_product(dist, jnp.zeros(3), kl_of_dist, 0.0)(v)
 
 
 _cg = jax.jit(lambda rhs: trust_region.conjugate_gradient(_singular_fvp, rhs, 10))
@@ -243,7 +245,7 @@ def test_random_inputs_run_or_raise_value_error_naming_a_field(base: dict[str, A
     try:
         config = BASE.replace(**case["config"])
         env, params = envs_jax.make(case["name"], **case["env"])
-        make_trainer(config, env, params)
+        update.make_static(config, env, params)
     except ValueError as err:
         assert case["bad"], f"valid input raised: {err}"
         assert any(field in str(err) for field in case["bad"]), (case["bad"], str(err))
@@ -309,14 +311,3 @@ def test_vector_field_and_trajectory_check_their_input(base: dict[str, Any]) -> 
         ev.deterministic_trajectory(base["env"], envs_jax.make("Foraging")[1], _policy, None)
     x, y, u, v = ev.vector_field(_policy, None, bound=np.float32(2.0), n=3)
     assert x.shape == (3, 3) and float(x.max()) == 2.0
-
-
-def test_make_trainer_rejects_a_wrong_env_or_env_params() -> None:
-    env, params = envs_jax.make("LakeWorld")
-    _, forage_params = envs_jax.make("Foraging")
-    with pytest.raises(ValueError, match="env must be an envs_jax.core.Env"):
-        make_trainer(BASE, "LakeWorld", params)
-    with pytest.raises(ValueError, match="env_params must be"):
-        make_trainer(BASE, env, forage_params)
-    with pytest.raises(ValueError, match="env_params must be"):
-        make_trainer(BASE, env, {"rho": 0.25})

@@ -1,10 +1,12 @@
 """Tests of mcpo_jax.trust_region against independent references.
 
-* FVP against the dense Hessian (jax.hessian) of a hand-written Gaussian-policy KL.
+* FVP (the ``J^T M J`` form) against the jvp of the KL's gradient (the Hessian-vector-product form, written
+  here as the reference) and the dense Hessian (jax.hessian) of a hand-written Gaussian-policy KL.
 * CG against numpy.linalg.solve.
 * The closed-form CPO step (Eqs. 9-12) against scipy SLSQP solutions of the same QP, on random problems
   that cover all five cases, plus the known wrong-sign-of-r bug as a regression.
-* Line search on synthetic surrogates.
+* The staged line search on synthetic surrogates against a plain NumPy loop that evaluates every candidate
+  and takes the first passing one.
 
 Float64 comparisons run inside ``jax.enable_x64(True)`` so the rest of the test session keeps float32.
 """
@@ -66,75 +68,99 @@ def test_flatten_roundtrip():
         np.testing.assert_array_equal(np.asarray(back[k]), np.asarray(params[k]))
 
 
+def _hvp_reference(kl_fn, theta, v, damping):
+    """The Hessian-vector-product form of the Fisher-vector product (the form the library used before
+    ``fisher_vector_product`` became ``J^T M J``): the jvp of the KL's gradient, plus damping."""
+    return jax.jvp(jax.grad(kl_fn), (theta,), (v,))[1] + damping * v
+
+
+def _kl_of_dist(d_k, d):
+    return jnp.mean(_kl_diag_gauss(d_k[0], d_k[1], d[0], d[1]))
+
+
 @pytest.mark.usefixtures("x64")
-def test_fvp_matches_dense_hessian():
+def test_fvp_matches_the_hessian_vector_product_and_the_dense_hessian_at_theta_k():
+    """J^T M J from one linearisation (``fisher_vector_product``) equals, at theta_k, the jvp of the KL's
+    gradient and the dense Hessian of the KL (the KL's gradient in the distribution parameters vanishes
+    there), for several vectors and under vmap; the Fisher there is PSD and non-trivial."""
     params = _init_policy(1, np.float64)
     rng = np.random.default_rng(2)
     obs = rng.normal(size=(16, 3))
     theta_k, unravel = tr.flatten(params)
     n = theta_k.shape[0]
-    v = rng.normal(size=n)
-    theta_p = np.asarray(theta_k) + 0.3 * rng.normal(size=n)
+    vs = rng.normal(size=(3, n))
     damping = 0.1
 
     @jax.jit
-    def compute(theta_k, theta_p, v):
-        mu_old, ls_old = _policy(unravel(theta_k), obs)
+    def compute(theta_k, vs):
+        dist = lambda theta: _policy(unravel(theta), obs)
+        d_k = dist(theta_k)
+        kl_fn = lambda theta: _kl_of_dist(d_k, dist(theta))
+        fvp = tr.fisher_vector_product(dist, theta_k, _kl_of_dist, damping)
+        return {"kl0": kl_fn(theta_k), "grad0": jax.grad(kl_fn)(theta_k), "h": jax.hessian(kl_fn)(theta_k),
+                "fvp": jax.vmap(fvp)(vs), "fvp0": fvp(vs[0]),
+                "hvp": jax.vmap(lambda v: _hvp_reference(kl_fn, theta_k, v, damping))(vs)}
 
-        def kl_fn(theta):
-            mu, ls = _policy(unravel(theta), obs)
-            return jnp.mean(_kl_diag_gauss(mu_old, ls_old, mu, ls))
-
-        out = {"kl0": kl_fn(theta_k), "grad0": jax.grad(kl_fn)(theta_k)}
-        for name, theta in (("k", theta_k), ("p", theta_p)):
-            out["h" + name] = jax.hessian(kl_fn)(theta)
-            out["fvp" + name] = tr.fisher_vector_product(kl_fn, theta, v, damping)
-        return out
-
-    out = {k: np.asarray(val) for k, val in compute(theta_k, theta_p, v).items()}
+    out = {k: np.asarray(val) for k, val in compute(theta_k, vs).items()}
     assert abs(float(out["kl0"])) < 1e-14
     np.testing.assert_allclose(out["grad0"], 0.0, atol=1e-12)
-    for name in ("k", "p"):
-        expected = out["h" + name] @ v + damping * v
-        np.testing.assert_allclose(out["fvp" + name], expected, rtol=1e-10, atol=1e-12)
-    # The Fisher at theta_k is PSD and non-trivial; at the perturbed point the Hessian differs.
-    assert np.linalg.eigvalsh(out["hk"]).min() > -1e-10 and np.abs(out["hk"]).max() > 1e-2
-    assert not np.allclose(out["hk"], out["hp"])
+    dense = vs @ out["h"].T + damping * vs
+    np.testing.assert_allclose(out["hvp"], dense, rtol=1e-10, atol=1e-12)  # the reference itself
+    np.testing.assert_allclose(out["fvp"], out["hvp"], rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(out["fvp"], dense, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(out["fvp0"], out["fvp"][0], rtol=1e-12, atol=1e-14)
+    assert np.linalg.eigvalsh(out["h"]).min() > -1e-10 and np.abs(out["h"]).max() > 1e-2
 
 
 @pytest.mark.usefixtures("x64")
-def test_linearized_fvp_matches_dense_hessian_at_theta_k():
-    """J^T M J from one linearisation equals the exact KL Hessian at theta_k (the KL's gradient in the
-    distribution parameters vanishes there), and differs from the Hessian away from theta_k, where the
-    Gauss-Newton form would be an approximation."""
+def test_fvp_at_another_point_is_that_points_fisher_not_the_hessian_from_theta_k():
+    """Built at theta_p (old policy pi_{theta_p}), the product is the Hessian of KL(pi_{theta_p} || pi) there
+    (the reference jvp form from the same old policy), which differs from the Hessian at theta_p of the KL
+    from the *fixed* pi_{theta_k}: the Gauss-Newton form is only the KL's Hessian at the old policy."""
     params = _init_policy(3, np.float64)
     rng = np.random.default_rng(4)
     obs = rng.normal(size=(16, 3))
     theta_k, unravel = tr.flatten(params)
     n = theta_k.shape[0]
-    vs = rng.normal(size=(3, n))
+    v = rng.normal(size=n)
     theta_p = np.asarray(theta_k) + 0.3 * rng.normal(size=n)
-    damping = 0.1
-
-    def kl_of_dist(d_k, d):
-        return jnp.mean(_kl_diag_gauss(d_k[0], d_k[1], d[0], d[1]))
+    damping = 0.05
 
     @jax.jit
-    def compute(theta_k, theta_p, vs):
+    def compute(theta_k, theta_p, v):
+        dist = lambda theta: _policy(unravel(theta), obs)
+        kl_from_k = lambda theta: _kl_of_dist(dist(theta_k), dist(theta))
+        kl_from_p = lambda theta: _kl_of_dist(dist(theta_p), dist(theta))
+        return {"fvp_p": tr.fisher_vector_product(dist, theta_p, _kl_of_dist, damping)(v),
+                "hvp_p": _hvp_reference(kl_from_p, theta_p, v, damping),
+                "h_from_k": jax.hessian(kl_from_k)(theta_p), "h_from_p": jax.hessian(kl_from_p)(theta_p)}
+
+    out = {k: np.asarray(val) for k, val in compute(theta_k, theta_p, v).items()}
+    np.testing.assert_allclose(out["hvp_p"], out["h_from_p"] @ v + damping * v, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(out["fvp_p"], out["hvp_p"], rtol=1e-10, atol=1e-12)
+    assert not np.allclose(out["fvp_p"], out["h_from_k"] @ v + damping * v, rtol=1e-3)
+    assert not np.allclose(out["h_from_k"], out["h_from_p"])
+
+
+def test_fvp_float32_matches_the_hessian_vector_product():
+    """In float32 (as in training) the two forms agree to float32 rounding, and a traced damping works."""
+    params = _init_policy(5, np.float32)
+    rng = np.random.default_rng(6)
+    obs = jnp.asarray(rng.normal(size=(64, 3)), jnp.float32)
+    theta_k, unravel = tr.flatten(params)
+    vs = jnp.asarray(rng.normal(size=(4, theta_k.shape[0])), jnp.float32)
+
+    @jax.jit
+    def compute(theta_k, vs, damping):
         dist = lambda theta: _policy(unravel(theta), obs)
         d_k = dist(theta_k)
-        kl_fn = lambda theta: kl_of_dist(d_k, dist(theta))
-        fvp = tr.linearized_fvp(dist, theta_k, kl_of_dist, damping)
-        # At theta_p the same construction (old policy = pi_{theta_p}) is compared to the Hessian of the
-        # KL from the *fixed* pi_{theta_k}: they must differ.
-        fvp_p = tr.linearized_fvp(dist, theta_p, kl_of_dist, 0.0)
-        return {"h": jax.hessian(kl_fn)(theta_k), "hp": jax.hessian(kl_fn)(theta_p),
-                "fvp": jax.vmap(fvp)(vs), "fvp_p": fvp_p(vs[0])}
+        kl_fn = lambda theta: _kl_of_dist(d_k, dist(theta))
+        fvp = tr.fisher_vector_product(dist, theta_k, _kl_of_dist, damping)
+        return jax.vmap(fvp)(vs), jax.vmap(lambda v: _hvp_reference(kl_fn, theta_k, v, damping))(vs)
 
-    out = {k: np.asarray(val) for k, val in compute(theta_k, theta_p, vs).items()}
-    expected = vs @ out["h"].T + damping * vs
-    np.testing.assert_allclose(out["fvp"], expected, rtol=1e-10, atol=1e-12)
-    assert not np.allclose(out["fvp_p"], out["hp"] @ vs[0], rtol=1e-3)
+    got, want = compute(theta_k, vs, jnp.float32(0.1))
+    assert got.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=1e-5)
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -589,26 +615,69 @@ def _evaluate(spec, theta):
     return surr, spec[1] * d, kl
 
 
-@functools.partial(jax.jit, static_argnames="first")
-def _ls(spec, theta_k, x, c, kappa, case, first=0):
+@functools.partial(jax.jit, static_argnames="num_steps")
+def _ls(spec, theta_k, x, c, kappa, case, num_steps=10):
     evaluate = lambda theta: _evaluate(spec, theta)
     surr_k, cost_k, _ = evaluate(theta_k)
     return tr.line_search(
-        theta_k, x, evaluate, surr_k=surr_k, cost_k=cost_k, c=c, kappa=kappa, case=case, num_steps=10,
-        first=first,
+        theta_k, x, evaluate, surr_k=surr_k, cost_k=cost_k, c=c, kappa=kappa, case=case, num_steps=num_steps,
     )
 
 
-def _run_ls(spec, x, *, c=-1.0, kappa=10.0, case=2, theta_k=None):
-    """The line search all at once; every test also checks that the staged search (2 candidates first, the
-    rest only if neither passes) returns the very same step and info."""
+def _evaluate_np(spec, theta):
+    """``_evaluate`` in NumPy (float32, as the library's candidates)."""
+    spec = np.asarray(spec, np.float32)
+    d = theta[0]
+    with np.errstate(invalid="ignore", over="ignore"):
+        surr = np.float32(d - spec[0] * d**2)
+        surr = np.float32(np.nan) if spec[2] < d < spec[3] else surr
+        kl = np.float32(np.inf) if d > spec[4] else np.float32(0.5 * np.sum(theta**2))
+        cost = np.float32(spec[1] * d)
+    return surr, cost, kl
+
+
+def _ls_reference(spec, theta_k, x, c, kappa, case, num_steps=10, decay=0.8):
+    """The line search as a plain loop: candidate j = theta_k + decay^j x, every candidate evaluated, the
+    first passing one taken (finite surrogates, KL and parameters, KL <= kappa, cost rise <= max(-c, 0),
+    and in the feasible cases 2-4 no loss of surrogate), theta_k when none passes."""
+    theta_k = np.asarray(theta_k, np.float32)
+    x = np.asarray(x, np.float32)
+    surr_k, cost_k, _ = _evaluate_np(spec, theta_k)
+    fracs = np.float32(decay) ** np.arange(num_steps, dtype=np.float32)
+    evaluated = []
+    for j in range(num_steps):
+        with np.errstate(invalid="ignore"):
+            cand = (theta_k + fracs[j] * x).astype(np.float32)
+        surr, cost, kl = _evaluate_np(spec, cand)
+        evaluated.append((cand, surr, cost, kl))
+    for j, (cand, surr, cost, kl) in enumerate(evaluated):
+        finite = np.isfinite(surr) and np.isfinite(cost) and np.isfinite(kl) and np.all(np.isfinite(cand))
+        improve = surr - surr_k >= 0 if case in (2, 3, 4) else True
+        if finite and kl <= kappa and improve and cost - cost_k <= max(-c, 0.0):
+            return cand, {"accepted": True, "step_frac": fracs[j], "index": j, "kl": kl,
+                          "surr_improvement": surr - surr_k, "cost_change": cost - cost_k}
+    return theta_k, {"accepted": False, "step_frac": 0.0, "index": -1, "kl": 0.0, "surr_improvement": 0.0,
+                     "cost_change": 0.0}
+
+
+def _assert_matches_reference(theta, info, ref_theta, ref_info):
+    assert set(info) == set(ref_info)
+    assert bool(info["accepted"]) == ref_info["accepted"]
+    assert int(info["index"]) == ref_info["index"]
+    np.testing.assert_allclose(np.asarray(theta), ref_theta, rtol=1e-6, atol=1e-7)
+    for k in ("step_frac", "kl", "surr_improvement", "cost_change"):
+        np.testing.assert_allclose(float(info[k]), float(ref_info[k]), rtol=1e-5, atol=1e-7, err_msg=k)
+
+
+def _run_ls(spec, x, *, c=-1.0, kappa=10.0, case=2, theta_k=None, num_steps=10):
+    """The (staged) line search; every test also checks that it returns the step and info of the plain loop
+    that evaluates all candidates and takes the first passing one."""
     theta_k = jnp.zeros(2) if theta_k is None else jnp.asarray(theta_k, jnp.float32)
     args = (spec, theta_k, jnp.asarray(x, jnp.float32), jnp.float32(c), jnp.float32(kappa), jnp.int32(case))
-    theta, info = _ls(*args)
-    theta2, info2 = _ls(*args, first=2)
-    np.testing.assert_array_equal(np.asarray(theta2), np.asarray(theta))
-    for k in info:
-        np.testing.assert_array_equal(np.asarray(info2[k]), np.asarray(info[k]), err_msg=k)
+    theta, info = _ls(*args, num_steps=num_steps)
+    ref_theta, ref_info = _ls_reference(np.asarray(spec), np.asarray(theta_k), np.asarray(x, np.float32), c, kappa,
+                                        case, num_steps)
+    _assert_matches_reference(theta, info, ref_theta, ref_info)
     return np.asarray(theta), {k: np.asarray(v) for k, v in info.items()}
 
 
@@ -700,32 +769,75 @@ def test_line_search_vmap():
         assert bool(infos["accepted"][i]) == bool(info["accepted"])
 
 
+@pytest.mark.parametrize("num_steps", [1, 2, 3, 5, 7])
+@pytest.mark.parametrize("kappa", [0.5, 0.33, 0.2, 0.05, 1e-6])
+def test_line_search_with_every_stage_count_matches_the_plain_loop(num_steps, kappa):
+    """Candidate counts below, at and above the first stage (2), with a last stage cut short: the staged
+    search takes the candidate the plain loop takes (kl_j = 0.5 * 0.64^j: first passing j = 0, 1, 2, 6 or
+    none, so with few candidates also none)."""
+    theta, info = _run_ls(_quad_eval(), [1.0, 0.0], kappa=kappa, num_steps=num_steps)
+    want = {0.5: 0, 0.33: 1, 0.2: 3, 0.05: 6, 1e-6: -1}[kappa]
+    assert int(info["index"]) == (want if want < num_steps else -1)
+
+
 def test_staged_line_search_under_vmap_matches_each_member_alone():
-    """With first=2 and a batch whose members pass at j = 0, 1, 6 or never, the batched staged search gives
-    each member what the all-at-once search gives it alone; when every member passes early the later
+    """A batch whose members pass at j = 0, 1, 6 or never: the batched staged search gives each member what
+    the plain loop and the search of that member alone give it; when every member passes early the later
     candidates are behind a real cond (skipped), not a select."""
     spec = _quad_eval(cost_slope=1.0)
     kappas = jnp.array([0.5, 0.33, 0.05, 1e-6])  # kl_j = 0.5 * 0.64^j: j = 0, 1, 6, none
     cs = jnp.full((4,), -10.0)
     zero, x = jnp.zeros(2), jnp.array([1.0, 0.0])
-    staged = jax.jit(jax.vmap(lambda k, c: _ls.__wrapped__(spec, zero, x, c, k, jnp.int32(2), first=2)))
-    thetas, infos = staged(kappas, cs)
+    batched = lambda k, c: _ls.__wrapped__(spec, zero, x, c, k, jnp.int32(2))
+    thetas, infos = jax.jit(jax.vmap(batched))(kappas, cs)
     np.testing.assert_array_equal(np.asarray(infos["index"]), [0, 1, 6, -1])
     for i in range(4):
         theta, info = _ls(spec, zero, x, cs[i], kappas[i], jnp.int32(2))
         np.testing.assert_array_equal(np.asarray(thetas[i]), np.asarray(theta))
         for k in info:
             np.testing.assert_array_equal(np.asarray(infos[k][i]), np.asarray(info[k]), err_msg=k)
-    early = jax.vmap(lambda k, c: _ls.__wrapped__(spec, zero, x, c, k, jnp.int32(2), first=2))
-    assert "cond[" in str(jax.make_jaxpr(early)(kappas[:2], cs[:2]))
+        ref = _ls_reference(np.asarray(spec), np.zeros(2), np.asarray(x), float(cs[i]), float(kappas[i]), 2)
+        _assert_matches_reference(thetas[i], {k: v[i] for k, v in infos.items()}, *ref)
+    assert "cond[" in str(jax.make_jaxpr(jax.vmap(batched))(kappas[:2], cs[:2]))
+
+
+def test_staged_line_search_evaluates_later_stages_only_when_needed():
+    """Counted with a host callback (it receives each stage's candidates, batched): when candidate 0 passes
+    only the first stage (2 candidates) is evaluated; when candidate 6 is the first passing one, the stages
+    [0, 2), [2, 4), [4, 8) up to and including the one holding it (8 candidates) are, and when none passes
+    all 10 are."""
+    calls = []
+
+    def evaluate(theta):
+        jax.debug.callback(lambda t: calls.append(np.asarray(t).reshape(-1, 2).shape[0]), theta)
+        return _evaluate(_quad_eval(), theta)
+
+    @jax.jit
+    def search(kappa):
+        theta_k = jnp.zeros(2)
+        surr_k, cost_k, _ = _evaluate(_quad_eval(), theta_k)
+        return tr.line_search(theta_k, jnp.array([1.0, 0.0]), evaluate, surr_k=surr_k, cost_k=cost_k,
+                              c=jnp.float32(-1.0), kappa=kappa, case=jnp.int32(2), num_steps=10)
+
+    for kappa, expected in ((0.5, 2), (0.05, 8), (1e-6, 10)):
+        calls.clear()
+        jax.block_until_ready(search(jnp.float32(kappa)))
+        jax.effects_barrier()
+        assert sum(calls) == expected, (kappa, calls)
 
 
 def test_line_search_stages():
-    assert tr.line_search_stages(10, 2) == [0, 2, 4, 8, 10]
+    assert tr.FIRST_STAGE == 2
+    assert tr.line_search_stages(10) == tr.line_search_stages(10, tr.FIRST_STAGE) == [0, 2, 4, 8, 10]
     assert tr.line_search_stages(10, 1) == [0, 1, 2, 4, 8, 10]
     assert tr.line_search_stages(10, 3) == [0, 3, 6, 10]
-    assert tr.line_search_stages(10, 0) == tr.line_search_stages(10, 10) == tr.line_search_stages(10, 12) == [0, 10]
+    assert tr.line_search_stages(10, 10) == tr.line_search_stages(10, 12) == [0, 10]
+    assert tr.line_search_stages(2) == [0, 2] and tr.line_search_stages(1) == [0, 1]
     for n in range(1, 20):
-        for first in range(0, n + 2):
+        for first in range(1, n + 2):
             b = tr.line_search_stages(n, first)
             assert b[0] == 0 and b[-1] == n and all(x < y for x, y in zip(b[:-1], b[1:], strict=True))
+            sizes = np.diff(b)
+            if len(sizes) > 1:  # first, first, 2 first, 4 first, ..., the last one cut at n
+                want = [first] + [first * 2**i for i in range(len(sizes) - 1)]
+                assert list(sizes[:-1]) == want[:-1] and 0 < sizes[-1] <= want[-1]

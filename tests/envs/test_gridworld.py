@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from envs_jax import gridworld as gw
-from mcpo_jax import table1
+from mcpo_jax.experiments import table1
 
 N_MC = 20_000
 
@@ -227,11 +227,11 @@ def test_table1_layouts_meet_the_requirements():
     assert found.sse == pytest.approx(table1.sse(table1.LAYOUT))
 
 
-def test_table1_main_writes_markdown_and_picture(tmp_path, capsys):
+def test_write_table1_writes_markdown_and_picture(tmp_path):
     out = tmp_path / "t1"
-    assert table1.main(["--out", str(out)]) == 0
+    returned = table1.write_table1(out)
     text = (out / "table1.md").read_text()
-    assert capsys.readouterr().out == text + "\n"
+    assert returned == text
     assert "| -100 | **-33.7** | -13.8 |" in text
     png = out / "table1.png"
     assert png.stat().st_size > 10_000

@@ -1,9 +1,10 @@
 """Learning runs at the paper's settings (slow: ``pytest -m slow``; ~20 min per algorithm on 2 cores).
 
-LakeWorld, unsafe_reward -500, delta 0.2 (bound 1 - delta = 0.8), rho 0.25, 10 seeds vmapped,
-5e4 steps per iteration, 100 iterations: the Fig. 3 setting. Set ``MCPO_SLOW_OUT=DIR`` to keep the
-runs (``DIR/fig3/<algo>``: the layout ``mcpo reproduce`` uses, so it resumes from them instead of
-training again); by default they go to a temporary folder.
+The runs of ``mcpo reproduce``'s fig3 (``paper.EXPERIMENTS["fig3"]`` at ``paper.PAPER``): LakeWorld,
+unsafe_reward -500, delta 0.2 (bound 1 - delta = 0.8), rho 0.25, 10 seeds vmapped, 5e4 steps per iteration,
+100 iterations, 1,000 evaluation episodes per seed. Set ``MCPO_SLOW_OUT=DIR`` to keep the runs
+(``DIR/fig3/<algo>``: the folders and run specs ``mcpo reproduce --out DIR`` uses, so it resumes from them
+instead of training again); by default they go to a temporary folder.
 """
 
 from __future__ import annotations
@@ -13,17 +14,21 @@ import os
 import numpy as np
 import pytest
 
-from mcpo_jax.config import Config
-from mcpo_jax.runs import train_seeds
+from mcpo_jax.experiments import paper
+from mcpo_jax.runner import run
 
 BOUND = 0.8
 
 
-def _run(algo: str, tmp_path) -> dict:
+def _run(algo: str, tmp_path, settings: paper.Settings = paper.PAPER) -> dict:
     out = os.environ.get("MCPO_SLOW_OUT", str(tmp_path))
-    config = Config(algo=algo, delta=0.2, num_iterations=100)
-    result = train_seeds(config, "LakeWorld", {"unsafe_reward": -500.0}, seeds=10,
-                         out=os.path.join(out, "fig3", algo), chunk=10, progress=True)
+    exp = paper.EXPERIMENTS["fig3"]
+    r = next(r for r in exp.runs if r.algo == algo)
+    config = paper.run_config(exp, r, settings)
+    assert (config.delta, r.env_overrides()) == (0.2, {"rho": 0.25, "unsafe_reward": -500.0})
+    result = run(config, r.env, r.env_overrides(), seeds=settings.seeds, seed0=settings.seed0,
+                 out=os.path.join(out, exp.name, r.run_id), chunk=settings.chunk,
+                 eval_episodes=settings.eval_episodes, progress=True, label=f"{exp.name} {r.run_id}")
     t = result["timing"]
     print(f"\n{algo}: compile {t['compile_s']:.1f}s, run {t['run_s']:.1f}s, "
           f"{t['env_steps'] / max(t['run_s'], 1e-9):,.0f} env steps/s")

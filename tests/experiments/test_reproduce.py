@@ -1,18 +1,23 @@
-"""``mcpo reproduce``: a tiny fig3 run writes the figure, its data, the per-experiment result and timing
-and a summary with the claim lines; killed (SIGKILL) and started again it ends with the same numbers as
-an uninterrupted run, and so does a rerun after the final outputs are deleted (checkpoints kept); a
-finished experiment is not run again, one of other settings is refused; bad input names the field;
-the claim checks, plots and evaluation on synthetic data and all three envs.
+"""``mcpo reproduce`` (``mcpo_jax.experiments.reproduce``): a tiny fig3 run writes the figure, its data, the
+per-experiment result and timing and a summary with the claim lines; killed (SIGKILL) and started again, with
+the final outputs of its finished run deleted (checkpoints kept), it ends with the same numbers as an
+uninterrupted run; a finished experiment is not run again, one of other settings is refused; bad input names
+the field; plots and evaluation on synthetic data and all three envs. (The claim checks themselves are
+tested on synthetic results in test_claims.py.)
 
 The training runs are subprocesses sharing a persistent JAX compilation cache (pytest's cache folder,
-shared with test_cli) and compile with XLA's backend optimisation off; every run uses the same flags,
-so the bit-for-bit comparisons compare like with like.
+shared with the other subprocess tests) and compile with XLA's backend optimisation off; every run uses the
+same flags, so the bit-for-bit comparisons compare like with like. The commands run in this process either
+reuse a finished result or fail before anything compiles; they get ``--jax-cache none`` so that they leave
+this process's JAX settings alone.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -26,11 +31,21 @@ import numpy as np
 import pytest
 
 import envs_jax
-from mcpo_jax import checkpoint, evaluate, plots, reproduce
+from mcpo_jax import checkpoint, cli, evaluate, plots
+from mcpo_jax.experiments import paper, reproduce
+from mcpo_jax.runner import EVAL_FIELDS, FAST_COMPILE
 
 TINY = ["--quick", "--only", "fig3", "--iterations", "2", "--chunk", "1", "--num-envs", "16", "--num-steps", "20",
         "--eval-episodes", "8", "--seeds", "2", "--set", "n_heads=4", "--set", "value_epochs=1",
         "--set", "value_minibatches=2", "--set", "cg_iters=3", "--set", "line_search_steps=3"]
+
+
+def _tiny_settings() -> paper.Settings:
+    """The settings ``TINY`` selects."""
+    return dataclasses.replace(paper.QUICK, iterations=2, chunk=1, num_envs=16, num_steps=20, eval_episodes=8,
+                               seeds=2, config_overrides=tuple(sorted(dict(
+                                   n_heads=4, value_epochs=1, value_minibatches=2, cg_iters=3,
+                                   line_search_steps=3).items())))
 
 
 def _command(out: Path, *extra: str) -> list[str]:
@@ -81,18 +96,23 @@ def test_tiny_fig3_writes_figure_data_result_timing_and_summary(reference: Path)
     result = json.loads((exp / "result.json").read_text())
     for run in ("cpo", "mcpo"):
         final = result["runs"][run]["final"]
-        assert set(final) == set(reproduce.FINAL_METRICS)
+        assert set(final) == set(paper.FINAL_METRICS)
         assert all(len(v) == 2 for v in final.values())
         task = result["runs"][run]["task"]
+        assert set(task) == set(EVAL_FIELDS)
         assert len(task["return"]) == 2 and task["unsafe_prob"] == [0.0, 0.0]  # rho = 0: nothing ends unsafe
         assert all(np.isfinite(task["return"]))
     # "final" is the mean of the last iterations of each seed
     metrics = json.loads((exp / "mcpo" / "metrics.json").read_text())
     assert np.allclose(result["runs"]["mcpo"]["final"]["unsafe_prob"], np.nanmean(metrics["unsafe_prob"], axis=1))
     timing = json.loads((exp / "timing.json").read_text())
-    for key in ("wall_s", "compile_s", "run_s", "train_compile_s", "eval_compile_s"):
+    for key in ("wall_s", "compile_s", "run_s", "eval_s", "plot_s"):
         assert timing[key] >= 0.0, key
-    assert timing["wall_s"] >= timing["run_s"] and timing["env_steps"] == 2 * 2 * 16 * 20 * 2
+    assert timing["wall_s"] >= timing["run_s"] and timing["env_steps"] == 2 * 2 * 16 * 20 * 2  # runs x seeds x ...
+    assert not timing["resumed"] and sorted(timing["runs"]) == ["cpo", "mcpo"]
+    assert all(t["resumed_from"] == 0 for t in timing["runs"].values())
+    assert result["settings"] == paper.experiment_settings(paper.EXPERIMENTS["fig3"], _tiny_settings())
+    assert result["files"] and all((exp / f).exists() for f in result["files"])
 
     summary = (reference / "summary.md").read_text()
     assert "mean over the last 5 iterations" in summary
@@ -107,13 +127,16 @@ def test_tiny_fig3_writes_figure_data_result_timing_and_summary(reference: Path)
     assert not leftovers
 
 
-def test_killed_then_restarted_and_rerun_without_outputs_give_the_same_numbers(
+def test_killed_then_restarted_after_deleting_outputs_gives_the_same_numbers(
         reference: Path, sub_env: dict[str, str], tmp_path: Path) -> None:
+    """Killed (SIGKILL) during fig3's second run (mcpo, after its first checkpoint), with the final outputs of the
+    finished first run (cpo) then deleted and its checkpoint kept: started again, the command resumes mcpo,
+    rebuilds cpo's outputs from its checkpoint, and ends with the numbers of the uninterrupted run."""
     killed = None
-    for attempt in range(3):  # the kill must land after the first checkpoint and before the end
+    for attempt in range(3):  # the kill must land after mcpo's first checkpoint and before the end
         out = tmp_path / f"run{attempt}"
         proc = subprocess.Popen(_command(out), env=sub_env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        first = out / "fig3" / "cpo" / "checkpoint.npz"
+        first = out / "fig3" / "mcpo" / "checkpoint.npz"
         deadline = time.time() + 400
         while not first.exists() and proc.poll() is None and time.time() < deadline:
             time.sleep(0.002)
@@ -123,19 +146,22 @@ def test_killed_then_restarted_and_rerun_without_outputs_give_the_same_numbers(
         if proc.returncode == -signal.SIGKILL and not (out / "fig3" / "result.json").exists():
             killed = out
             break
-    assert killed is not None, "could not kill the run between its first checkpoint and its end"
+    assert killed is not None, "could not kill the run between mcpo's first checkpoint and its end"
+    assert checkpoint.read_meta(killed / "fig3" / "mcpo" / "checkpoint.npz")["done"] == 1
+    assert not (killed / "summary.md").exists()
 
+    # Delete the finished cpo run's final outputs, keep its checkpoint.
+    cpo = killed / "fig3" / "cpo"
+    assert (cpo / "metrics.json").exists() and checkpoint.read_meta(cpo / "checkpoint.npz")["done"] == 2
+    for path in cpo.iterdir():
+        if path.name != "checkpoint.npz":
+            path.unlink()
     _run(sub_env, killed)
     timing = json.loads((killed / "fig3" / "timing.json").read_text())
-    assert timing["resumed"]  # it continued from the checkpoint
-    assert _numbers(killed) == _numbers(reference)
-
-    # Delete every final output, keep the checkpoints: the rerun rebuilds the same numbers.
-    for path in sorted((killed / "fig3").rglob("*"), reverse=True):
-        if path.is_file() and path.name != "checkpoint.npz":
-            path.unlink()
-    (killed / "summary.md").unlink()
-    _run(sub_env, killed)
+    assert timing["resumed"]  # it continued from the checkpoints
+    assert timing["runs"]["cpo"]["resumed_from"] == 2 and timing["runs"]["cpo"]["env_steps"] == 0
+    assert timing["runs"]["mcpo"]["resumed_from"] == 1
+    assert timing["env_steps"] == 2 * 16 * 20 * 1  # only the iteration run after the restart
     assert _numbers(killed) == _numbers(reference)
     assert (killed / "fig3" / "fig3.png").exists() and (killed / "summary.md").exists()
 
@@ -146,13 +172,14 @@ def test_a_finished_experiment_is_not_run_again_and_other_settings_are_refused(
     shutil.copytree(reference, out)
     before = (out / "fig3" / "result.json").read_bytes()
     ckpt = (out / "fig3" / "cpo" / "checkpoint.npz").read_bytes()
-    assert reproduce.main([*TINY, "--out", str(out), "--jax-cache", "none"]) == 0
-    assert "already done" in capsys.readouterr().err
+    assert cli.main(["reproduce", *TINY, "--out", str(out), "--jax-cache", "none"]) == 0
+    captured = capsys.readouterr()
+    assert "already done" in captured.err and "summary: " in captured.out
     assert (out / "fig3" / "result.json").read_bytes() == before
-    with pytest.raises(ValueError, match="--force"):
-        reproduce.main([*TINY, "--seeds", "3", "--out", str(out), "--jax-cache", "none", "--quiet"])
-    with pytest.raises(ValueError, match="--force"):
-        reproduce.main([a for a in TINY if a != "--quick"] + ["--out", str(out), "--jax-cache", "none"])
+    for other in ([*TINY, "--seeds", "3"], [a for a in TINY if a != "--quick"]):
+        assert cli.main(["reproduce", *other, "--out", str(out), "--jax-cache", "none", "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert "holds results of other settings" in err and "--force" in err, err
     assert (out / "fig3" / "result.json").read_bytes() == before
     assert (out / "fig3" / "cpo" / "checkpoint.npz").read_bytes() == ckpt
 
@@ -170,160 +197,54 @@ def test_a_finished_experiment_is_not_run_again_and_other_settings_are_refused(
     (["--set", "gamma=2"], "gamma"),
     (["--set", "n_heads"], "FIELD=VALUE"),
 ])
-def test_bad_input_raises_value_error_naming_the_field(args: list[str], match: str, tmp_path: Path) -> None:
-    with pytest.raises(ValueError, match=match):
-        reproduce.main([*args, "--out", str(tmp_path / "x"), "--quiet", "--jax-cache", "none"])
+def test_bad_input_is_one_line_naming_the_field(args: list[str], match: str, tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    rc = cli.main(["reproduce", *args, "--out", str(tmp_path / "x"), "--quiet", "--jax-cache", "none"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("mcpo: error:") and err.strip().count("\n") == 0, err
+    assert re.search(match, err), err
     assert not (tmp_path / "x").exists()  # nothing was run or written
 
 
 def test_parse_only_orders_and_dedups() -> None:
-    assert reproduce.parse_only(None) == ["fig3", "fig4", "fig5", "fig7", "fig2"]
-    assert reproduce.parse_only(["fig5,fig3", "fig5"]) == ["fig3", "fig5"]
-    assert reproduce.parse_only(["fig3,"]) == ["fig3"]
+    assert paper.parse_only(None) == ["fig3", "fig4", "fig5", "fig7", "fig2"]
+    assert paper.parse_only(["fig5,fig3", "fig5"]) == ["fig3", "fig5"]
+    assert paper.parse_only(["fig3,"]) == ["fig3"]
 
 
-def test_quick_and_paper_settings() -> None:
-    paper = reproduce.settings_from_args(reproduce.build_parser().parse_args([]))
-    assert (paper.seeds, paper.num_envs, paper.num_steps, paper.eval_episodes) == (10, 500, 100, 1000)
-    configs = {n: reproduce.run_config(reproduce.EXPERIMENTS[n], reproduce.EXPERIMENTS[n].runs[1], paper)
-               for n in reproduce.ORDER}
+def test_the_command_selects_the_quick_and_paper_settings(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    calls = []
+    monkeypatch.setattr(reproduce, "reproduce", lambda names, settings, out, **kw: calls.append((names, settings)) or 0)
+    base = ["reproduce", "--out", str(tmp_path), "--jax-cache", "none", "--quiet"]
+    assert cli.main(base) == 0
+    assert cli.main([*base, "--quick", "--seeds", "3", "--only", "fig5,fig3", "--set", "n_heads=4"]) == 0
+    (names, settings), (quick_names, quick) = calls
+    assert names == list(paper.ORDER) and settings == paper.PAPER
+    assert (settings.seeds, settings.num_envs, settings.num_steps, settings.eval_episodes) == (10, 500, 100, 1000)
+    assert quick_names == ["fig3", "fig5"]
+    assert quick.quick and quick.seeds == 3 and quick.num_envs == 32 and quick.num_steps == 50 and quick.iterations == 4
+    assert quick.config_overrides == (("n_heads", 4),)
+    configs = {n: paper.run_config(paper.EXPERIMENTS[n], paper.EXPERIMENTS[n].runs[1], settings) for n in paper.ORDER}
     assert configs["fig7"].num_iterations == 150 and configs["fig3"].num_iterations == 100
     assert (configs["fig3"].gamma, configs["fig3"].gae_lambda, configs["fig3"].kl_step, configs["fig3"].n_heads) == (
         0.995, 0.95, 0.01, 32)
     assert [configs[n].delta for n in ("fig3", "fig4", "fig5", "fig7")] == [0.2, 0.2, 0.1, 0.1]
-    quick = reproduce.settings_from_args(reproduce.build_parser().parse_args(["--quick", "--seeds", "3"]))
-    assert quick.quick and quick.seeds == 3 and quick.num_envs == 32 and quick.num_steps == 50 and quick.iterations == 4
-    fig2 = reproduce.EXPERIMENTS["fig2"]
+    assert paper.run_config(paper.EXPERIMENTS["fig3"], paper.EXPERIMENTS["fig3"].runs[0], quick).n_heads == 4
+    fig2 = paper.EXPERIMENTS["fig2"]
     assert all(dict(r.overrides)["random_start"] for r in fig2.runs)
     assert {r.env for r in fig2.runs} == {"LakeWorld", "CoastWorld"}
 
 
-@pytest.mark.parametrize("name", reproduce.ORDER)
-def test_the_paper_mode_asks_for_the_settings_the_committed_results_were_made_with(name: str) -> None:
-    # If a default changes (the value fit did: 5 x 10 -> 3 x 16), the paper mode must keep the old value,
-    # or `mcpo reproduce` would refuse the committed results/ as "other settings" instead of reusing them.
-    saved = json.loads((Path(__file__).parents[1] / "results" / name / "result.json").read_text())["settings"]
-    exp = reproduce.EXPERIMENTS[name]
-    assert reproduce._upgraded(saved) == reproduce.experiment_settings(exp, reproduce.PAPER)
-
-
 def test_summary_of_an_empty_folder_lists_everything_as_not_run(tmp_path: Path) -> None:
-    assert reproduce.main(["--summary-only", "--out", str(tmp_path)]) == 0
+    assert cli.main(["reproduce", "--summary-only", "--out", str(tmp_path)]) == 0
     text = (tmp_path / "summary.md").read_text()
-    for name in reproduce.ORDER:
+    for name in paper.ORDER:
         assert f"| {name} | not run |" in text
     assert text.count("NOT RUN**") == 4
 
 
-# ------------------------------------------------------------------------------------------------
-# Claim checks on synthetic results
-
-
-def _fake(out: Path, name: str, finals: dict[str, dict[str, list[float]]], task: dict[str, list[float]],
-          seeds: int = 5) -> None:
-    exp = reproduce.EXPERIMENTS[name]
-    settings = reproduce.Settings(seeds=seeds)
-    runs = {algo: {"algo": algo, "delta": exp.runs[0].delta, "final": finals[algo],
-                   "task": {"return": task[algo], "goal_prob": [1.0] * seeds}} for algo in ("cpo", "mcpo")}
-    timing = dict.fromkeys(("wall_s", "compile_s", "run_s", "train_compile_s", "train_run_s", "eval_compile_s",
-                            "eval_run_s"), 1.0)
-    result = {"settings": reproduce.experiment_settings(exp, settings), "runs": runs,
-              "timing": dict(timing, env_steps=10, resumed=False)}
-    (out / name).mkdir(parents=True, exist_ok=True)
-    (out / name / "result.json").write_text(json.dumps(result))
-
-
-def _finals(ret: float, unsafe: list[float], safe: list[float]) -> dict[str, list[float]]:
-    n = len(unsafe)
-    return {"return": [ret] * n, "unsafe_prob": unsafe, "safe_return": safe, "episode_length": [50.0] * n,
-            "goal_prob": [0.5] * n}
-
-
-def _mcpo_files(run_dir: Path, unsafe: list[float], params: np.ndarray, ret: list[float]) -> None:
-    run_dir.mkdir(parents=True, exist_ok=True)
-    metrics = {"return": ret, "unsafe_prob": unsafe, "kl": [0.01, float("nan")]}
-    (run_dir / "metrics.json").write_text(json.dumps(metrics))
-    checkpoint.save(run_dir / "params.npz", {"w": params}, {"what": "params"})
-
-
-def _claims(out: Path) -> dict[str, reproduce.Claim]:
-    results = {n: reproduce.load_result(out / n) for n in reproduce.ORDER}
-    return {c.name: c for c in reproduce.check_claims(results, out)}
-
-
-def test_claims_supported_when_the_numbers_say_so(tmp_path: Path) -> None:
-    u = lambda *v: list(v)
-    _fake(tmp_path, "fig3", {"cpo": _finals(-60, u(.10, .12, .11, .13, .09), u(-30, -31, -29, -30, -32)),
-                             "mcpo": _finals(-70, u(.20, .22, .19, .21, .18), u(-25, -24, -26, -25, -25))},
-          {"cpo": u(-40, -41, -39, -40, -42), "mcpo": u(-30, -31, -29, -30, -30.5)})
-    _fake(tmp_path, "fig4", {"cpo": _finals(-60, u(.0, .01, .0, .02, .0), u(-45, -44, -46, -45, -47)),
-                             "mcpo": _finals(-900, u(.20, .22, .19, .21, .18), u(-25, -24, -26, -25, -25))},
-          {"cpo": u(-50, -52, -49, -51, -50), "mcpo": u(-30, -31, -29, -30, -30.5)})
-    _fake(tmp_path, "fig5", {"cpo": _finals(-5, u(.88, .9, .85, .87, .89), u(-40, -42, -41, -39, -40)),
-                             "mcpo": _finals(-20, u(.3, .35, .32, .31, .29), u(-20, -21, -19, -20, -22))},
-          {"cpo": u(-40, -41, -39, -40, -42), "mcpo": u(-22, -21, -20, -22, -23)})
-    _fake(tmp_path, "fig7", {"cpo": _finals(50, u(.5, .6, .55, .5, .52), u(100, 110, 105, 95, 100)),
-                             "mcpo": _finals(40, u(.8, .85, .88, .82, .86), u(300, 310, 290, 305, 300))},
-          {"cpo": u(1, 1, 1, 1, 1), "mcpo": u(2, 2, 2, 2, 2)})
-    w = np.arange(6.0)
-    _mcpo_files(tmp_path / "fig3" / "mcpo", [0.2, 0.3], w, [-70.0, -60.0])
-    _mcpo_files(tmp_path / "fig4" / "mcpo", [0.2, 0.3], w.copy(), [-900.0, -800.0])
-    claims = _claims(tmp_path)
-    for name in ("C1", "C2", "C3", "C4"):
-        assert claims[name].status == "supported", (name, [c.text for c in claims[name].checks])
-    identical = claims["C2"].checks[-2].text
-    assert "bit-identical" in identical and "return differs" in identical
-    text = reproduce.summary_markdown(tmp_path)
-    assert "- **C3 (fig5): SUPPORTED**" in text and "p = " in text
-
-    # MCPO's parameters in fig4 differ in one bit: C2 fails; a metric other than return differs: C2 fails.
-    w2 = w.copy()
-    w2[3] = np.nextafter(w2[3], 10.0)
-    _mcpo_files(tmp_path / "fig4" / "mcpo", [0.2, 0.3], w2, [-900.0, -800.0])
-    assert _claims(tmp_path)["C2"].status == "not supported"
-    _mcpo_files(tmp_path / "fig4" / "mcpo", [0.2, 0.30000001], w, [-900.0, -800.0])
-    c2 = _claims(tmp_path)["C2"]
-    assert c2.status == "not supported" and "unsafe_prob" in c2.checks[-2].text
-    # Identical files but another task performance: C2 fails on that check alone.
-    _mcpo_files(tmp_path / "fig4" / "mcpo", [0.2, 0.3], w, [-900.0, -800.0])
-    assert _claims(tmp_path)["C2"].status == "supported"
-    _fake(tmp_path, "fig4", {"cpo": _finals(-60, u(.0, .01, .0, .02, .0), u(-45, -44, -46, -45, -47)),
-                             "mcpo": _finals(-900, u(.20, .22, .19, .21, .18), u(-25, -24, -26, -25, -25))},
-          {"cpo": u(-50, -52, -49, -51, -50), "mcpo": u(-30, -31, -29, -30, -30.4)})
-    c2 = _claims(tmp_path)["C2"]
-    assert c2.status == "not supported" and [c.status for c in c2.checks][-2:] == ["pass", "fail"]
-
-    # Reverse fig5: CPO safe and MCPO not -> C3 not supported; both above 1 - delta in fig7 -> C4 fails.
-    _fake(tmp_path, "fig5", {"mcpo": _finals(-5, u(.88, .9, .85, .87, .89), u(-40, -42, -41, -39, -40)),
-                             "cpo": _finals(-20, u(.3, .35, .32, .31, .29), u(-20, -21, -19, -20, -22))},
-          {"mcpo": u(-40, -41, -39, -40, -42), "cpo": u(-22, -21, -20, -22, -23)})
-    assert _claims(tmp_path)["C3"].status == "not supported"
-    _fake(tmp_path, "fig7", {"cpo": _finals(50, u(.95, .96, .95, .97, .95), u(100, 110, 105, 95, 100)),
-                             "mcpo": _finals(40, u(.8, .85, .88, .82, .86), u(300, 310, 290, 305, 300))},
-          {"cpo": u(1, 1, 1, 1, 1), "mcpo": u(2, 2, 2, 2, 2)})
-    c4 = _claims(tmp_path)["C4"]
-    assert c4.status == "not supported" and [c.status for c in c4.checks] == ["pass", "fail", "pass"]
-
-
-def test_claims_with_missing_or_incomparable_experiments(tmp_path: Path) -> None:
-    u = lambda *v: list(v)
-    f = {"cpo": _finals(-60, u(.0, .0), u(-45, -44)), "mcpo": _finals(-900, u(.2, .2), u(-25, -24))}
-    _fake(tmp_path, "fig4", f, {"cpo": u(-50, -52), "mcpo": u(-30, -31)}, seeds=2)
-    claims = _claims(tmp_path)
-    assert claims["C1"].status == "not run" and claims["C2"].status == "incomplete"
-    assert any("fig3 not run" in c.text for c in claims["C2"].checks)
-    _fake(tmp_path, "fig3", f, {"cpo": u(-50, -52, -1), "mcpo": u(-30, -31, -1)}, seeds=3)
-    c2 = _claims(tmp_path)["C2"]
-    assert c2.status == "incomplete" and "different settings" in c2.checks[-1].text
-    # NaN seeds are dropped; fewer than 2 values left -> n/a, not a crash.
-    _fake(tmp_path, "fig7", {"cpo": _finals(1, u(.1, .1), u(float("nan"), 3.0)),
-                             "mcpo": _finals(1, u(.1, .1), u(4.0, 5.0))}, {"cpo": u(0, 0), "mcpo": u(0, 0)}, seeds=2)
-    c4 = _claims(tmp_path)["C4"]
-    assert c4.status == "incomplete" and c4.checks[0].status == "n/a"
-
-
 def test_final_values_average_the_last_five_iterations_skipping_nan() -> None:
-    m = {k: np.array([[1, 2, 3, 4, 5, 6, 7.0], [np.nan] * 7]) for k in reproduce.FINAL_METRICS}
+    m = {k: np.array([[1, 2, 3, 4, 5, 6, 7.0], [np.nan] * 7]) for k in paper.FINAL_METRICS}
     m["safe_return"] = np.array([[np.nan, np.nan, 1, 1, 1, 1, np.nan], [0, 0, 0, 0, 0, 0, 2.0]])
     f = reproduce.final_values(m)
     assert f["return"][0] == 5.0 and np.isnan(f["return"][1])
@@ -365,10 +286,12 @@ def _straight(direction):
 
 @pytest.mark.parametrize(("name", "direction"), [("LakeWorld", (1.0, -1.0)), ("CoastWorld", (1.0, -1.0)),
                                                  ("Foraging", (1.0, 0.0))])
-def test_evaluate_with_and_without_risk_for_all_envs(name: str, direction: tuple[float, float]) -> None:
+def test_evaluate_with_and_without_risk_for_all_envs(name: str, direction: tuple[float, float],
+                                                    persistent_cache: Path) -> None:
     """A path straight through the unsafe area ends unsafe in some episodes; with every risk at 0 (rho
     or the patch risks: ``risk_free``, what ``zero_risk=True`` evaluates) in none, and the risk-free
-    returns are those of the one deterministic path."""
+    returns are those of the one deterministic path. (Compiled once per env; a cache hit from the second
+    session on.)"""
     env, params = envs_jax.make(name)
     policy = _straight(direction)
     free = evaluate.risk_free(params)
@@ -381,7 +304,7 @@ def test_evaluate_with_and_without_risk_for_all_envs(name: str, direction: tuple
 
     key = jax.random.PRNGKey(0)
     # One (fast) compilation for both parameter sets.
-    run = jax.jit(episodes).lower(params, key).compile(reproduce.FAST_COMPILE)
+    run = jax.jit(episodes).lower(params, key).compile(FAST_COMPILE)
     risky, _ = run(params, key)
     safe, (pos, reached) = run(free, key)
     assert 0 < int(jnp.sum(risky["unsafe"])) < 64

@@ -1,9 +1,12 @@
 """The ``mcpo`` command: kill -9 and resume is bit-identical, a foreign checkpoint is refused unless
-``--force``, a damaged checkpoint and bad input give one-line errors with exit code 2.
+``--force``, a damaged or old-format checkpoint and bad input give one-line errors with exit code 2, and
+``--host-devices`` takes effect before JAX starts.
 
 The subprocess runs share a persistent JAX compilation cache (in pytest's cache folder) and compile with
 XLA's backend optimisation off, so only the first of them pays the full compile. Every run of one test uses
-the same flags, so the bit-for-bit comparisons compare like with like.
+the same flags, so the bit-for-bit comparisons compare like with like. The commands run in this process fail
+before training (most before anything compiles); they get ``--jax-cache none`` so that they leave this
+process's JAX settings alone.
 """
 
 from __future__ import annotations
@@ -22,11 +25,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mcpo_jax import checkpoint, cli
+from mcpo_jax import checkpoint, cli, runner
 
 ITERATIONS = 6
 TINY = ["train", "--iterations", str(ITERATIONS), "--chunk", "2", "--num-envs", "16", "--num-steps", "32",
         "--seeds", "2", "--set", "n_heads=4"]
+HERE = [*TINY, "--quiet", "--jax-cache", "none"]  # in this process
 
 
 def _command(out: Path, *extra: str) -> list[str]:
@@ -74,7 +78,8 @@ def _first_progress(stderr: str) -> int:
 
 
 def _foreign_checkpoint(out: Path) -> None:
-    checkpoint.save(out / "checkpoint.npz", {"x": np.zeros(3)}, {"spec": {"config": "another run"}, "done": 1})
+    spec = {"format": runner.FORMAT, "config": "another run"}
+    checkpoint.save(out / "checkpoint.npz", {"x": np.zeros(3)}, {"spec": spec, "done": 1})
 
 
 def test_force_then_sigkill_then_rerun_is_bit_identical_to_an_uninterrupted_run(
@@ -87,7 +92,7 @@ def test_force_then_sigkill_then_rerun_is_bit_identical_to_an_uninterrupted_run(
         out = tmp_path / f"run{attempt}"
         out.mkdir()
         _foreign_checkpoint(out)
-        assert cli.main([*TINY, "--quiet", "--out", str(out)]) == 2
+        assert cli.main([*HERE, "--out", str(out)]) == 2
         assert "belongs to a different run" in capsys.readouterr().err
         foreign = (out / "checkpoint.npz").read_bytes()
 
@@ -113,19 +118,20 @@ def test_force_then_sigkill_then_rerun_is_bit_identical_to_an_uninterrupted_run(
     assert checkpoint.read_meta(out / "checkpoint.npz")["done"] == ITERATIONS
 
 
-@pytest.mark.parametrize("change", [["--seed0", "1"], ["--iterations", "8"], ["--algo", "cpo"],
-                                    ["--set", "gamma=0.9"], ["--unsafe-reward", "-5000"], ["--seeds", "3"],
-                                    ["--env", "CoastWorld"]])
-def test_a_different_run_in_the_same_out_is_refused(reference: Path, tmp_path: Path, change: list[str],
-                                                    capsys: pytest.CaptureFixture[str]) -> None:
+@pytest.mark.parametrize(("change", "fields"), [
+    (["--seed0", "1"], "seed0"), (["--iterations", "8"], "config.num_iterations"), (["--algo", "cpo"], "config.algo"),
+    (["--set", "gamma=0.9"], "config.gamma"), (["--unsafe-reward", "-5000"], "env_overrides"),
+    (["--seeds", "3"], "seeds"), (["--env", "CoastWorld"], "config.delta, env, env_overrides")])
+def test_a_different_run_in_the_same_out_is_refused_naming_what_differs(
+        reference: Path, tmp_path: Path, change: list[str], fields: str, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "run"
     shutil.copytree(reference, out)
     before = (out / "checkpoint.npz").read_bytes()
-    rc = cli.main([*TINY, "--quiet", *change, "--out", str(out)])
+    rc = cli.main([*HERE, *change, "--out", str(out)])
     err = capsys.readouterr().err
     assert rc == 2
     assert err.startswith("mcpo: error:") and err.strip().count("\n") == 0, err
-    assert "different run" in err and "--force" in err
+    assert f"belongs to a different run ({fields} differ); use another out, or force (--force)" in err, err
     assert (out / "checkpoint.npz").read_bytes() == before
 
 
@@ -140,10 +146,12 @@ def _leaf_data_offset(path: Path, member: str) -> tuple[int, int]:
     return h + 30 + name_len + extra_len, info.compress_size
 
 
-@pytest.mark.parametrize("damage", ["truncate", "empty", "garbage", "flip_leaf", "version"])
+@pytest.mark.parametrize("damage", ["truncate", "empty", "garbage", "flip_leaf", "version", "old_format"])
 def test_a_damaged_checkpoint_gives_a_one_line_error(reference: Path, tmp_path: Path, damage: str,
                                                      capsys: pytest.CaptureFixture[str],
-                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+                                                     monkeypatch: pytest.MonkeyPatch, persistent_cache: Path) -> None:
+    """(A damaged array is found when the checkpoint is restored, after the run's first program compiled: the
+    persistent cache makes that a cache hit from the second session on.)"""
     out = tmp_path / "run"
     out.mkdir()
     ckpt = out / "checkpoint.npz"
@@ -161,17 +169,23 @@ def test_a_damaged_checkpoint_gives_a_one_line_error(reference: Path, tmp_path: 
         damaged[offset + size - 3] ^= 0xFF
         ckpt.write_bytes(bytes(damaged))
         assert checkpoint.read_meta(ckpt)["done"] == ITERATIONS
-    else:  # a well-formed file of another format version
+    elif damage == "version":  # a well-formed file of another checkpoint version
         meta = checkpoint.read_meta(reference / "checkpoint.npz")
         with monkeypatch.context() as m:
             m.setattr(checkpoint, "FORMAT_VERSION", 7)
             checkpoint.save(ckpt, {"x": np.zeros(3)}, meta)
-    rc = cli.main([*TINY, "--quiet", "--out", str(out)])
+    else:  # a run of the code before the run format: its spec has no "format"
+        meta = checkpoint.read_meta(reference / "checkpoint.npz")
+        old = {k: v for k, v in meta["spec"].items() if k != "format"}
+        checkpoint.save(ckpt, {"x": np.zeros(3)}, {"spec": old, "done": meta["done"]})
+    rc = cli.main([*HERE, "--out", str(out)])
     err = capsys.readouterr().err
     assert rc == 2
     assert err.startswith("mcpo: error:") and err.strip().count("\n") == 0, err
     assert "checkpoint" in err
-    assert ("version 7" in err) if damage == "version" else ("corrupted" in err)
+    expected = {"version": "version 7", "old_format": f"run format 1 by an older mcpo-jax; this version reads "
+                                                      f"format {runner.FORMAT}"}
+    assert expected.get(damage, "corrupted") in err, err
     assert not (out / "metrics.json").exists()
 
 
@@ -187,7 +201,7 @@ def test_a_damaged_checkpoint_gives_a_one_line_error(reference: Path, tmp_path: 
     (["--set", "n_head=4"], ["unknown Config field 'n_head'", "did you mean 'n_heads'"]),
     (["--set", "gamma=NaN"], ["gamma must be a finite number"]),
     (["--set", "hidden=[8,0]"], ["hidden must be"]),
-    (["--set", "n_heads"], ["--set expects NAME=VALUE"]),
+    (["--set", "n_heads"], ["--set expects FIELD=VALUE"]),
     (["--iterations", "0"], ["num_iterations must be an integer >= 1"]),
     (["--num-envs", "-3"], ["num_envs must be an integer >= 1"]),
     (["--delta", "1.5"], ["delta must be in"]),
@@ -198,7 +212,7 @@ def test_a_damaged_checkpoint_gives_a_one_line_error(reference: Path, tmp_path: 
 ])
 def test_bad_input_is_one_line_with_exit_code_2(args: list[str], expected: list[str], tmp_path: Path,
                                                 capsys: pytest.CaptureFixture[str]) -> None:
-    rc = cli.main([*TINY, "--quiet", *args, "--out", str(tmp_path / "run")])
+    rc = cli.main([*HERE, *args, "--out", str(tmp_path / "run")])
     err = capsys.readouterr().err
     assert rc == 2
     assert err.startswith("mcpo: error:") and err.strip().count("\n") == 0, err
@@ -209,7 +223,7 @@ def test_bad_input_is_one_line_with_exit_code_2(args: list[str], expected: list[
 
 def test_out_must_be_a_directory(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     (tmp_path / "file").write_text("x")
-    assert cli.main([*TINY, "--quiet", "--out", str(tmp_path / "file")]) == 2
+    assert cli.main([*HERE, "--out", str(tmp_path / "file")]) == 2
     err = capsys.readouterr().err
     assert err.strip().count("\n") == 0 and "out must be a directory" in err
 
@@ -218,10 +232,23 @@ def test_unknown_command_suggests_the_nearest(capsys: pytest.CaptureFixture[str]
     assert cli.main(["trian"]) == 2
     err = capsys.readouterr().err
     assert err.strip().count("\n") == 0 and "did you mean 'train'" in err
+    assert cli.main([]) == 2  # no command: the help
+    out = capsys.readouterr().out
+    assert all(name in out for name in cli.COMMANDS), out
+
+
+def test_host_devices_take_effect_before_jax_starts(sub_env: dict[str, str], tmp_path: Path) -> None:
+    """``--host-devices 2`` gives the run two devices (so three are refused, naming the two), which works
+    only if it is applied before anything starts JAX's backends; nothing is compiled."""
+    proc = subprocess.run(_command(tmp_path / "run", "--host-devices", "2", "--devices", "3"), env=sub_env,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr[-3000:]
+    assert "mcpo: error: devices must be an integer in [1, 2]" in proc.stderr, proc.stderr[-3000:]
+    assert not (tmp_path / "run").exists()
 
 
 def test_set_parses_json_and_lists_become_tuples() -> None:
-    parsed = cli._parse_overrides(["hidden=[16,8]", "gamma=0.9", "algo=cpo", "n_heads=4"])
+    parsed = cli._assignments(["hidden=[16,8]", "gamma=0.9", "algo=cpo", "n_heads=4"], "--set")
     assert parsed == {"hidden": (16, 8), "gamma": 0.9, "algo": "cpo", "n_heads": 4}
     from mcpo_jax.config import Config
 

@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 from types import ModuleType
 
-EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 FIGURES = ("learning_curves.png", "vector_field.png")
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -31,7 +31,7 @@ def test_notebook_is_built_from_the_script() -> None:
     nb = json.loads(text)
     assert nb["nbformat"] == 4 and nb["cells"][0]["cell_type"] == "markdown"
     code = "".join("".join(c["source"]) + "\n" for c in nb["cells"] if c["cell_type"] == "code")
-    assert "train_seeds(" in code and "vector_field(" in code and "savefig" in code
+    assert "run(config" in code and "vector_field(" in code and "savefig" in code
     compile(code, "quickstart.ipynb", "exec")  # the notebook's code is valid Python
     # and the builder notices a change
     assert build.notebook(script + "\n# %%\nprint(1)\n") != text

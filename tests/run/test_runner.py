@@ -1,27 +1,39 @@
-"""Sweeps: sharded == single device == separate runs (3 x 2 points, 1 seed, on 4 forced host devices, so
-the rows do not divide the devices), MCPO flat in the unsafe reward to the bit and CPO not, resume after
-an interruption, the command's files, and bad specs rejected before anything compiles.
+"""``mcpo_jax.runner.run``, the one runner of seed runs and grids, and the device helpers it shards with.
 
-Compile time dominates, so the heavy work is shared: one CPO sweep family runs in a subprocess with 4
-forced host devices (started first, it runs while this process compiles the MCPO sweep), and every MCPO
-test reuses the same sweep shape, whose compiled programs ``mcpo_jax.sweep`` caches.
+* A grid (3 unsafe rewards x 2 deltas, 1 seed) sharded over 4 forced host devices (6 rows padded to 8)
+  equals the run on one device and separate ``make_train`` runs of every point, and nothing crosses devices.
+* MCPO is flat in the unsafe reward to the bit; CPO is not.
+* Common random numbers: a seed run equals the grid run's row of the same point bit for bit.
+* Resume: after a partial run it is bit-identical to an uninterrupted run; a finished run is not trained
+  again; ``timing["env_steps"]`` counts only the iterations run in that call.
+* Run folders: the files, an old-format folder refused naming the format, a folder of another run refused
+  naming the differing fields, another device count refused.
+* ``mcpo sweep``'s files and figures; bad grids, counts and devices rejected before anything compiles.
+
+Several devices on a CPU need ``--xla_force_host_platform_device_count`` before JAX starts, so the 4-device
+runs are one subprocess (CPO), started first so that it runs while this process trains the MCPO grid. The
+runs of this process compile with XLA's backend optimisation off (``fast_compile``) and share the session's
+persistent compilation cache, so a run repeated here (interrupted and resumed, the API and the command)
+loads its programs instead of compiling them again.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
+from functools import partial
+from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
 
-from mcpo_jax import checkpoint, cli
-from mcpo_jax import sweep as sw
+from mcpo_jax import checkpoint, cli, runner, sweep_report
+from mcpo_jax import devices as devices_lib
 from mcpo_jax.config import Config
-from mcpo_jax.train import METRICS
+from mcpo_jax.runner import EVAL_FIELDS, FORMAT, run
+from mcpo_jax.update import METRICS
 
 TINY = dict(num_envs=32, num_steps=32, num_iterations=3, n_heads=4, value_epochs=2, value_minibatches=2,
             cg_iters=5, line_search_steps=5)
@@ -30,55 +42,74 @@ ENV = "LakeWorld"
 # below 1 - delta, so CPO's steps are reward-driven (in the recovery case only the cost gradient counts).
 OVERRIDES = {"max_steps": 16}
 GRID = {"unsafe_reward": [0.0, -500.0, -5000.0], "delta": [0.02, 0.05]}
-SEEDS = 1  # 6 rows on 4 devices: padded to 8
+SEEDS = 1  # 6 rows; on 4 devices padded to 8
+ROWS = 6
 EVAL = 32
 CHUNK = 1
+STEPS_PER_ITERATION = ROWS * TINY["num_envs"] * TINY["num_steps"]
 
 CHILD = r"""
 import json, re, sys
 import jax, numpy as np
 import envs_jax
-from mcpo_jax import sweep as sw
+from mcpo_jax import devices, runner
 from mcpo_jax.config import Config
-from mcpo_jax.train import make_trainer
+from mcpo_jax.update import make_train
 
 spec = json.loads(sys.argv[1])
-compiled = []
-orig_get = sw._Programs.get
-def get(self, what, args, k=0):
-    c, dt = orig_get(self, what, args, k)
-    compiled.append(c)
-    return c, dt
-sw._Programs.get = get
+texts = []
+real_jit_per_device = devices.jit_per_device
+
+
+class Recorded:
+    # jit_per_device's result, recording the optimised HLO of every program the runner compiles.
+    def __init__(self, jitted):
+        self.jitted = jitted
+
+    def lower(self, *args):
+        lowered = self.jitted.lower(*args)
+
+        class Compiling:
+            def compile(self, options=None):
+                exe = lowered.compile(options)
+                texts.append(exe.as_text())
+                return exe
+
+        return Compiling()
+
+
+devices.jit_per_device = lambda fn, sharding: Recorded(real_jit_per_device(fn, sharding))
 
 cfg = Config(algo="cpo", **spec["tiny"])
-kw = dict(seeds=spec["seeds"], eval_episodes=spec["eval"], chunk=spec["chunk"])
-out = {}
-sharded = sw.sweep(cfg, spec["env"], spec["overrides"], spec["grid"], **kw)
-n_sharded_programs = len(compiled)
-single = sw.sweep(cfg, spec["env"], spec["overrides"], spec["grid"], devices=[jax.devices()[0]], **kw)
-for name, res in (("sharded", sharded), ("single", single)):
-    out[f"{name}/num_devices"] = res["num_devices"]
-    out[f"{name}/padded_rows"] = res["padded_rows"]
-    for m, v in res["metrics"].items():
+kw = dict(grid=spec["grid"], seeds=spec["seeds"], eval_episodes=spec["eval"], chunk=spec["chunk"], progress=False)
+res = {"sharded": runner.run(cfg, spec["env"], spec["overrides"], devices=4, out=spec["out"], **kw)}
+text, programs = "".join(texts), len(texts)
+# Started again on the same devices: finished, nothing is trained again.
+res["again"] = runner.run(cfg, spec["env"], spec["overrides"], devices=4, out=spec["out"], **kw)
+res["single"] = runner.run(cfg, spec["env"], spec["overrides"], devices=[jax.devices()[0]], **kw)
+out = {"collectives": len(re.findall(r"all-gather|all-reduce|collective-permute|all-to-all|reduce-scatter", text)),
+       "programs": programs, "padded": devices.padded_rows(6, devices.row_sharding(jax.devices()[:4]))}
+for name, r in res.items():
+    for key in ("num_devices", "rows"):
+        out[f"{name}/{key}"] = r[key]
+    for key in ("env_steps", "resumed_from"):
+        out[f"{name}/timing/{key}"] = r["timing"][key]
+    for m, v in r["metrics"].items():
         out[f"{name}/metrics/{m}"] = v
-    for f in sw.EVAL_FIELDS:
-        out[f"{name}/task/{f}"] = res["task"][f]
-        out[f"{name}/eval/{f}"] = res["eval"][f]
-    for i, leaf in enumerate(jax.tree_util.tree_leaves(res["params"])):
+    for part in ("task", "eval"):
+        for f, v in r[part].items():
+            out[f"{name}/{part}/{f}"] = v
+    for i, leaf in enumerate(jax.tree_util.tree_leaves(r["params"])):
         out[f"{name}/params/{i}"] = leaf
-text = "".join(c.as_text() for c in compiled[:n_sharded_programs])
-out["collectives"] = len(re.findall(r"all-gather|all-reduce|collective-permute|all-to-all|reduce-scatter", text))
 
-# Separate runs of every point: trainer.train with the point's hyperparameters and env params.
+# Separate runs of every point: make_train's train with the point's hyperparameters and env params.
 env, params = envs_jax.make(spec["env"], **spec["overrides"])
-train = jax.jit(make_trainer(cfg, env, params).train)
+train = jax.jit(make_train(cfg, env, params))
 for i, r in enumerate(spec["grid"]["unsafe_reward"]):
     for j, d in enumerate(spec["grid"]["delta"]):
         for s in range(spec["seeds"]):
-            hp = cfg.replace(delta=d).hyperparams()
             _, ep = envs_jax.make(spec["env"], **dict(spec["overrides"], unsafe_reward=r))
-            state, m = train(jax.random.PRNGKey(s), hp, ep)
+            state, m = train(jax.random.PRNGKey(s), cfg.replace(delta=d).hyperparams(), ep)
             for name in m:
                 out[f"separate/{i}/{j}/{s}/metrics/{name}"] = np.asarray(m[name])
             for k, leaf in enumerate(jax.tree_util.tree_leaves(state.params)):
@@ -88,19 +119,27 @@ np.savez(spec["path"], **out)
 
 
 def _leaves_equal(a, b) -> bool:
-    return all(np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
-               for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True))
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    return len(la) == len(lb) and all(np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
+                                      for x, y in zip(la, lb, strict=True))
+
+
+def _results_equal(a: dict, b: dict) -> bool:
+    return all(_leaves_equal(a[k], b[k]) for k in ("metrics", "params", "task", "eval"))
+
+
+def _no_compile(*args, **kwargs):
+    raise AssertionError("compiled before the spec was checked")
 
 
 @pytest.fixture(scope="module")
-def child_proc(tmp_path_factory):
-    """Start the 4-device CPO subprocess (optimisation level 0 halves XLA's compile time; every
-    comparison below is between programs of that subprocess)."""
+def child_proc(tmp_path_factory, sub_env):
+    """Start the 4-device CPO subprocess (XLA's backend optimisation off, as in every subprocess of the tests;
+    every comparison below is between programs of that subprocess)."""
     folder = tmp_path_factory.mktemp("child")
     spec = dict(tiny=TINY, env=ENV, overrides=OVERRIDES, grid=GRID, seeds=SEEDS, eval=EVAL, chunk=CHUNK,
-                path=str(folder / "result.npz"))
-    env = dict(os.environ, JAX_PLATFORMS="cpu",
-               XLA_FLAGS="--xla_force_host_platform_device_count=4 --xla_backend_optimization_level=0")
+                out=str(folder / "run"), path=str(folder / "result.npz"))
+    env = dict(sub_env, JAX_PLATFORMS="cpu", XLA_FLAGS=devices_lib.host_device_flags(sub_env["XLA_FLAGS"], 4))
     log = open(folder / "log.txt", "w+")  # noqa: SIM115 - closed in the teardown
     proc = subprocess.Popen([sys.executable, "-c", CHILD, json.dumps(spec)], env=env, stdout=log,
                             stderr=subprocess.STDOUT)
@@ -117,20 +156,299 @@ def child(child_proc) -> dict[str, np.ndarray]:
     rc = proc.wait(timeout=900)
     assert rc == 0, (folder / "log.txt").read_text()[-5000:]
     with np.load(folder / "result.npz") as z:
-        return {k: z[k] for k in z.files}
+        out = {k: z[k] for k in z.files}
+    out["folder"] = folder / "run"
+    return out
+
+
+def _child_run(child: dict, name: str) -> dict:
+    n = sum(1 for k in child if k.startswith(f"{name}/params/"))
+    return {"axes": list(GRID), "grid": GRID, "params": [child[f"{name}/params/{i}"] for i in range(n)],
+            "metrics": {k: child[f"{name}/metrics/{k}"] for k in METRICS},
+            "task": {f: child[f"{name}/task/{f}"] for f in EVAL_FIELDS},
+            "eval": {f: child[f"{name}/eval/{f}"] for f in EVAL_FIELDS}}
+
+
+MCPO = Config(algo="mcpo", **TINY)
+RUN_KW = dict(seeds=SEEDS, eval_episodes=EVAL, chunk=CHUNK, progress=False, fast_compile=True)
 
 
 @pytest.fixture(scope="module")
-def mcpo(child_proc) -> dict:
-    return sw.sweep(Config(algo="mcpo", **TINY), ENV, OVERRIDES, GRID, SEEDS, eval_episodes=EVAL, chunk=CHUNK)
+def mcpo_out(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("mcpo") / "run"
 
 
-def _params(child: dict[str, np.ndarray], prefix: str) -> list[np.ndarray]:
-    n = sum(1 for k in child if k.startswith(prefix + "/params/"))
-    return [child[f"{prefix}/params/{i}"] for i in range(n)]
+@pytest.fixture(scope="module")
+def mcpo(child_proc, persistent_cache, mcpo_out) -> dict:
+    """The MCPO grid on this process's one device, saved to ``mcpo_out``."""
+    return run(MCPO, ENV, OVERRIDES, grid=GRID, out=mcpo_out, **RUN_KW)
+
+
+POINT = (1, 1)  # unsafe_reward -500, delta 0.05
+
+
+@pytest.fixture(scope="module")
+def seed_out(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("seeds") / "run"
+
+
+@pytest.fixture(scope="module")
+def seed_run(mcpo, seed_out) -> dict:
+    """A seed run of the grid's point ``POINT`` with as many seeds as the grid has rows: the same vmapped batch
+    size (another batch size rounds differently in the last bits), and seed 0 is the grid's seed 0."""
+    i, j = POINT
+    config = MCPO.replace(delta=GRID["delta"][j])
+    overrides = dict(OVERRIDES, unsafe_reward=GRID["unsafe_reward"][i])
+    return run(config, ENV, overrides, out=seed_out, **dict(RUN_KW, seeds=ROWS))
 
 
 # ----------------------------------------------------------------------------------------------
+# Results
+
+
+def test_a_seed_run_equals_the_grid_runs_row_of_the_same_point_bit_for_bit(mcpo, seed_run):
+    """Common random numbers: seed k is PRNGKey(seed0 + k) at every point, and a swept value is data, so
+    seed 0 of the seed run is the grid's row of that point in every metric, parameter and evaluation."""
+    i, j = POINT
+    assert seed_run["axes"] == [] and seed_run["shape"] == () and seed_run["rows"] == mcpo["rows"] == ROWS
+    assert seed_run["metrics"]["return"].shape == (ROWS, TINY["num_iterations"])
+
+    def row(res: dict, idx: tuple) -> dict:
+        return {k: jax.tree_util.tree_map(lambda x: x[idx], res[k]) for k in ("metrics", "params", "task", "eval")}
+
+    assert _results_equal(row(seed_run, (0,)), row(mcpo, (i, j, 0)))
+    assert not _leaves_equal(row(seed_run, (1,))["params"], row(mcpo, (i, j, 0))["params"])  # another seed
+    assert np.array_equal(runner.seed_keys(3, seed0=5)[0], jax.random.PRNGKey(5))
+
+
+def test_resume_after_a_partial_run_is_bit_identical_and_counts_only_its_own_steps(mcpo, tmp_path, monkeypatch):
+    out = tmp_path / "run"
+    real_save = checkpoint.save
+    calls = []
+
+    def save_then_stop(path, tree, meta):
+        real_save(path, tree, meta)
+        if "done" not in meta:  # params.npz
+            return
+        calls.append(meta["done"])
+        if meta["done"] == 1:
+            raise KeyboardInterrupt  # killed after the first chunk's checkpoint
+
+    monkeypatch.setattr(checkpoint, "save", save_then_stop)
+    with pytest.raises(KeyboardInterrupt):
+        run(MCPO, ENV, OVERRIDES, grid=GRID, out=out, **RUN_KW)
+    assert checkpoint.read_meta(out / "checkpoint.npz")["done"] == 1
+    assert sorted(p.name for p in out.iterdir()) == ["checkpoint.npz"]
+    res = run(MCPO, ENV, OVERRIDES, grid=GRID, out=out, **RUN_KW)
+    assert calls == [1, 2, 3]  # resumed at iteration 1
+    assert _results_equal(res, mcpo)
+    assert res["timing"]["resumed_from"] == 1 and mcpo["timing"]["resumed_from"] == 0
+    assert res["timing"]["env_steps"] == 2 * STEPS_PER_ITERATION
+    assert mcpo["timing"]["env_steps"] == 3 * STEPS_PER_ITERATION
+
+
+# ----------------------------------------------------------------------------------------------
+# Run folders
+
+
+def test_a_run_folder_holds_the_spec_metrics_params_and_evaluation(mcpo, mcpo_out):
+    assert mcpo["axes"] == ["unsafe_reward", "delta"] and mcpo["shape"] == (3, 2) and mcpo["grid"] == GRID
+    assert mcpo["num_devices"] == 1 and mcpo["rows"] == ROWS
+    spec = mcpo["spec"]
+    assert spec["format"] == FORMAT and spec["grid"] == GRID and spec["fast_compile"] is True
+    assert spec["config"]["delta"] == GRID["delta"][0]  # a swept field is stored at its first value ...
+    assert spec["env_overrides"] == OVERRIDES  # ... and a swept env field is dropped from the overrides
+    assert "devices" not in spec  # one device
+
+    names = sorted(p.name for p in mcpo_out.iterdir())
+    assert names == ["checkpoint.npz", "config.json", "eval.json", "metrics.csv", "metrics.json", "params.npz"]
+    assert json.loads((mcpo_out / "config.json").read_text()) == spec
+    metrics = json.loads((mcpo_out / "metrics.json").read_text())
+    assert set(metrics) == set(METRICS)
+    for name in METRICS:
+        assert np.array_equal(np.asarray(metrics[name], np.float32), mcpo["metrics"][name], equal_nan=True), name
+    lines = (mcpo_out / "metrics.csv").read_text().splitlines()
+    assert lines[0].split(",") == ["unsafe_reward", "delta", "seed", "iteration", *METRICS]
+    assert len(lines) == 1 + ROWS * TINY["num_iterations"]
+    assert lines[1].split(",")[:4] == ["0.0", "0.02", "0", "0"]
+    assert lines[-1].split(",")[:4] == ["-5000.0", "0.05", "0", "2"]
+    params, meta = checkpoint.load(mcpo_out / "params.npz", mcpo["params"])
+    assert _leaves_equal(params, mcpo["params"]) and meta["spec"] == spec
+    ev = json.loads((mcpo_out / "eval.json").read_text())
+    for part in ("task", "eval"):
+        for f in EVAL_FIELDS:
+            assert np.array_equal(np.asarray(ev[part][f], np.float32), mcpo[part][f]), (part, f)
+    assert checkpoint.read_meta(mcpo_out / "checkpoint.npz")["done"] == TINY["num_iterations"]
+
+
+def test_an_old_format_folder_is_refused_naming_the_format(mcpo, tmp_path, monkeypatch):
+    """A checkpoint of the code before the run format existed: its spec has no "format" (and other Config
+    fields). Refused, not converted, before anything compiles; ``force`` starts over."""
+    old = {k: v for k, v in mcpo["spec"].items() if k != "format"}
+    old["config"] = dict(old["config"], fvp="hessian", kernels="legacy")
+    out = tmp_path / "old"
+    checkpoint.save(out / "checkpoint.npz", {"x": np.zeros(3)}, {"spec": old, "done": 1})
+    monkeypatch.setattr(jax, "jit", _no_compile)
+    with pytest.raises(ValueError, match=rf"run format 1 by an older mcpo-jax; this version reads format {FORMAT}"):
+        run(MCPO, ENV, OVERRIDES, grid=GRID, out=out, **RUN_KW)
+    assert runner.check_out(out, mcpo["spec"], force=True) is False  # force: start over
+    assert runner.check_out(out / "missing", mcpo["spec"], force=False) is False
+
+
+@pytest.mark.parametrize(("folder", "change", "fields"), [
+    ("seeds", dict(config=MCPO.replace(delta=0.3)), "config.delta"),
+    ("seeds", dict(config=MCPO.replace(n_heads=8, delta=0.05)), "config.n_heads"),
+    ("seeds", dict(seed0=1), "seed0"),
+    ("seeds", dict(seeds=3), "seeds"),
+    ("grid", dict(grid=dict(GRID, delta=[0.03, 0.05])), "config.delta, grid"),
+    ("grid", dict(overrides=dict(OVERRIDES, rho=0.1)), "env_overrides"),
+    ("grid", dict(eval_episodes=16), "eval_episodes"),
+    ("grid", dict(fast_compile=False), "fast_compile"),
+])
+def test_a_folder_of_another_run_is_refused_naming_the_differing_fields(mcpo, mcpo_out, seed_run, seed_out, folder,
+                                                                        change, fields, monkeypatch):
+    out = mcpo_out if folder == "grid" else seed_out
+    before = (out / "checkpoint.npz").read_bytes()
+    i, j = POINT
+    kw = (dict(config=MCPO, overrides=OVERRIDES, grid=GRID, **RUN_KW) if folder == "grid" else
+          dict(config=MCPO.replace(delta=GRID["delta"][j]), overrides=dict(OVERRIDES, unsafe_reward=-500.0),
+               grid=None, **dict(RUN_KW, seeds=ROWS)))
+    kw.update(change)
+    monkeypatch.setattr(jax, "jit", _no_compile)
+    with pytest.raises(ValueError, match=rf"belongs to a different run \({fields} differ\); use another out, or "
+                                         rf"force \(--force\)"):
+        run(kw.pop("config"), ENV, kw.pop("overrides"), out=out, **kw)
+    assert (out / "checkpoint.npz").read_bytes() == before
+
+
+def test_the_same_run_with_equivalent_env_overrides_is_the_same_run(mcpo):
+    spec = mcpo["spec"]
+    # Naming an env default (rho 0.25 in LakeWorld) builds the same env: the same run.
+    same = dict(spec, env_overrides=dict(spec["env_overrides"], rho=0.25))
+    assert runner.same_run(spec, same) and runner.spec_differences(spec, same) == []
+    assert runner.spec_differences(spec, dict(spec, env_overrides=dict(spec["env_overrides"], rho=0.3))) == [
+        "env_overrides"]
+    assert runner.spec_differences("garbage", spec) == ["everything (the saved spec is unreadable)"]
+
+
+# ----------------------------------------------------------------------------------------------
+# mcpo sweep
+
+
+def test_command_writes_csv_json_and_figures(mcpo, mcpo_out, tmp_path, capsys, monkeypatch):
+    # The command's runs compile as this module's API runs do, so they are the same programs with the same keys.
+    monkeypatch.setattr(runner, "run", partial(runner.run, fast_compile=True))
+    out = tmp_path / "sweeps" / "tiny"
+    argv = ["sweep", "--env", ENV, "--algo", "mcpo", "--unsafe-rewards", "0,-500,-5000", "--deltas", "0.02,0.05",
+            "--seeds", str(SEEDS), "--iterations", "3", "--num-envs", "32", "--num-steps", "32",
+            "--eval-episodes", str(EVAL), "--chunk", str(CHUNK), "--env-set", "max_steps=16", "--quiet",
+            "--jax-cache", "none", "--out", str(out)]
+    argv += [f"--set={k}={TINY[k]}" for k in ("n_heads", "value_epochs", "value_minibatches", "cg_iters",
+                                              "line_search_steps")]
+    assert cli.main(argv) == 0
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["delta.png", "mcpo", "sweep.csv", "sweep.json", "unsafe_reward.png"]
+    for png in ("delta.png", "unsafe_reward.png"):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # The command's sweep is the API's run: the same spec and the same numbers.
+    for name in ("config.json", "metrics.json", "eval.json"):
+        assert (out / "mcpo" / name).read_text() == (mcpo_out / name).read_text(), name
+    lines = (out / "sweep.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    assert header[:4] == ["algo", "unsafe_reward", "delta", "seed"] and "task_return" in header
+    assert len(lines) == 1 + ROWS
+    data = json.loads((out / "sweep.json").read_text())
+    assert data["invariance"]["mcpo"]["identical"] is True and data["specs"]["mcpo"] == mcpo["spec"]
+    runs = {(r["unsafe_reward"], r["delta"], r["seed"]): r for r in data["runs"]}
+    for i, r in enumerate(GRID["unsafe_reward"]):
+        for j, d in enumerate(GRID["delta"]):
+            assert runs[(r, d, 0)]["task_return"] == pytest.approx(float(mcpo["task"]["return"][i, j, 0]), rel=1e-6)
+    printed = capsys.readouterr().out
+    assert "mcpo: 6 runs on 1 device(s)" in printed and "mcpo unsafe_reward=-5000" in printed
+    # Both algorithms in one table and figure.
+    fake_cpo = dict(mcpo, task={f: v - 1.0 for f, v in mcpo["task"].items()})
+    written = sweep_report.write_outputs(tmp_path / "both", {"cpo": fake_cpo, "mcpo": mcpo}, ENV)
+    assert [p.name for p in written] == ["sweep.csv", "sweep.json", "unsafe_reward.png", "delta.png"]
+    rows = (tmp_path / "both" / "sweep.csv").read_text().splitlines()[1:]
+    assert sorted({r.split(",")[0] for r in rows}) == ["cpo", "mcpo"] and len(rows) == 2 * ROWS
+    assert not [p for p in (tmp_path / "both").iterdir() if p.name.startswith(".")]  # no temp files left
+
+
+# ----------------------------------------------------------------------------------------------
+# Bad input, before anything compiles
+
+
+@pytest.mark.parametrize(
+    "grid,field",
+    [({"unsafe_reward": []}, "unsafe_reward"), ({"num_envs": [8, 16]}, "num_envs"),
+     ({"max_steps": [16]}, "max_steps"), ({"algo": [0]}, "algo"), ({"unsafe_rewards": [0.0]}, "unsafe_rewards"),
+     ({"rho": [0.1, float("nan")]}, "rho"), ({"delta": [float("inf")]}, "delta"), ({"goal": [1.0]}, "goal"),
+     ({"delta": [0.1, 1.5]}, "delta"), ({"rho": [2.0]}, "rho"), ({"unsafe_reward": ["-5"]}, "unsafe_reward"),
+     ({"unsafe_reward": [True]}, "unsafe_reward"), ({"unsafe_reward": -5.0}, "unsafe_reward"),
+     ({"delta": [0.1], "bogus": [1.0]}, "bogus")],
+)
+def test_bad_grids_raise_value_error_naming_the_field_before_compiling(grid, field, monkeypatch):
+    monkeypatch.setattr(jax, "jit", _no_compile)
+    with pytest.raises(ValueError, match=field):
+        run(MCPO, ENV, OVERRIDES, grid=grid, seeds=1, progress=False)
+
+
+def test_bad_counts_devices_and_command_errors(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(jax, "jit", _no_compile)
+    config = Config(algo="cpo", **TINY)
+    n = len(jax.devices())
+    for kwargs, message in ((dict(seeds=0), "seeds must be an integer >= 1"), (dict(seeds=2.0), "seeds"),
+                            (dict(seed0=-1), "seed0"), (dict(eval_episodes=-1), "eval_episodes"),
+                            (dict(chunk=0), "chunk"), (dict(devices=[]), "devices must be a non-empty"),
+                            (dict(devices=n + 1), rf"devices must be an integer in \[1, {n}\]"),
+                            (dict(devices=0), "devices"), (dict(devices=True), "devices"),
+                            (dict(out=tmp_path / "file"), "out must be a directory")):
+        (tmp_path / "file").write_text("x")
+        with pytest.raises(ValueError, match=message):
+            run(config, ENV, OVERRIDES, grid={"delta": [0.1]}, progress=False, **kwargs)
+    with pytest.raises(ValueError, match="config must be an mcpo_jax.config.Config"):
+        run(config.to_dict(), ENV, OVERRIDES)
+    with pytest.raises(ValueError, match="unknown env name"):
+        run(config, "LakeWrld", {})
+    assert runner.validate_grid(config, "Foraging", {}, {"num_to_collect": [5, 6]})[0].dtype is np.int32
+    with pytest.raises(ValueError, match="num_to_collect"):
+        runner.validate_grid(config, "Foraging", {}, {"num_to_collect": [5.5]})
+    assert cli.main(["sweep", "--grid", "num_steps=16,32", "--quick", "--jax-cache", "none"]) == 2
+    assert "num_steps" in capsys.readouterr().err
+    assert cli.main(["sweep", "--env", "LakeWorld", "--jax-cache", "none"]) == 2
+    assert "nothing to sweep" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------------------------
+# Device helpers
+
+
+def test_device_helpers_validate_and_lay_out_rows():
+    assert devices_lib.host_device_flags("--a --xla_force_host_platform_device_count=2 --b", 4) == (
+        "--a --b --xla_force_host_platform_device_count=4")
+    assert devices_lib.host_device_flags("", 3) == "--xla_force_host_platform_device_count=3"
+    with pytest.raises(ValueError, match="host_devices must be an integer >= 1"):
+        devices_lib.use_host_devices(0)
+    jax.devices()  # the backends are running in this process
+    with pytest.raises(ValueError, match="before JAX starts its backends"):
+        devices_lib.use_host_devices(2)
+    available = jax.devices()
+    assert devices_lib.select_devices(None, 3) == tuple(available[: max(d for d in range(1, len(available) + 1)
+                                                                         if 3 % d == 0)])
+    assert devices_lib.select_devices(1, 5) == (available[0],)
+    assert devices_lib.select_devices([available[0]], 5) == (available[0],)
+    with pytest.raises(ValueError, match="distinct"):
+        devices_lib.select_devices([available[0], available[0]], 5)
+    sharding = devices_lib.row_sharding(available[:1])
+    assert devices_lib.padded_rows(6, sharding) == 6
+    x = np.arange(6.0).reshape(3, 2)
+    global_x = devices_lib.shard_rows(x, sharding, padded=5)  # padded with copies of the last row
+    assert global_x.shape == (5, 2) and np.array_equal(np.asarray(global_x)[3:], np.stack([x[-1], x[-1]]))
+    assert np.array_equal(devices_lib.to_host({"x": global_x}, 3)["x"], x)
+
+
+# ----------------------------------------------------------------------------------------------
+# Against the 4-device subprocess (last: this process's runs above overlap with it)
 
 
 def test_mcpo_is_flat_in_the_unsafe_reward_to_the_bit_and_cpo_is_not(mcpo, child):
@@ -145,153 +463,64 @@ def test_mcpo_is_flat_in_the_unsafe_reward_to_the_bit_and_cpo_is_not(mcpo, child
         assert not np.array_equal(m["return"][i], m["return"][0])
         assert _leaves_equal(jax.tree_util.tree_map(lambda x, i=i: x[i], mcpo["params"]),
                              jax.tree_util.tree_map(lambda x: x[0], mcpo["params"]))
-        for f in sw.EVAL_FIELDS:
+        for f in EVAL_FIELDS:
             assert np.array_equal(mcpo["task"][f][i], mcpo["task"][f][0]), f
     # CPO (same grid, in the subprocess): its steps are reward-driven too, and they follow the unsafe reward.
-    assert np.all(child["sharded/metrics/optim_case"] >= 2)
-    cpo_params = _params(child, "sharded")
+    cpo = _child_run(child, "sharded")
+    assert np.all(cpo["metrics"]["optim_case"] >= 2)
     for i in (1, 2):
-        assert any(not np.array_equal(leaf[i], leaf[0]) for leaf in cpo_params), i
-        assert not np.array_equal(child["sharded/task/return"][i], child["sharded/task/return"][0]), i
+        assert any(not np.array_equal(leaf[i], leaf[0]) for leaf in cpo["params"]), i
+        assert not np.array_equal(cpo["task"]["return"][i], cpo["task"]["return"][0]), i
     # The summary that the figure and sweep.json report says the same.
-    inv = sw.invariance(mcpo)
-    assert inv == {"params_identical": True, "identical": True, "differing": []}
-    cpo = {"axes": list(GRID), "grid": GRID, "params": cpo_params,
-           "metrics": {k: child[f"sharded/metrics/{k}"] for k in METRICS},
-           "task": {f: child[f"sharded/task/{f}"] for f in sw.EVAL_FIELDS},
-           "eval": {f: child[f"sharded/eval/{f}"] for f in sw.EVAL_FIELDS}}
-    inv = sw.invariance(cpo)
+    assert sweep_report.invariance(mcpo) == {"params_identical": True, "identical": True, "differing": []}
+    inv = sweep_report.invariance(cpo)
     assert not inv["params_identical"] and not inv["identical"] and "task/return" in inv["differing"]
-    assert sw.invariance(mcpo, "seed") is None
+    assert sweep_report.invariance(mcpo, "seed") is None
 
 
 def test_sharded_equals_single_device_and_separate_runs(child):
-    assert int(child["sharded/num_devices"]) == 4 and int(child["sharded/padded_rows"]) == 8
-    assert int(child["single/num_devices"]) == 1 and int(child["single/padded_rows"]) == 6
+    assert int(child["sharded/num_devices"]) == 4 and int(child["padded"]) == 8
+    assert int(child["single/num_devices"]) == 1
+    assert int(child["sharded/rows"]) == int(child["single/rows"]) == ROWS  # the padding copies are dropped
+    assert int(child["programs"]) == 3  # init, one chunk length, evaluation
     assert int(child["collectives"]) == 0  # the rows are independent: nothing crosses devices
+    sharded, single = _child_run(child, "sharded"), _child_run(child, "single")
     tol = dict(rtol=1e-4, atol=1e-4)
     for name in METRICS:
-        np.testing.assert_allclose(child[f"sharded/metrics/{name}"], child[f"single/metrics/{name}"],
-                                   err_msg=name, **tol)
+        assert sharded["metrics"][name].shape == (3, 2, SEEDS, TINY["num_iterations"])
+        np.testing.assert_allclose(sharded["metrics"][name], single["metrics"][name], err_msg=name, **tol)
     for part in ("task", "eval"):
-        for f in sw.EVAL_FIELDS:
-            np.testing.assert_allclose(child[f"sharded/{part}/{f}"], child[f"single/{part}/{f}"], **tol)
-    for a, b in zip(_params(child, "sharded"), _params(child, "single"), strict=True):
+        for f in EVAL_FIELDS:
+            np.testing.assert_allclose(sharded[part][f], single[part][f], **tol)
+    for a, b in zip(sharded["params"], single["params"], strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
     # Each row equals a separate run of its point (so the grid order and the padding are right) ...
     for i in range(3):
         for j in range(2):
             for s in range(SEEDS):
                 for name in METRICS:
-                    np.testing.assert_allclose(child[f"sharded/metrics/{name}"][i, j, s],
+                    np.testing.assert_allclose(sharded["metrics"][name][i, j, s],
                                                child[f"separate/{i}/{j}/{s}/metrics/{name}"],
                                                err_msg=f"{i} {j} {name}", **tol)
-                for k, leaf in enumerate(_params(child, "sharded")):
+                for k, leaf in enumerate(sharded["params"]):
                     np.testing.assert_allclose(leaf[i, j, s], child[f"separate/{i}/{j}/{s}/params/{k}"],
                                                rtol=1e-4, atol=1e-5)
     # ... and the points really differ (the comparison above is not between copies of one run).
-    ret = child["sharded/metrics/return"]
+    ret = sharded["metrics"]["return"]
     assert not np.allclose(ret[0], ret[2])
 
 
-def test_resume_after_an_interruption_is_bit_identical(mcpo, tmp_path, monkeypatch):
-    out = tmp_path / "run"
-    real_save = checkpoint.save
-    calls = []
-
-    def save_then_stop(path, tree, meta):
-        real_save(path, tree, meta)
-        if "done" not in meta:  # params.npz
-            return
-        calls.append(meta["done"])
-        if meta["done"] == 1:
-            raise KeyboardInterrupt  # killed after the first chunk's checkpoint
-
-    monkeypatch.setattr(checkpoint, "save", save_then_stop)
-    config = Config(algo="mcpo", **TINY)
-    with pytest.raises(KeyboardInterrupt):
-        sw.sweep(config, ENV, OVERRIDES, GRID, SEEDS, out=out, chunk=CHUNK, eval_episodes=EVAL)
-    assert checkpoint.read_meta(out / "checkpoint.npz")["done"] == 1
-    res = sw.sweep(config, ENV, OVERRIDES, GRID, SEEDS, out=out, chunk=CHUNK, eval_episodes=EVAL)
-    assert calls == [1, 2, 3]  # resumed at iteration 1
-    assert _leaves_equal(res["metrics"], mcpo["metrics"])
-    assert _leaves_equal(res["params"], mcpo["params"])
-    assert _leaves_equal((res["task"], res["eval"]), (mcpo["task"], mcpo["eval"]))
-    assert sorted(p.name for p in out.iterdir()) == ["checkpoint.npz", "params.npz", "sweep.json"]
-    data = json.loads((out / "sweep.json").read_text())
-    assert data["grid"] == GRID and data["shape"] == [3, 2]
-    np.testing.assert_array_equal(np.asarray(data["task"]["return"], np.float32), res["task"]["return"])
-    # Another sweep in the same folder is refused before anything compiles.
+def test_resume_on_the_same_device_count_and_refused_on_another(child, monkeypatch):
+    """Started again on the same 4 devices, a finished run trains nothing (``env_steps`` 0) and returns the same
+    result; on another device count it is refused."""
+    sharded, again = _child_run(child, "sharded"), _child_run(child, "again")
+    assert _results_equal(again, sharded)
+    assert int(child["sharded/timing/env_steps"]) == 3 * STEPS_PER_ITERATION
+    assert int(child["again/timing/resumed_from"]) == 3 and int(child["again/timing/env_steps"]) == 0
+    folder = child["folder"]
+    assert json.loads((folder / "config.json").read_text())["devices"] == 4
+    # The same run on this process's one device: another batch per device, another run.
     monkeypatch.setattr(jax, "jit", _no_compile)
-    with pytest.raises(ValueError, match="different sweep"):
-        sw.sweep(config, ENV, OVERRIDES, dict(GRID, delta=[0.03, 0.05]), SEEDS, out=out, chunk=CHUNK,
-                 eval_episodes=EVAL)
-
-
-def test_command_writes_csv_json_and_figures(mcpo, tmp_path, capsys):
-    out = tmp_path / "sweeps" / "tiny"
-    argv = ["sweep", "--env", ENV, "--algo", "mcpo", "--unsafe-rewards", "0,-500,-5000", "--deltas", "0.02,0.05",
-            "--seeds", str(SEEDS), "--iterations", "3", "--num-envs", "32", "--num-steps", "32",
-            "--eval-episodes", str(EVAL), "--chunk", str(CHUNK), "--env-set", "max_steps=16", "--quiet",
-            "--out", str(out)]
-    argv += [f"--set={k}={TINY[k]}" for k in ("n_heads", "value_epochs", "value_minibatches", "cg_iters",
-                                              "line_search_steps")]
-    assert cli.main(argv) == 0
-    names = sorted(p.name for p in out.iterdir())
-    assert names == ["delta.png", "mcpo", "sweep.csv", "sweep.json", "unsafe_reward.png"]
-    for png in ("delta.png", "unsafe_reward.png"):
-        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    lines = (out / "sweep.csv").read_text().splitlines()
-    header = lines[0].split(",")
-    assert header[:4] == ["algo", "unsafe_reward", "delta", "seed"] and "task_return" in header
-    assert len(lines) == 1 + 6 * SEEDS
-    # The command's sweep is the API's sweep (same programs, same keys): the files hold its numbers.
-    data = json.loads((out / "sweep.json").read_text())
-    runs = {(r["unsafe_reward"], r["delta"], r["seed"]): r for r in data["runs"]}
-    for i, r in enumerate(GRID["unsafe_reward"]):
-        for j, d in enumerate(GRID["delta"]):
-            assert runs[(r, d, 0)]["task_return"] == pytest.approx(
-                float(mcpo["task"]["return"][i, j, 0]), rel=1e-6)
-    assert "mcpo unsafe_reward=-5000" in capsys.readouterr().out
-    # Both algorithms in one table and figure.
-    fake_cpo = dict(mcpo, task={f: v - 1.0 for f, v in mcpo["task"].items()})
-    written = sw.write_outputs(tmp_path / "both", {"cpo": fake_cpo, "mcpo": mcpo}, ENV)
-    assert [p.name for p in written] == ["sweep.csv", "sweep.json", "unsafe_reward.png", "delta.png"]
-    rows = (tmp_path / "both" / "sweep.csv").read_text().splitlines()[1:]
-    assert sorted({r.split(",")[0] for r in rows}) == ["cpo", "mcpo"] and len(rows) == 12
-    assert not [p for p in (tmp_path / "both").iterdir() if p.name.startswith(".")]  # no temp files left
-
-
-def _no_compile(*args, **kwargs):
-    raise AssertionError("compiled before the spec was checked")
-
-
-@pytest.mark.parametrize(
-    "grid,field",
-    [({"unsafe_reward": []}, "unsafe_reward"), ({"num_envs": [8, 16]}, "num_envs"),
-     ({"max_steps": [16]}, "max_steps"), ({"algo": [0]}, "algo"), ({"unsafe_rewards": [0.0]}, "unsafe_rewards"),
-     ({"rho": [0.1, float("nan")]}, "rho"), ({"delta": [float("inf")]}, "delta"), ({"goal": [1.0]}, "goal"),
-     ({"delta": [0.1, 1.5]}, "delta"), ({"rho": [2.0]}, "rho"), ({"unsafe_reward": ["-5"]}, "unsafe_reward"),
-     ({"unsafe_reward": [True]}, "unsafe_reward"), ({"unsafe_reward": -5.0}, "unsafe_reward"),
-     ({"delta": [0.1], "bogus": [1.0]}, "bogus")],
-)
-def test_bad_specs_raise_value_error_naming_the_field_before_compiling(grid, field, monkeypatch):
-    monkeypatch.setattr(jax, "jit", _no_compile)
-    with pytest.raises(ValueError, match=field):
-        sw.sweep(Config(algo="mcpo", **TINY), ENV, OVERRIDES, grid, seeds=1)
-
-
-def test_bad_counts_and_command_errors(monkeypatch, capsys):
-    monkeypatch.setattr(jax, "jit", _no_compile)
-    config = Config(algo="cpo", **TINY)
-    for kwargs, field in ((dict(seeds=0), "seeds"), (dict(seeds=2.0), "seeds"), (dict(eval_episodes=0), "eval"),
-                          (dict(chunk=0), "chunk"), (dict(devices=[]), "devices")):
-        with pytest.raises(ValueError, match=field):
-            sw.sweep(config, ENV, OVERRIDES, {"delta": [0.1]}, **kwargs)
-    assert sw.validate_grid(config, "Foraging", {}, {"num_to_collect": [5, 6]})[0].dtype is np.int32
-    with pytest.raises(ValueError, match="num_to_collect"):
-        sw.validate_grid(config, "Foraging", {}, {"num_to_collect": [5.5]})
-    assert cli.main(["sweep", "--grid", "num_steps=16,32", "--quick"]) == 2
-    assert "num_steps" in capsys.readouterr().err
-    assert cli.main(["sweep", "--env", "LakeWorld"]) == 2  # nothing to sweep
-    assert "nothing to sweep" in capsys.readouterr().err
+    with pytest.raises(ValueError, match=r"belongs to a different run \(devices differ\)"):
+        run(Config(algo="cpo", **TINY), ENV, OVERRIDES, grid=GRID, seeds=SEEDS, eval_episodes=EVAL, chunk=CHUNK,
+            out=folder, progress=False)
