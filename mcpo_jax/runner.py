@@ -14,7 +14,7 @@ Decisions.
   their swept values. This makes MCPO's invariance to the unsafe reward exact (every metric but
   ``return`` and every parameter bit-identical across unsafe rewards) and each row equal to a separate
   ``make_train(...)(key, hp, env_params)`` of that point up to float rounding (bit for bit when the vmapped
-  batch per device has the same number of rows: XLA's kernels for another batch size may round differently).
+  batch per device has the same number of rows: XLA's code for another batch size may round differently).
 * A swept Config field is set to its first grid value in the stored config and a swept env field is dropped
   from the stored env overrides (the grid sets it per point), so equal runs have equal specs.
 * Static env options (``max_steps``, ``random_start``) and static Config fields (``num_envs``, ``algo``)
