@@ -128,16 +128,15 @@ import tempfile
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.extend import core as jcore
 
 import envs_jax
 from mcpo_jax import devices as devices_lib
-from mcpo_jax import trust_region
+from mcpo_jax import flops, trust_region
 from mcpo_jax import update as upd
 from mcpo_jax.checkpoint import atomic_write_text
 from mcpo_jax.config import ALGOS, Config
@@ -258,144 +257,6 @@ def _steady(fn: Callable[[], Any], repeats: int) -> tuple[float, float]:
 
 def _log(msg: str) -> None:
     print(f"[bench] {msg}", file=sys.stderr, flush=True)
-
-
-# ----------------------------------------------------------------------------------------------
-# FLOP counts: XLA's cost analysis, corrected for loop trip counts
-
-
-class Cost(NamedTuple):
-    flops: float
-    transcendentals: float
-
-    def __add__(self, other: Any) -> Cost:  # type: ignore[override]
-        return Cost(self.flops + other.flops, self.transcendentals + other.transcendentals)
-
-    def __sub__(self, other: Any) -> Cost:
-        return Cost(self.flops - other.flops, self.transcendentals - other.transcendentals)
-
-    def scale(self, factor: float) -> Cost:
-        return Cost(self.flops * factor, self.transcendentals * factor)
-
-
-ZERO = Cost(0.0, 0.0)
-#: XLA's counts of loop bodies and branches compiled alone, by jaxpr text (:func:`jaxpr_xla_cost`).
-_BODY_COSTS: dict[str, Cost] = {}
-
-
-def xla_cost(compiled: Any) -> Cost:
-    """FLOPs and transcendentals of ``compiled`` (``jax.stages.Compiled``) as XLA's cost analysis counts them
-    (loop bodies once). ``cost_analysis()`` is a dict, or a list of dicts (one per program) in some jax
-    versions; the entries are summed."""
-    analysis = compiled.cost_analysis()
-    entries = [analysis] if isinstance(analysis, dict) else list(analysis or [])
-    flops = sum(float(e.get("flops", 0.0)) for e in entries if e)
-    trans = sum(float(e.get("transcendentals", 0.0)) for e in entries if e)
-    return Cost(max(flops, 0.0), max(trans, 0.0))
-
-
-def _closed(jaxpr: Any) -> Any:
-    return jaxpr if isinstance(jaxpr, jcore.ClosedJaxpr) else jcore.ClosedJaxpr(jaxpr, [])
-
-
-def jaxpr_xla_cost(closed: Any, cache: dict[str, Cost] | None = None) -> Cost:
-    """XLA's count (loop bodies once) of a closed jaxpr compiled on its own. ``cache`` (default: this
-    module's, for the whole process) is keyed by the jaxpr's text (equations and shapes; constants' values do
-    not change the count) and the compiler options, so equal bodies, e.g. of the two CG solves or of two
-    traces of one function, compile once."""
-    closed = _closed(closed)
-    cache = _BODY_COSTS if cache is None else cache
-    key = f"{COMPILER_OPTIONS!r}\n{closed}"
-    if key not in cache:
-        args = [jax.ShapeDtypeStruct(v.aval.shape, v.aval.dtype, weak_type=getattr(v.aval, "weak_type", False))
-                for v in closed.jaxpr.invars]
-        cache[key] = xla_cost(jax.jit(jcore.jaxpr_as_fun(closed)).lower(*args).compile(COMPILER_OPTIONS))
-    return cache[key]
-
-
-def counted_trips(length: int, unroll: Any) -> int:
-    """How many times XLA's cost analysis counts the body of a scan of ``length`` trips unrolled ``unroll``
-    times: the lowered loop body holds ``unroll`` copies and a remainder of ``length mod unroll`` more."""
-    length = int(length)
-    u = length if unroll is True else max(1, int(unroll or 1))
-    return length if u >= length else u + length % u
-
-
-def _sub_jaxprs(value: Any) -> list[Any]:
-    if isinstance(value, (jcore.ClosedJaxpr, jcore.Jaxpr)):
-        return [value]
-    if isinstance(value, (tuple, list)):
-        return [j for v in value for j in _sub_jaxprs(v)]
-    return []
-
-
-def loop_correction(jaxpr: Any, conds: str = "max", cache: dict[str, Cost] | None = None,
-                    notes: list[str] | None = None) -> Cost:
-    """``T - X`` for ``jaxpr``: what executing its loops ``trip count`` times (and its conds by ``conds``:
-    ``"max"`` every costliest branch, ``"min"`` every cheapest) adds to XLA's count ``X``. See the module
-    docstring. ``notes`` collects one line per loop or cond found."""
-    if conds not in ("max", "min"):
-        raise ValueError(f"conds must be 'max' or 'min', got {conds!r}")
-    cache = _BODY_COSTS if cache is None else cache
-    notes = [] if notes is None else notes
-    inner = jaxpr.jaxpr if isinstance(jaxpr, jcore.ClosedJaxpr) else jaxpr
-    extra = ZERO
-    for eqn in inner.eqns:
-        name = eqn.primitive.name
-        if name == "scan":
-            body = eqn.params["jaxpr"]
-            length = int(eqn.params["length"])
-            counted = counted_trips(length, eqn.params.get("unroll", 1))
-            x_body = jaxpr_xla_cost(body, cache)
-            e_body = loop_correction(body, conds, cache, notes)
-            notes.append(f"scan x{length}")
-            extra = extra + x_body.scale(length - counted) + e_body.scale(length)
-        elif name == "cond":
-            branches = eqn.params["branches"]
-            xs = [jaxpr_xla_cost(b, cache) for b in branches]
-            ts = [x + loop_correction(b, conds, cache, notes) for x, b in zip(xs, branches, strict=True)]
-            pick = max if conds == "max" else min
-            chosen = pick(ts, key=lambda c: c.flops)
-            counted = max(xs, key=lambda c: c.flops)
-            notes.append(f"cond ({conds})")
-            extra = extra + chosen - counted
-        elif name == "while":
-            notes.append("while (trip count unknown: counted once)")
-            extra = extra + loop_correction(eqn.params["body_jaxpr"], conds, cache, notes)
-        else:
-            for value in eqn.params.values():
-                for sub in _sub_jaxprs(value):
-                    extra = extra + loop_correction(sub, conds, cache, notes)
-    return extra
-
-
-def corrected_cost(fn: Callable[..., Any], *args: Any, conds: str = "max", compiled: Any = None,
-                   traced: Any = None, cache: dict[str, Cost] | None = None) -> dict[str, Any]:
-    """FLOPs and transcendentals of ``jax.jit(fn)(*args)`` with every loop counted at its trip count.
-
-    Returns ``flops``, ``transcendentals`` (corrected), ``xla_flops``, ``xla_transcendentals`` (XLA's count
-    of the whole program, loop bodies once), ``loops`` (the loops and conds found, e.g. ``"scan x100"``) and
-    ``uncorrected`` (``while`` loops of unknown trip count). ``traced`` (``jax.jit(fn).trace(*args)``) and
-    ``compiled`` (its compiled program), if at hand, are used instead of tracing and compiling again;
-    ``cache``: body counts already known (:func:`jaxpr_xla_cost`)."""
-    if traced is None:
-        traced = jax.jit(fn).trace(*args)
-    if compiled is None:
-        compiled = traced.lower().compile(COMPILER_OPTIONS)
-    base = xla_cost(compiled)
-    notes: list[str] = []
-    extra = loop_correction(traced.jaxpr, conds, cache, notes)
-    total = base + extra
-    return {"flops": total.flops, "transcendentals": total.transcendentals, "xla_flops": base.flops,
-            "xla_transcendentals": base.transcendentals, "loops": _summarise(notes),
-            "uncorrected": sum(n.startswith("while") for n in notes)}
-
-
-def _summarise(notes: Sequence[str]) -> list[str]:
-    counts: dict[str, int] = {}
-    for n in notes:
-        counts[n] = counts.get(n, 0) + 1
-    return [n if k == 1 else f"{k} x {n}" for n, k in counts.items()]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -583,7 +444,7 @@ def phase_functions(static: upd.Static, hp: Any, env_params: Any) -> dict[str, C
 
 
 def bench_phases(static: upd.Static, hp: Any, env_params: Any, state: upd.TrainState, repeats: int,
-                 peak_gflops: float | None, cache: dict[str, Cost] | None = None) -> list[dict[str, Any]]:
+                 peak_gflops: float | None, cache: dict[str, flops.Cost] | None = None) -> list[dict[str, Any]]:
     """Time and count each phase of one update (module docstring), vmapped over the seeds of ``state``, one
     row per phase (:data:`PHASES`). ``cache``: loop-body counts shared with other calls
     (:func:`jaxpr_xla_cost`)."""
@@ -600,7 +461,8 @@ def bench_phases(static: upd.Static, hp: Any, env_params: Any, state: upd.TrainS
         compile_s = time.perf_counter() - t0
         out = jax.block_until_ready(compiled(*args))
         _, s = _steady(lambda: compiled(*args), repeats)
-        cost = corrected_cost(fn, *args, conds=conds, compiled=compiled, traced=traced, cache=cache)
+        cost = flops.corrected_cost(fn, *args, conds=conds, compiled=compiled, traced=traced, cache=cache,
+                                    options=COMPILER_OPTIONS)
         programs[name] = (traced, compiled)
         rows.append({"phase": name, "compile_s": compile_s, "s": s, **cost})
         return out
@@ -619,7 +481,8 @@ def bench_phases(static: upd.Static, hp: Any, env_params: Any, state: upd.TrainS
     # The line search: interpolate between no optional stage and all of them by the candidates evaluated.
     ls = rows[PHASES.index("line_search")]
     traced, compiled = programs["line_search"]
-    low = corrected_cost(fns["line_search"], conds="min", compiled=compiled, traced=traced, cache=cache)
+    low = flops.corrected_cost(fns["line_search"], conds="min", compiled=compiled, traced=traced, cache=cache,
+                              options=COMPILER_OPTIONS)
     steps = config.line_search_steps
     first = min(trust_region.FIRST_STAGE, steps)
     cand = line_search_evaluations(info["step_frac"], info["accepted"], steps)
@@ -669,7 +532,7 @@ def bench_train(algo: str, env_name: str, seeds: int, *, num_envs: int = 500, nu
     }
     if phases and len(devs) == 1:
         rows = bench_phases(static, hp, env_params, state, repeats, peak_gflops)
-        total = sum((Cost(r["flops"], r["transcendentals"]) for r in rows), ZERO)
+        total = sum((flops.Cost(r["flops"], r["transcendentals"]) for r in rows), flops.ZERO)
         row.update(phases=rows, phases_s=sum(r["s"] for r in rows), update_flops=total.flops,
                    update_transcendentals=total.transcendentals, update_gflops=total.flops / iter_s / 1e9,
                    update_peak_share=total.flops / iter_s / 1e9 / peak_gflops if peak_gflops else None,

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import envs_jax
-from mcpo_jax import bench
+from mcpo_jax import bench, flops
 from mcpo_jax import update as upd
 from mcpo_jax.batched_cond import run_if
 from mcpo_jax.config import Config
@@ -97,7 +97,7 @@ def test_scan_flops_are_trip_count_times_one_body() -> None:
         def f(x, w, length=length):
             return jax.lax.scan(lambda c, _: (c @ w, None), x, None, length=length)[0]
 
-        cost = bench.corrected_cost(f, x, w)
+        cost = flops.corrected_cost(f, x, w)
         assert cost["xla_flops"] == pytest.approx(by_hand, rel=1e-3)  # XLA: the body once, whatever the length
         assert cost["flops"] == pytest.approx(by_hand * length, rel=1e-3)
         assert cost["loops"] == [f"scan x{length}"] and cost["uncorrected"] == 0
@@ -113,22 +113,22 @@ def test_nested_unrolled_vmapped_and_fori_loops_are_counted_at_their_trip_counts
         inner = lambda c: jax.lax.scan(lambda d, _: (d @ w, None), c, None, length=5)[0]
         return jax.lax.scan(lambda c, _: (inner(c), None), x, None, length=4)[0]
 
-    assert bench.corrected_cost(nested, x, w)["flops"] == pytest.approx(20 * one, rel=1e-3)
+    assert flops.corrected_cost(nested, x, w)["flops"] == pytest.approx(20 * one, rel=1e-3)
     xs = jnp.ones((3, m, k))
-    assert bench.corrected_cost(jax.vmap(nested, (0, None)), xs, w)["flops"] == pytest.approx(60 * one, rel=1e-3)
+    assert flops.corrected_cost(jax.vmap(nested, (0, None)), xs, w)["flops"] == pytest.approx(60 * one, rel=1e-3)
     for unroll in (2, 3, True):  # XLA counts the unrolled copies; the correction must not count them twice
         def unrolled(x, w, unroll=unroll):
             return jax.lax.scan(lambda c, _: (c @ w, None), x, None, length=10, unroll=unroll)[0]
 
-        assert bench.corrected_cost(unrolled, x, w)["flops"] == pytest.approx(10 * one, rel=1e-3)
+        assert flops.corrected_cost(unrolled, x, w)["flops"] == pytest.approx(10 * one, rel=1e-3)
     fori = lambda x, w: jax.lax.fori_loop(0, 7, lambda i, c: c @ w, x)
-    assert bench.corrected_cost(fori, x, w)["flops"] == pytest.approx(7 * one, rel=1e-3)
+    assert flops.corrected_cost(fori, x, w)["flops"] == pytest.approx(7 * one, rel=1e-3)
 
 
 def test_transcendentals_are_corrected_too() -> None:
     x = jnp.ones((100, 50))
     f = lambda x: jax.lax.scan(lambda c, _: (jnp.tanh(c), None), x, None, length=30)[0]
-    cost = bench.corrected_cost(f, x)
+    cost = flops.corrected_cost(f, x)
     assert cost["xla_transcendentals"] == pytest.approx(5000)
     assert cost["transcendentals"] == pytest.approx(30 * 5000)
 
@@ -142,14 +142,14 @@ def test_cond_branches_are_counted_as_asked() -> None:
         return run_if(p, lambda a: jax.lax.scan(lambda d, _: (d @ w, None), a, None, length=6)[0], x)
 
     args = (jnp.array([True, False]), jnp.ones((2, m, m)))
-    assert bench.corrected_cost(jax.vmap(g), *args)["flops"] == pytest.approx(12 * one, rel=0.01)
-    assert bench.corrected_cost(jax.vmap(g), *args, conds="min")["flops"] < 0.1 * one  # the selects only
+    assert flops.corrected_cost(jax.vmap(g), *args)["flops"] == pytest.approx(12 * one, rel=0.01)
+    assert flops.corrected_cost(jax.vmap(g), *args, conds="min")["flops"] < 0.1 * one  # the selects only
 
 
 def test_while_loops_of_unknown_length_are_reported() -> None:
     x = jnp.ones((8, 8))
     f = lambda x: jax.lax.while_loop(lambda c: c[0, 0] < 100.0, lambda c: c @ c + 1.0, x)
-    cost = bench.corrected_cost(f, x)
+    cost = flops.corrected_cost(f, x)
     assert cost["uncorrected"] == 1 and cost["flops"] == cost["xla_flops"]
 
 
@@ -161,9 +161,9 @@ def test_cost_analysis_as_list_or_dict() -> None:
         def cost_analysis(self):
             return self.value
 
-    assert bench.xla_cost(Fake({"flops": 3.0, "transcendentals": 1.0})) == (3.0, 1.0)
-    assert bench.xla_cost(Fake([{"flops": 3.0}, {"flops": 2.0, "transcendentals": 4.0}])) == (5.0, 4.0)
-    assert bench.xla_cost(Fake(None)) == (0.0, 0.0)
+    assert flops.xla_cost(Fake({"flops": 3.0, "transcendentals": 1.0})) == (3.0, 1.0)
+    assert flops.xla_cost(Fake([{"flops": 3.0}, {"flops": 2.0, "transcendentals": 4.0}])) == (5.0, 4.0)
+    assert flops.xla_cost(Fake(None)) == (0.0, 0.0)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -282,7 +282,8 @@ def test_phases_add_up_to_the_fused_update(tiny_train) -> None:
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(bench, "COMPILER_OPTIONS", FAST)
         state = jax.jit(jax.vmap(lambda k: bench._strong(upd.init(static, k, hp, ep))))(seed_keys(2))
-        fused = bench.corrected_cost(jax.vmap(lambda s: upd.update(static, hp, ep, s)), state, conds="min")
+        fused = flops.corrected_cost(jax.vmap(lambda s: upd.update(static, hp, ep, s)), state, conds="min",
+                                     options=FAST)
     phases_min = sum(p["flops_min"] if p["phase"] == "line_search" else p["flops"] for p in row["phases"])
     assert fused["flops"] == pytest.approx(phases_min, rel=0.05)
     assert fused["xla_flops"] < 0.5 * fused["flops"]
