@@ -140,7 +140,7 @@ def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, forc
         if prev.get("settings") == rec:
             if all((exp_dir / f).exists() for f in prev.get("files", [])):
                 log(f"{exp.name}: already done with these settings ({exp_dir / 'result.json'}), not run again")
-                return prev
+                return dict(prev, reused=True)
         elif not force:
             raise ValueError(f"{exp_dir} holds results of other settings or of an older version; "
                              f"use another --out, or --force to replace them")
@@ -219,7 +219,8 @@ def reproduce(names: list[str], settings: Settings, out: str | Path, *, force: b
         log(f"[{i + 1}/{len(names)}] {exp.title}")
         result = run_experiment(exp, settings, out, force=force, progress=progress, log=log)
         write_summary(out)
-        log(f"{name}: done in {result['timing']['wall_s']:.1f}s -> {out / name}")
+        if not result.get("reused"):
+            log(f"{name}: done in {result['timing']['wall_s']:.1f}s -> {out / name}")
     path = write_summary(out)
     print(f"{len(names)} experiment(s) in {time.time() - t0:.1f}s; summary: {path}")
     return 0
