@@ -406,11 +406,6 @@ def line_search_evaluations(step_frac: Any, accepted: Any, num_steps: int, group
     return float(neediest.mean())
 
 
-def _strong(tree: Any) -> Any:
-    """Weakly typed leaves made strong (values unchanged), so the state's types do not depend on its origin."""
-    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=jnp.result_type(x)), tree)
-
-
 def phase_functions(static: upd.Static, hp: Any, env_params: Any) -> dict[str, Callable[..., Any]]:
     """The phases of one update (``update.update``), one seed each, as ``mcpo_jax.update``'s functions."""
 
@@ -509,7 +504,7 @@ def bench_train(algo: str, env_name: str, seeds: int, *, num_envs: int = 500, nu
     devs = devices_lib.select_devices(devices, seeds)
     sharding = devices_lib.row_sharding(devs)
     keys = devices_lib.shard_rows(np.asarray(seed_keys(seeds)), sharding, seeds)
-    state = devices_lib.jit_per_device(lambda k: _strong(upd.init(static, k, hp, env_params)), sharding)(keys)
+    state = devices_lib.jit_per_device(lambda k: upd.init(static, k, hp, env_params), sharding)(keys)
     chunk = devices_lib.jit_per_device(lambda s: upd.run_updates(static, hp, env_params, s, iterations), sharding)
     t0 = time.perf_counter()
     compiled = chunk.lower(state).compile(COMPILER_OPTIONS)

@@ -306,12 +306,6 @@ class Progress:
 # The run
 
 
-def _strong(tree: Any) -> Any:
-    """``tree`` with every weakly typed leaf made strongly typed (values unchanged), so a fresh state and one
-    loaded from a checkpoint run the same compiled program."""
-    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=jnp.result_type(x)), tree)
-
-
 def run(config: Config, env_name: str, env_overrides: Mapping[str, Any] | None = None, *,
         grid: Mapping[str, Sequence[float]] | None = None, seeds: int = 10, seed0: int = 0,
         out: str | Path | None = None, chunk: int = 10, devices: int | Sequence[jax.Device] | None = None,
@@ -364,7 +358,7 @@ def run(config: Config, env_name: str, env_overrides: Mapping[str, Any] | None =
 
     def init_row(key: Array, values: dict[str, Array]) -> Any:
         hp, ep = point(values)
-        return _strong(init(static, key, hp, ep))
+        return init(static, key, hp, ep)
 
     def run_row(state: Any, values: dict[str, Array], k: int) -> Any:
         return run_updates(static, *point(values), state, k)

@@ -150,12 +150,13 @@ def make_static(config: Config, env: Any, env_params: Any) -> Static:
 
 
 def init(static: Static, key: Array, hp: HyperParams, env_params: Any) -> TrainState:
-    """Fresh networks (the policy's log-std at ``hp.init_log_std``), Adam states and reset envs."""
+    """Fresh networks (the policy's log-std at ``hp.init_log_std``), Adam states and reset envs. Every leaf is
+    strongly typed, so a fresh state and one loaded from a checkpoint run the same compiled program."""
     k_net, k_env, k_run = jax.random.split(key, 3)
     nets = make_networks(static.config.hidden, static.act_dim, static.value_outputs, hp.init_log_std)
     params = init_params(nets, k_net, static.obs_dim)
     k_out = static.value_outputs
-    return TrainState(
+    state = TrainState(
         params=params,
         value_norm=OutputNorm(jnp.zeros((k_out,)), jnp.ones((k_out,))),
         value_opt=static.opt.init(params["value"]),
@@ -166,6 +167,7 @@ def init(static: Static, key: Array, hp: HyperParams, env_params: Any) -> TrainS
         length_estimate=jnp.asarray(float(static.config.num_steps)),
         iteration=jnp.zeros((), jnp.int32),
     )
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=jnp.result_type(x)), state)
 
 
 def policy(static: Static, policy_params: Any, obs: Array) -> tuple[Array, Array]:

@@ -281,7 +281,7 @@ def test_phases_add_up_to_the_fused_update(tiny_train) -> None:
     hp = config.hyperparams()
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(bench, "COMPILER_OPTIONS", FAST)
-        state = jax.jit(jax.vmap(lambda k: bench._strong(upd.init(static, k, hp, ep))))(seed_keys(2))
+        state = jax.jit(jax.vmap(lambda k: upd.init(static, k, hp, ep)))(seed_keys(2))
         fused = flops.corrected_cost(jax.vmap(lambda s: upd.update(static, hp, ep, s)), state, conds="min",
                                      options=FAST)
     phases_min = sum(p["flops_min"] if p["phase"] == "line_search" else p["flops"] for p in row["phases"])
