@@ -391,17 +391,19 @@ def run(config: Config, env_name: str, env_overrides: Mapping[str, Any] | None =
         return exe
 
     t_start = time.perf_counter()
-    state = compiled(init_row, keys, row_values)(keys, row_values)
     metrics = {k: np.zeros((rows, 0), np.float32) for k in METRICS}
     done = 0
-    if resume:
+    if resume:  # the state's shapes come from a trace of init; nothing is computed to be thrown away
         meta = checkpoint.read_meta(out / "checkpoint.npz")
-        template = (devices_lib.to_host(state, rows),
+        shapes = jax.eval_shape(jax.vmap(init_row), keys, row_values)
+        template = (jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct((rows,) + a.shape[1:], a.dtype), shapes),
                     {k: np.zeros((rows, int(meta["done"])), np.float32) for k in METRICS})
         (host_state, metrics), meta = checkpoint.load(out / "checkpoint.npz", template)
         metrics = {k: np.asarray(v) for k, v in metrics.items()}
         state = jax.tree_util.tree_map(put, host_state)
         done = int(meta["done"])
+    else:
+        state = compiled(init_row, keys, row_values)(keys, row_values)
     resumed_from = done
     writer = jax.process_index() == 0
     total = config.num_iterations
