@@ -2,7 +2,8 @@
 
 The public API: ``Config`` and ``HyperParams`` (configuration), ``make_train`` (``train(key) -> (state,
 metrics)``, jit and vmap it), ``run`` (seeds x a grid of traceable fields, chunked, checkpointed, resumable,
-sharded over devices) and ``METRICS``. Evaluation is ``mcpo_jax.evaluate.evaluate``.
+sharded over devices), ``METRICS`` and ``load_run`` (a run folder's config, env, metrics and parameters, as a
+``Run``). Evaluation is ``mcpo_jax.evaluate.evaluate``.
 
 The names are loaded on first use (PEP 562), so that ``import mcpo_jax.cli`` does not start JAX's backends
 before the command line has set the host device count.
@@ -14,7 +15,8 @@ import importlib
 from typing import Any
 
 _EXPORTS = {"Config": "mcpo_jax.config", "HyperParams": "mcpo_jax.config", "run": "mcpo_jax.runner",
-            "make_train": "mcpo_jax.update", "METRICS": "mcpo_jax.update"}
+            "make_train": "mcpo_jax.update", "METRICS": "mcpo_jax.update", "load_run": "mcpo_jax.runs",
+            "Run": "mcpo_jax.runs"}
 __all__ = sorted(_EXPORTS)
 __version__ = "0.2.0"
 

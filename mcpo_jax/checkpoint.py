@@ -1,9 +1,11 @@
 """Checkpoints: a pytree's leaves plus JSON metadata in one ``.npz`` file, written atomically.
 
-The file holds ``__meta__`` (JSON: format version, the run's config, progress) and ``leaf_00000`` ...
-(NumPy arrays, no pickles). ``load`` restores into the structure of a template pytree and checks the
-format version, the number of leaves and every leaf's shape and dtype, so a truncated, corrupted or
-foreign file raises ``CheckpointError`` with the reason instead of giving a wrong result.
+The file holds ``__meta__`` (JSON: format version, the run's config, progress) and one NumPy array per leaf
+(no pickles), named by the leaf's pytree path (:func:`leaf_names`: ``state/params/policy/...``), so the file
+reads without this package (``np.load(path)["state/params/policy/params/Dense_0/kernel"]``). ``load`` restores
+into the structure of a template pytree and checks the format version, the names of the arrays and every
+leaf's shape and dtype, so a truncated, corrupted or foreign file raises ``CheckpointError`` with the reason
+instead of giving a wrong result.
 Writing goes to a temporary file in the same folder, is fsynced, then renamed over the target, so a
 kill at any moment leaves either the old or the new checkpoint, never a partial one.
 """
@@ -21,7 +23,9 @@ from typing import Any
 import jax
 import numpy as np
 
-FORMAT_VERSION = 1
+#: Version 2: arrays named by pytree path (version 1 named them ``leaf_00000``, ... in flattening order).
+FORMAT_VERSION = 2
+META = "__meta__"
 
 
 class CheckpointError(ValueError):
@@ -72,13 +76,37 @@ def atomic_write_text(path: str | Path, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
+def _key_name(key: Any) -> str:
+    for attr in ("key", "name", "idx"):  # DictKey, GetAttrKey, SequenceKey / FlattenedIndexKey
+        if hasattr(key, attr):
+            return str(getattr(key, attr))
+    return str(key)
+
+
+def leaf_names(tree: Any) -> list[str]:
+    """The array names of ``tree``'s leaves in flattening order: the pytree path with ``/`` between its keys
+    (dict keys, attribute names, sequence indices), e.g. ``state/params/policy/params/Dense_0/kernel``.
+    A tree whose paths give the same name twice, or the reserved name ``__meta__``, raises ``ValueError``."""
+    paths = jax.tree_util.tree_flatten_with_path(tree)[0]
+    names = ["/".join(_key_name(k) for k in path) or "leaf" for path, _ in paths]
+    seen: set[str] = set()
+    for name, (path, _) in zip(names, paths, strict=True):
+        if name in seen or name == META:
+            raise ValueError(f"the leaf at {jax.tree_util.keystr(path)} gives the array name {name!r}, which is "
+                             f"{'reserved' if name == META else 'taken by another leaf'}")
+        seen.add(name)
+    return names
+
+
 def save(path: str | Path, tree: Any, meta: dict[str, Any]) -> None:
-    """Save the leaves of ``tree`` and ``meta`` (JSON-serialisable) to ``path`` atomically."""
-    leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(jax.device_get(tree))]
+    """Save the leaves of ``tree`` (arrays named by :func:`leaf_names`) and ``meta`` (JSON-serialisable) to
+    ``path`` atomically."""
+    tree = jax.device_get(tree)
+    leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
     buf = io.BytesIO()
-    arrays = {f"leaf_{i:05d}": leaf for i, leaf in enumerate(leaves)}
+    arrays = dict(zip(leaf_names(tree), leaves, strict=True))
     header = dict(meta, format_version=FORMAT_VERSION, num_leaves=len(leaves))
-    arrays["__meta__"] = np.frombuffer(json.dumps(header, sort_keys=True).encode("utf-8"), dtype=np.uint8)
+    arrays[META] = np.frombuffer(json.dumps(header, sort_keys=True).encode("utf-8"), dtype=np.uint8)
     np.savez(buf, **arrays)
     atomic_write_bytes(path, buf.getvalue())
 
@@ -87,7 +115,7 @@ def read_meta(path: str | Path) -> dict[str, Any]:
     """The metadata of a checkpoint (raises ``CheckpointError`` if unreadable)."""
     try:
         with np.load(path, allow_pickle=False) as z:
-            meta = json.loads(bytes(z["__meta__"]).decode("utf-8"))
+            meta = json.loads(bytes(z[META]).decode("utf-8"))
     except _READ_ERRORS as err:
         raise CheckpointError(f"checkpoint {path} is unreadable (truncated or corrupted?): {err}") from err
     if not isinstance(meta, dict):
@@ -105,6 +133,17 @@ def _shape_dtype(leaf: Any) -> tuple[tuple[int, ...], np.dtype]:
     return a.shape, a.dtype
 
 
+def read_arrays(path: str | Path, prefix: str = "") -> dict[str, np.ndarray]:
+    """The arrays of a checkpoint whose names start with ``prefix`` (name -> array), without a template
+    (e.g. ``read_arrays(path, "metrics/")``); raises ``CheckpointError`` if unreadable."""
+    read_meta(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {name: z[name] for name in z.files if name != META and name.startswith(prefix)}
+    except _READ_ERRORS as err:
+        raise CheckpointError(f"checkpoint {path} is unreadable (truncated or corrupted?): {err}") from err
+
+
 def load(path: str | Path, template: Any) -> tuple[Any, dict[str, Any]]:
     """Restore a pytree with the structure of ``template`` and return ``(tree, meta)``.
 
@@ -113,17 +152,22 @@ def load(path: str | Path, template: Any) -> tuple[Any, dict[str, Any]]:
     """
     meta = read_meta(path)
     t_leaves, treedef = jax.tree_util.tree_flatten(template)
+    names = leaf_names(template)
     if meta.get("num_leaves") != len(t_leaves):
         raise CheckpointError(f"checkpoint {path} holds {meta.get('num_leaves')} arrays, "
                               f"the run expects {len(t_leaves)}: it belongs to another configuration")
     leaves = []
     try:
         with np.load(path, allow_pickle=False) as z:
-            for i, t in enumerate(t_leaves):
-                a = z[f"leaf_{i:05d}"]
+            missing = sorted(set(names) - set(z.files))
+            if missing:
+                raise CheckpointError(f"checkpoint {path} has no array {missing[0]!r} ({len(missing)} missing): "
+                                      f"it belongs to another configuration")
+            for name, t in zip(names, t_leaves, strict=True):
+                a = z[name]
                 shape, dtype = _shape_dtype(t)
                 if a.shape != shape or a.dtype != dtype:
-                    raise CheckpointError(f"checkpoint {path}: array {i} has shape {a.shape} {a.dtype}, "
+                    raise CheckpointError(f"checkpoint {path}: array {name!r} has shape {a.shape} {a.dtype}, "
                                           f"expected {shape} {dtype}")
                 leaves.append(a)
     except CheckpointError:

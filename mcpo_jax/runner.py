@@ -38,6 +38,7 @@ Files under ``out``: ``checkpoint.npz``, ``config.json`` (the spec), ``metrics.j
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import difflib
@@ -45,9 +46,11 @@ import io
 import itertools
 import json
 import math
+import signal
 import sys
+import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from functools import partial
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -57,7 +60,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs_jax
-from mcpo_jax import checkpoint
+from mcpo_jax import checkpoint, distributed, runlock
 from mcpo_jax import devices as devices_lib
 from mcpo_jax.config import TRACEABLE, Config
 from mcpo_jax.evaluate import evaluate
@@ -276,30 +279,89 @@ def _check_int(name: str, value: Any, lo: int) -> int:
 # Progress
 
 
+class Chunk(NamedTuple):
+    """What ``run``'s ``callback`` receives after every chunk, once its checkpoint and ``metrics.csv`` are
+    written: the chunk's iterations ``start .. done - 1`` (0-based) of ``total``, their ``metrics`` (name ->
+    ``[*shape, seeds, done - start]``), the run's ``axes``, ``grid``, ``seeds``, ``seed0`` and ``spec``, the
+    chunk's ``env_steps`` and ``run_s`` (its training time) and ``wall_s`` since the run started."""
+
+    start: int
+    done: int
+    total: int
+    metrics: dict[str, np.ndarray]
+    axes: list[str]
+    grid: dict[str, list[float]]
+    seeds: int
+    seed0: int
+    spec: dict[str, Any]
+    env_steps: int
+    run_s: float
+    wall_s: float
+
+    @property
+    def env_steps_per_s(self) -> float:
+        """Env steps per second of training in this chunk (0 when no time was measured)."""
+        return self.env_steps / self.run_s if self.run_s > 0 else 0.0
+
+
+def last_means(metrics: Mapping[str, np.ndarray], names: Sequence[str] = ("return", "unsafe_prob")
+               ) -> dict[str, float] | None:
+    """The mean over all runs of each metric's last iteration (``metrics[name]`` is ``[..., iterations]``),
+    NaN runs (no episode ended in that iteration) skipped; ``None`` when no run ended an episode there."""
+    last = {k: np.asarray(metrics[k])[..., -1] for k in names}
+    if not all(np.isfinite(v).any() for v in last.values()):
+        return None
+    return {k: float(np.mean(v[np.isfinite(v)])) for k, v in last.items()}
+
+
 class Progress:
-    """A one-line progress bar on stderr: iteration, return and unsafe probability."""
+    """The progress display on stderr (tqdm): iteration, ETA, env steps/s, and the last iteration's mean
+    return and unsafe probability (or that no episode ended in it)."""
 
-    def __init__(self, total: int, label: str, enabled: bool = True, width: int = 24):
-        self.total, self.label, self.enabled, self.width = total, label, enabled, width
-        self.t0 = time.time()
+    def __init__(self, total: int, label: str, enabled: bool = True, initial: int = 0):
+        from tqdm.auto import tqdm
 
-    def show(self, done: int, metrics: dict[str, np.ndarray] | None) -> None:
-        """Redraw at ``done`` iterations with the row-mean return and unsafe probability of the last one
-        (``metrics[name]`` is ``[rows, done]``)."""
-        if not self.enabled:
-            return
-        frac = done / max(self.total, 1)
-        bar = "#" * int(self.width * frac) + "-" * (self.width - int(self.width * frac))
-        extra = ""
-        if metrics is not None and done > 0:
-            last = {k: metrics[k][:, done - 1] for k in ("return", "unsafe_prob")}
-            if all(np.isfinite(v).any() for v in last.values()):
-                extra = (f" return {np.nanmean(last['return']):9.2f}  "
-                         f"unsafe_prob {np.nanmean(last['unsafe_prob']):.3f}")
-        sys.stderr.write(f"\r{self.label} [{bar}] {done}/{self.total}{extra}  {time.time() - self.t0:6.1f}s")
-        if done >= self.total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
+        self.bar = tqdm(total=total, initial=initial, desc=label, disable=not enabled, file=sys.stderr,
+                        unit="it", leave=True, mininterval=0.0,
+                        bar_format="{desc} [{bar:24}] {n_fmt}/{total_fmt} {elapsed}<{remaining}{postfix}")
+
+    def update(self, chunk: Chunk) -> None:
+        """Advance to ``chunk.done`` and show its rate and last iteration."""
+        means = last_means(chunk.metrics)
+        stats = (f"return {means['return']:.2f}, unsafe_prob {means['unsafe_prob']:.3f}" if means
+                 else "no episode ended in the last iteration")
+        self.bar.set_postfix_str(f"{chunk.env_steps_per_s:,.0f} env steps/s, {stats}", refresh=False)
+        self.bar.update(chunk.done - self.bar.n)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+class Interrupted(KeyboardInterrupt):
+    """A run stopped by Ctrl-C (SIGINT) after ``done`` of ``total`` iterations; with ``out``, the checkpoint
+    of iteration ``done`` is on disk and the same call resumes from it."""
+
+    def __init__(self, done: int, total: int, out: Path | None):
+        super().__init__(f"interrupted at {done}/{total} iterations")
+        self.done, self.total, self.out = done, total, out
+
+
+@contextlib.contextmanager
+def _sigint_deferred() -> Iterator[None]:
+    """Hold back SIGINT for the block (it is raised when the block ends), so that a Ctrl-C never lands
+    between the checkpoint and ``metrics.csv`` of one chunk. Only in the main thread (elsewhere Python
+    delivers no signals)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if caught:
+        raise KeyboardInterrupt
 
 
 # ------------------------------------------------------------------------------------------------
@@ -310,7 +372,7 @@ def run(config: Config, env_name: str, env_overrides: Mapping[str, Any] | None =
         grid: Mapping[str, Sequence[float]] | None = None, seeds: int = 10, seed0: int = 0,
         out: str | Path | None = None, chunk: int = 10, devices: int | Sequence[jax.Device] | None = None,
         eval_episodes: int = 0, force: bool = False, progress: bool = True, label: str | None = None,
-        fast_compile: bool = False) -> dict[str, Any]:
+        fast_compile: bool = False, callback: Callable[[Chunk], None] | None = None) -> dict[str, Any]:
     """Train every point of ``grid`` x ``seeds`` seeds; see the module docstring.
 
     Returns a dict with ``axes`` (grid field names), ``grid`` (name -> values), ``shape`` (the grid's shape,
@@ -324,6 +386,11 @@ def run(config: Config, env_name: str, env_overrides: Mapping[str, Any] | None =
     first that many (rows padded to a multiple), or a list of devices. ``fast_compile`` compiles with XLA's
     backend optimisation off (:data:`FAST_COMPILE`): about half the compile time and several times the run
     time, for smoke runs; its results differ in the last bits, so it is part of the run's identity.
+
+    ``callback(chunk)`` is called after every chunk with a :class:`Chunk` (the same data the progress display,
+    ``metrics.csv`` and the ``--log`` writers get). With ``out``, process 0 holds ``out/.lock``
+    (:mod:`mcpo_jax.runlock`) while it runs: a second run on the folder raises ``runlock.FolderLocked`` naming
+    the process. Ctrl-C raises :class:`Interrupted` (a ``KeyboardInterrupt``) with the iterations done.
     """
     env_overrides = dict(env_overrides or {})
     axes = validate_grid(config, env_name, env_overrides, grid)
@@ -345,109 +412,147 @@ def run(config: Config, env_name: str, env_overrides: Mapping[str, Any] | None =
     if fast_compile:
         spec["fast_compile"] = True
     out = Path(out) if out is not None else None
-    resume = check_out(out, spec, force)
-
-    env, base_ep = envs_jax.make(env_name, **overrides)
-    static = make_static(config, env, base_ep)
-    base_hp = config.hyperparams()
-
-    def point(values: dict[str, Array]) -> tuple[Any, Any]:
-        hp = base_hp.replace(**{a.name: values[a.name] for a in hp_axes})
-        ep = base_ep.replace(**{a.name: values[a.name] for a in env_axes})
-        return hp, ep
-
-    def init_row(key: Array, values: dict[str, Array]) -> Any:
-        hp, ep = point(values)
-        return init(static, key, hp, ep)
-
-    def run_row(state: Any, values: dict[str, Array], k: int) -> Any:
-        return run_updates(static, *point(values), state, k)
-
-    def eval_row(policy_params: Any, key: Array, values: dict[str, Array]) -> dict[str, Array]:
-        _, ep = point(values)
-        k_task, k_risk = jax.random.split(jax.random.fold_in(key, EVAL_SALT))
-        res = {}
-        for part, k, zero in (("task", k_task, True), ("eval", k_risk, False)):
-            ev = evaluate(static.env, ep, partial(policy, static), policy_params, k, num_episodes=eval_episodes,
-                          zero_risk=zero)
-            res[part] = {"return": jnp.mean(ev["return"]), "unsafe_prob": jnp.mean(ev["unsafe"].astype(jnp.float32)),
-                         "goal_prob": jnp.mean(ev["goal"].astype(jnp.float32)),
-                         "length": jnp.mean(ev["length"].astype(jnp.float32))}
-        return res
-
-    sharding = devices_lib.row_sharding(devs)
-    padded = devices_lib.padded_rows(rows, sharding)
-    put = partial(devices_lib.shard_rows, sharding=sharding, padded=padded)
-    points = grid_points(axes)
-    row_values = {a.name: put(np.repeat(points[a.name], seeds).astype(a.dtype)) for a in axes}
-    keys = put(np.tile(np.asarray(seed_keys(seeds, seed0)), (num_points, 1)))
-    options = FAST_COMPILE if fast_compile else None
-    timing = {"compile_s": 0.0, "run_s": 0.0, "eval_s": 0.0}
-
-    def compiled(fn: Any, *args: Any) -> Any:
-        t = time.perf_counter()
-        exe = devices_lib.jit_per_device(fn, sharding).lower(*args).compile(options)
-        timing["compile_s"] += time.perf_counter() - t
-        return exe
-
-    t_start = time.perf_counter()
-    metrics = {k: np.zeros((rows, 0), np.float32) for k in METRICS}
-    done = 0
-    if resume:  # the state's shapes come from a trace of init; nothing is computed to be thrown away
-        meta = checkpoint.read_meta(out / "checkpoint.npz")
-        shapes = jax.eval_shape(jax.vmap(init_row), keys, row_values)
-        template = (jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct((rows,) + a.shape[1:], a.dtype), shapes),
-                    {k: np.zeros((rows, int(meta["done"])), np.float32) for k in METRICS})
-        (host_state, metrics), meta = checkpoint.load(out / "checkpoint.npz", template)
-        metrics = {k: np.asarray(v) for k, v in metrics.items()}
-        state = jax.tree_util.tree_map(put, host_state)
-        done = int(meta["done"])
-    else:
-        state = compiled(init_row, keys, row_values)(keys, row_values)
-    resumed_from = done
     writer = jax.process_index() == 0
-    total = config.num_iterations
-    bar = Progress(total, label or f"{config.algo} {env_name} ({rows} runs)", progress)
-    bar.show(done, metrics)
-    programs: dict[int, Any] = {}
-    while done < total:
-        k = min(chunk, total - done)
-        if k not in programs:
-            programs[k] = compiled(partial(run_row, k=k), state, row_values)
-        t = time.perf_counter()
-        state, m = programs[k](state, row_values)
-        m = devices_lib.to_host(m, rows)
-        timing["run_s"] += time.perf_counter() - t
-        metrics = {name: np.concatenate([metrics[name], m[name]], axis=1) for name in METRICS}
-        done += k
-        if out is not None:
-            host_state = devices_lib.to_host(state, rows)
-            if writer:
-                checkpoint.save(out / "checkpoint.npz", (host_state, metrics), {"spec": spec, "done": done})
-        bar.show(done, metrics)
+    if out is not None and out.exists() and not out.is_dir():
+        raise ValueError(f"out must be a directory, but {out} is a file")
+    with contextlib.ExitStack() as stack:
+        if out is not None and writer:
+            stack.enter_context(runlock.hold(out))  # one writer per folder, before its checkpoint is read
+        resume = check_out(out, spec, force)
 
-    def grid_shape(x: np.ndarray) -> np.ndarray:
-        return x.reshape(shape + (seeds,) + x.shape[1:])
+        env, base_ep = envs_jax.make(env_name, **overrides)
+        static = make_static(config, env, base_ep)
+        base_hp = config.hyperparams()
 
-    result: dict[str, Any] = {"axes": [a.name for a in axes], "grid": {a.name: a.values.tolist() for a in axes},
-                              "shape": shape, "seeds": seeds}
-    if eval_episodes:
-        args = (state.params["policy"], keys, row_values)
-        exe = compiled(eval_row, *args)
-        t = time.perf_counter()
-        ev = devices_lib.to_host(exe(*args), rows)
-        timing["eval_s"] = time.perf_counter() - t
-        result.update({part: {f: grid_shape(ev[part][f]) for f in EVAL_FIELDS} for part in ("task", "eval")})
-    timing.update(wall_s=time.perf_counter() - t_start,
-                  env_steps=rows * config.batch_size * (total - resumed_from), resumed_from=resumed_from)
-    result.update(
-        metrics={k: grid_shape(v) for k, v in metrics.items()},
-        params=jax.tree_util.tree_map(grid_shape, devices_lib.to_host(state.params, rows)),
-        timing=timing, spec=spec, config=config, env=static.env, env_params=base_ep,
-        policy=partial(policy, static), num_devices=len(devs), rows=rows)
-    if out is not None and writer:
-        write_outputs(out, result)
-    return result
+        def point(values: dict[str, Array]) -> tuple[Any, Any]:
+            hp = base_hp.replace(**{a.name: values[a.name] for a in hp_axes})
+            ep = base_ep.replace(**{a.name: values[a.name] for a in env_axes})
+            return hp, ep
+
+        def init_row(key: Array, values: dict[str, Array]) -> Any:
+            hp, ep = point(values)
+            return init(static, key, hp, ep)
+
+        def run_row(state: Any, values: dict[str, Array], k: int) -> Any:
+            return run_updates(static, *point(values), state, k)
+
+        def eval_row(policy_params: Any, key: Array, values: dict[str, Array]) -> dict[str, Array]:
+            _, ep = point(values)
+            k_task, k_risk = jax.random.split(jax.random.fold_in(key, EVAL_SALT))
+            res = {}
+            for part, k, zero in (("task", k_task, True), ("eval", k_risk, False)):
+                ev = evaluate(static.env, ep, partial(policy, static), policy_params, k, num_episodes=eval_episodes,
+                              zero_risk=zero)
+                res[part] = {"return": jnp.mean(ev["return"]),
+                             "unsafe_prob": jnp.mean(ev["unsafe"].astype(jnp.float32)),
+                             "goal_prob": jnp.mean(ev["goal"].astype(jnp.float32)),
+                             "length": jnp.mean(ev["length"].astype(jnp.float32))}
+            return res
+
+        sharding = devices_lib.row_sharding(devs)
+        padded = devices_lib.padded_rows(rows, sharding)
+        put = partial(devices_lib.shard_rows, sharding=sharding, padded=padded)
+        points = grid_points(axes)
+        row_values = {a.name: put(np.repeat(points[a.name], seeds).astype(a.dtype)) for a in axes}
+        keys = put(np.tile(np.asarray(seed_keys(seeds, seed0)), (num_points, 1)))
+        options = FAST_COMPILE if fast_compile else None
+        timing = {"compile_s": 0.0, "run_s": 0.0, "eval_s": 0.0}
+
+        def compiled(fn: Any, *args: Any) -> Any:
+            t = time.perf_counter()
+            exe = devices_lib.jit_per_device(fn, sharding).lower(*args).compile(options)
+            timing["compile_s"] += time.perf_counter() - t
+            return exe
+
+        t_start = time.perf_counter()
+        metrics = {k: np.zeros((rows, 0), np.float32) for k in METRICS}
+        done = 0
+        if resume:  # the state's shapes come from a trace of init; nothing is computed to be thrown away
+            meta = checkpoint.read_meta(out / "checkpoint.npz")
+            shapes = jax.eval_shape(jax.vmap(init_row), keys, row_values)
+            template = {"state": jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct((rows,) + a.shape[1:], a.dtype),
+                                                        shapes),
+                        "metrics": {k: np.zeros((rows, int(meta["done"])), np.float32) for k in METRICS}}
+            restored, meta = checkpoint.load(out / "checkpoint.npz", template)
+            host_state, metrics = restored["state"], restored["metrics"]
+            metrics = {k: np.asarray(v) for k, v in metrics.items()}
+            state = jax.tree_util.tree_map(put, host_state)
+            done = int(meta["done"])
+        else:
+            state = compiled(init_row, keys, row_values)(keys, row_values)
+        resumed_from = done
+        distributed.agree_on_start(spec, done)  # several processes: the same run, resumed from the same iteration
+        total = config.num_iterations
+
+        def grid_shape(x: np.ndarray) -> np.ndarray:
+            return x.reshape(shape + (seeds,) + x.shape[1:])
+
+        result: dict[str, Any] = {"axes": [a.name for a in axes], "grid": {a.name: a.values.tolist() for a in axes},
+                                  "shape": shape, "seeds": seeds}
+        bar = Progress(total, label or f"{config.algo} {env_name} ({rows} runs)", progress, initial=done)
+        programs: dict[int, Any] = {}
+        try:
+            while done < total:
+                k = min(chunk, total - done)
+                if k not in programs:
+                    programs[k] = compiled(partial(run_row, k=k), state, row_values)
+                t = time.perf_counter()
+                state, m = programs[k](state, row_values)
+                m = devices_lib.to_host(m, rows)
+                chunk_s = time.perf_counter() - t
+                timing["run_s"] += chunk_s
+                with _sigint_deferred():  # the checkpoint and metrics.csv of a chunk are written together
+                    metrics = {name: np.concatenate([metrics[name], m[name]], axis=1) for name in METRICS}
+                    done += k
+                    if out is not None:
+                        host_state = devices_lib.to_host(state, rows)
+                        if writer:
+                            checkpoint.save(out / "checkpoint.npz", {"state": host_state, "metrics": metrics},
+                                            {"spec": spec, "done": done})
+                            write_metrics_csv(out, result, {n: grid_shape(v) for n, v in metrics.items()}, seed0)
+                info = Chunk(start=done - k, done=done, total=total, metrics={n: grid_shape(m[n]) for n in METRICS},
+                             axes=result["axes"], grid=result["grid"], seeds=seeds, seed0=seed0, spec=spec,
+                             env_steps=rows * config.batch_size * k, run_s=chunk_s,
+                             wall_s=time.perf_counter() - t_start)
+                bar.update(info)
+                if callback is not None:
+                    callback(info)
+        except KeyboardInterrupt:
+            bar.close()
+            raise Interrupted(done, total, out) from None
+        bar.close()
+        if eval_episodes:
+            args = (state.params["policy"], keys, row_values)
+            exe = compiled(eval_row, *args)
+            t = time.perf_counter()
+            ev = devices_lib.to_host(exe(*args), rows)
+            timing["eval_s"] = time.perf_counter() - t
+            result.update({part: {f: grid_shape(ev[part][f]) for f in EVAL_FIELDS} for part in ("task", "eval")})
+        timing.update(wall_s=time.perf_counter() - t_start,
+                      env_steps=rows * config.batch_size * (total - resumed_from), resumed_from=resumed_from)
+        result.update(
+            metrics={k: grid_shape(v) for k, v in metrics.items()},
+            params=jax.tree_util.tree_map(grid_shape, devices_lib.to_host(state.params, rows)),
+            timing=timing, spec=spec, config=config, env=static.env, env_params=base_ep,
+            policy=partial(policy, static), num_devices=len(devs), rows=rows)
+        if out is not None and writer:
+            write_outputs(out, result)
+        return result
+
+
+def write_metrics_csv(out: Path, result: Mapping[str, Any], metrics: Mapping[str, np.ndarray], seed0: int) -> None:
+    """``out/metrics.csv`` rewritten atomically: one row per grid point, seed and iteration of ``metrics``
+    (name -> ``[*result["shape"], seeds, iterations]``), grid values from ``result["axes"]`` and ``["grid"]``."""
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow([*result["axes"], "seed", "iteration", *METRICS])
+    for idx in itertools.product(*(range(n) for n in result["shape"])):
+        values = [result["grid"][name][i] for name, i in zip(result["axes"], idx, strict=True)]
+        for s in range(result["seeds"]):
+            for i in range(metrics["return"].shape[-1]):
+                w.writerow([*values, seed0 + s, i,
+                            *(f"{float(metrics[k][idx + (s, i)]):.6g}" for k in METRICS)])
+    checkpoint.atomic_write_text(out / "metrics.csv", buf.getvalue())
 
 
 def write_outputs(out: Path, result: dict[str, Any]) -> None:
@@ -457,17 +562,7 @@ def write_outputs(out: Path, result: dict[str, Any]) -> None:
     checkpoint.atomic_write_text(out / "config.json", json.dumps(result["spec"], indent=2, sort_keys=True))
     payload = {k: np.asarray(v).tolist() for k, v in metrics.items()}
     checkpoint.atomic_write_text(out / "metrics.json", json.dumps(payload, allow_nan=True))
-    buf = io.StringIO()
-    w = csv.writer(buf)
-    w.writerow([*result["axes"], "seed", "iteration", *METRICS])
-    seed0 = result["spec"]["seed0"]
-    for idx in itertools.product(*(range(n) for n in result["shape"])):
-        values = [result["grid"][name][i] for name, i in zip(result["axes"], idx, strict=True)]
-        for s in range(result["seeds"]):
-            for i in range(metrics["return"].shape[-1]):
-                w.writerow([*values, seed0 + s, i,
-                            *(f"{float(metrics[k][idx + (s, i)]):.6g}" for k in METRICS)])
-    checkpoint.atomic_write_text(out / "metrics.csv", buf.getvalue())
+    write_metrics_csv(out, result, metrics, result["spec"]["seed0"])
     checkpoint.save(out / "params.npz", result["params"], {"spec": result["spec"], "what": "params"})
     if "task" in result:
         ev = {part: {f: np.asarray(v, np.float64).tolist() for f, v in result[part].items()}

@@ -46,7 +46,35 @@ def test_round_trip_is_exact_and_keeps_meta(tmp_path: Path) -> None:
     out, _ = checkpoint.load(path, jax.eval_shape(lambda: jax.tree_util.tree_map(jnp.asarray, _tree())))
     _assert_same(out, tree)
     with zipfile.ZipFile(path) as z:  # plain arrays, no pickles
-        assert sorted(z.namelist()) == ["__meta__.npy"] + [f"leaf_{i:05d}.npy" for i in range(5)]
+        assert sorted(z.namelist()) == ["__meta__.npy", "key.npy", "nested/0.npy", "nested/1.npy", "step.npy",
+                                        "w.npy"]
+    with np.load(path) as z:  # named by pytree path: readable without the package
+        assert np.array_equal(z["w"], tree["w"]) and np.array_equal(z["nested/1"], tree["nested"][1])
+    assert sorted(checkpoint.read_arrays(path, "nested/")) == ["nested/0", "nested/1"]
+
+
+def test_leaf_names_follow_the_pytree_path_and_refuse_clashes() -> None:
+    from flax import struct
+
+    @struct.dataclass
+    class State:
+        params: dict
+        step: np.ndarray
+
+    tree = {"state": State({"policy": {"Dense_0": {"kernel": 1, "bias": 2}}}, 3), "metrics": [4, 5]}
+    assert checkpoint.leaf_names(tree) == ["metrics/0", "metrics/1", "state/params/policy/Dense_0/bias",
+                                           "state/params/policy/Dense_0/kernel", "state/step"]
+    with pytest.raises(ValueError, match="'a/b'.*taken by another leaf"):
+        checkpoint.leaf_names({"a/b": 1, "a": {"b": 2}})
+    with pytest.raises(ValueError, match="reserved"):
+        checkpoint.leaf_names({"__meta__": 1})
+
+
+def test_a_file_with_other_array_names_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "c.npz"
+    checkpoint.save(path, {"a": np.zeros(2), "b": np.ones(3)}, {"done": 1})
+    with pytest.raises(CheckpointError, match="no array 'c'"):
+        checkpoint.load(path, {"a": np.zeros(2), "c": np.ones(3)})
 
 
 def _load_outcome(path: Path, tree: Any) -> str:
@@ -86,7 +114,7 @@ def test_every_flipped_byte_is_an_error_or_harmless(tmp_path: Path) -> None:
 @pytest.mark.parametrize(("template", "match"), [
     ({"w": np.zeros((2, 3), np.float32)}, "holds 5 arrays, the run expects 1"),
     ({"w": np.zeros((3, 2), np.float32), "step": np.zeros(2, np.int32), "key": np.zeros(2, np.uint32),
-      "nested": (np.float32(0), np.array(False))}, r"array 4 has shape \(2, 3\) float32, expected \(3, 2\)"),
+      "nested": (np.float32(0), np.array(False))}, r"array .w. has shape \(2, 3\) float32, expected \(3, 2\)"),
     ({"w": np.zeros((2, 3), np.float64), "step": np.zeros(2, np.int32), "key": np.zeros(2, np.uint32),
       "nested": (np.float32(0), np.array(False))}, "expected (.*) float64"),
 ])
@@ -103,7 +131,8 @@ def test_other_version_missing_meta_pickles_and_missing_file_are_refused(tmp_pat
     with monkeypatch.context() as m:
         m.setattr(checkpoint, "FORMAT_VERSION", 99)
         checkpoint.save(path, _tree(), {"done": 3})
-    with pytest.raises(CheckpointError, match="format version 99; this mcpo-jax reads version 1"):
+    expected = f"format version 99; this mcpo-jax reads version {checkpoint.FORMAT_VERSION}"
+    with pytest.raises(CheckpointError, match=expected):
         checkpoint.load(path, _tree())
     np.savez(path, leaf_00000=np.zeros(3))
     with pytest.raises(CheckpointError, match="unreadable"):

@@ -238,7 +238,8 @@ def test_resume_after_a_partial_run_is_bit_identical_and_counts_only_its_own_ste
     with pytest.raises(KeyboardInterrupt):
         run(MCPO, ENV, OVERRIDES, grid=GRID, out=out, **RUN_KW)
     assert checkpoint.read_meta(out / "checkpoint.npz")["done"] == 1
-    assert sorted(p.name for p in out.iterdir()) == ["checkpoint.npz"]
+    # stopped after the first chunk's checkpoint, before its metrics.csv (the lock file stays, unlocked)
+    assert sorted(p.name for p in out.iterdir()) == [".lock", "checkpoint.npz"]
     res = run(MCPO, ENV, OVERRIDES, grid=GRID, out=out, **RUN_KW)
     assert calls == [1, 2, 3]  # resumed at iteration 1
     assert _results_equal(res, mcpo)
@@ -261,7 +262,8 @@ def test_a_run_folder_holds_the_spec_metrics_params_and_evaluation(mcpo, mcpo_ou
     assert "devices" not in spec  # one device
 
     names = sorted(p.name for p in mcpo_out.iterdir())
-    assert names == ["checkpoint.npz", "config.json", "eval.json", "metrics.csv", "metrics.json", "params.npz"]
+    assert names == [".lock", "checkpoint.npz", "config.json", "eval.json", "metrics.csv", "metrics.json",
+                     "params.npz"]
     assert json.loads((mcpo_out / "config.json").read_text()) == spec
     metrics = json.loads((mcpo_out / "metrics.json").read_text())
     assert set(metrics) == set(METRICS)
