@@ -15,6 +15,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 Array = jax.Array
@@ -85,3 +86,19 @@ class Env:
         obs = jnp.where(done, obs_re, obs_st)
         info = dict(info, final_obs=obs_st)
         return obs, state, reward, cost, done, info
+
+
+def finite_array(field: str, value: Any) -> np.ndarray:
+    """``value`` as a float64 array, checked numeric (not a string) and finite also in float32, the dtype
+    the envs compute in; a bad value raises ``ValueError`` naming ``field``."""
+    try:
+        if isinstance(value, (str, bytes)) or np.asarray(value).dtype.kind not in "biuf":
+            raise TypeError
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{field} must be numeric, got {value!r}") from None
+    with np.errstate(over="ignore"):
+        finite = np.all(np.isfinite(arr)) and np.all(np.isfinite(arr.astype(np.float32)))
+    if not finite:
+        raise ValueError(f"{field} must be finite (and within float32 range), got {value!r}")
+    return arr

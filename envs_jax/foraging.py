@@ -48,7 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs_jax.core import Box, Env
+from envs_jax.core import Box, Env, finite_array
 from envs_jax.geometry import segment_circle_interval
 
 Array = jax.Array
@@ -184,14 +184,9 @@ _ALLOWED = tuple(sorted(set(_PATCH_SHAPES) | set(_SCALARS) | {"start", "num_to_c
 
 
 def _finite(field: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"{field} must be numeric, got {value!r}") from None
+    arr = finite_array(field, value)
     if arr.shape != shape:
         raise ValueError(f"{field} must have shape {shape}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{field} must be finite, got {arr.tolist()}")
     return arr
 
 

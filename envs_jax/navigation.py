@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs_jax.core import Box, Env
+from envs_jax.core import Box, Env, finite_array
 from envs_jax.geometry import Regions, crossing_length, point_in_regions
 
 Array = jax.Array
@@ -134,21 +134,6 @@ COAST = Regions.make(rects=[(-5.0, -5.0, 0.5, 0.5), (0.5, -5.0, 3.5, -3.5)])
 _STATIC = ("max_steps", "random_start")
 
 
-def _check_finite(field: str, value: Any) -> np.ndarray:
-    """``value`` as a float64 array, checked numeric and finite also in float32 (the dtype it is used in)."""
-    try:
-        if isinstance(value, (str, bytes)) or np.asarray(value).dtype.kind not in "biuf":
-            raise TypeError
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"{field} must be numeric, got {value!r}") from None
-    with np.errstate(over="ignore"):
-        finite = np.all(np.isfinite(arr)) and np.all(np.isfinite(arr.astype(np.float32)))
-    if not finite:
-        raise ValueError(f"{field} must be finite (and within float32 range), got {value!r}")
-    return arr
-
-
 def _validate_regions(regions: Any) -> Regions:
     if not isinstance(regions, Regions):
         raise ValueError(f"regions must be an envs_jax.geometry.Regions, got {type(regions).__name__}")
@@ -158,14 +143,14 @@ def _validate_regions(regions: Any) -> Regions:
         a = np.asarray(arr)
         if a.ndim != 2 or a.shape[1] != width:
             raise ValueError(f"{field} must have shape [K, {width}], got {a.shape}")
-        _check_finite(field, a)
+        finite_array(field, a)
     radii = np.asarray(regions.circle_radii)
     num_circles = np.asarray(regions.circle_centers).shape[0]
     if radii.shape != (num_circles,):
         raise ValueError(
             f"regions.circle_radii must have shape [{num_circles}] (one per circle), got {radii.shape}"
         )
-    _check_finite("regions.circle_radii", radii)
+    finite_array("regions.circle_radii", radii)
     if np.any(radii < 0):
         raise ValueError("regions.circle_radii must be >= 0")
     if np.asarray(regions.rect_lows).shape != np.asarray(regions.rect_highs).shape:
@@ -198,7 +183,7 @@ def make_navigation(name: str, regions: Regions, defaults: dict[str, Any], /, **
     regions = _validate_regions(values.pop("regions", regions))
     out: dict[str, Any] = {}
     for field in ("rho", "unsafe_reward", "goal_radius", "bound", "max_action"):
-        arr = _check_finite(field, values[field])
+        arr = finite_array(field, values[field])
         if arr.shape != ():
             raise ValueError(f"{field} must be a scalar, got shape {arr.shape}")
         out[field] = jnp.asarray(arr, jnp.float32)
@@ -209,7 +194,7 @@ def make_navigation(name: str, regions: Regions, defaults: dict[str, Any], /, **
             raise ValueError(f"{field} must be > 0, got {float(out[field])}")
     bound = float(out["bound"])
     for field in ("goal", "start"):
-        arr = _check_finite(field, values[field])
+        arr = finite_array(field, values[field])
         if arr.shape != (2,):
             raise ValueError(f"{field} must have shape (2,), got {arr.shape}")
         if np.any(np.abs(arr) > bound):

@@ -83,8 +83,11 @@ def test_sample_statistics():
     log_std = jnp.array([0.0, -1.0, 0.7])
     xs = D.sample(jax.random.key(0), jnp.broadcast_to(mean, (100_000, A)), log_std)
     assert xs.shape == (100_000, A)
-    np.testing.assert_allclose(np.asarray(xs.mean(0)), mean, atol=0.03)
-    np.testing.assert_allclose(np.asarray(xs.std(0)), np.exp(log_std), rtol=0.02)
+    # 4.5 standard errors: sigma / sqrt(n) for the sample mean, about sigma / sqrt(2 n) for the sample std.
+    n, sigma = xs.shape[0], np.exp(np.asarray(log_std, np.float64))
+    x = np.asarray(xs, np.float64)
+    assert np.all(np.abs(x.mean(0) - np.asarray(mean)) <= 4.5 * sigma / np.sqrt(n)), (x.mean(0), mean)
+    assert np.all(np.abs(x.std(0) - sigma) <= 4.5 * sigma / np.sqrt(2 * n)), (x.std(0), sigma)
     # Different keys give different draws; the same key the same draw.
     a = D.sample(jax.random.key(1), mean, log_std)
     b = D.sample(jax.random.key(1), mean, log_std)

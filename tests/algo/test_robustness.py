@@ -1,7 +1,6 @@
 """Robustness: non-finite guards (a NaN reward is rejected, theta_k kept, counted in ``rejected_updates``;
 value fits skip non-finite minibatches; CG and the CPO dual stay finite on degenerate input) and input
-validation (random env overrides and config values either run one tiny iteration or raise a ``ValueError``
-that names a bad field; nothing fails inside JAX).
+valid random env overrides and hyperparameters run one tiny iteration whose values they reach.
 
 One tiny CPO update is compiled once per module: its iteration takes the traceable hyperparameters and the
 env params as arguments, so every drawn case that passes validation reuses the same program. Drawn static
@@ -22,7 +21,6 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 import envs_jax
-from envs_jax.geometry import Regions
 from mcpo_jax import evaluate as ev
 from mcpo_jax import trust_region, update
 from mcpo_jax.config import Config
@@ -149,130 +147,43 @@ def test_cg_stays_finite_when_b_leaves_the_range_of_a_singular_fisher() -> None:
 
 
 # ------------------------------------------------------------------------------------------------
-# Validation: random overrides either run one iteration or raise ValueError naming the field.
+# Valid random inputs run: one iteration of the base program with drawn hyperparameters and env params.
+# (Invalid inputs, one field at a time, are in test_validation.py.)
 
-Field = tuple["st.SearchStrategy | None", list[Any]]  # (valid values or None, invalid values)
-
-
-def _field(valid: st.SearchStrategy | None, invalid: list[Any]) -> Field:
-    return valid, invalid
-
-
-def _draw_field(draw: st.DrawFn, field: Field, only_valid: bool) -> tuple[Any, bool]:
-    """(value, is_valid): a valid value if ``only_valid``, else an invalid one two times out of three."""
-    valid, invalid = field
-    if valid is not None and (only_valid or draw(st.integers(0, 2)) == 0):
-        return draw(valid), True
-    return draw(st.sampled_from(invalid)), False
-
-
-BAD_NUMBERS = [math.nan, math.inf, -math.inf, "0.5", None, [0.1, 0.2]]
-BAD_COUNTS = [0, -1, 2.5, True, "4", None, math.nan]
-
-CONFIG_FIELDS: dict[str, Field] = {
-    # static: the base value or invalid
-    "num_envs": _field(st.just(BASE.num_envs), BAD_COUNTS),
-    "num_steps": _field(st.just(BASE.num_steps), BAD_COUNTS),
-    "cg_iters": _field(st.just(BASE.cg_iters), BAD_COUNTS),
-    "line_search_steps": _field(st.just(BASE.line_search_steps), BAD_COUNTS),
-    "value_minibatches": _field(st.just(BASE.value_minibatches), [*BAD_COUNTS, 10**6]),
-    "hidden": _field(st.just(BASE.hidden), [(), (0,), [64, 32], (64, -1), "64", (True,)]),
-    "fvp_fraction": _field(st.just(BASE.fvp_fraction), [0.0, -0.5, 1.5, *BAD_NUMBERS]),
-    "algo": _field(st.just("cpo"), ["mcp", "trpo", "", None, 1]),
-    "advantage": _field(st.just("gae"), ["masked_mc", "gea", None]),  # masked_mc needs algo='mcpo'
-    # traceable
-    "gamma": _field(st.floats(0.0, 0.999), [1.0, -0.1, 1.5, *BAD_NUMBERS]),
-    "gae_lambda": _field(st.floats(0.0, 1.0), [1.01, -0.1, *BAD_NUMBERS]),
-    "kl_step": _field(st.floats(1e-4, 1.0), [0.0, -0.01, *BAD_NUMBERS]),
-    "delta": _field(st.floats(0.01, 0.99), [0.0, 1.0, 1.5, *BAD_NUMBERS]),
-    "cg_damping": _field(st.floats(0.0, 10.0), [-0.1, *BAD_NUMBERS]),
-    "value_lr": _field(st.floats(1e-5, 0.1), [0.0, -1e-3, *BAD_NUMBERS]),
-    "init_log_std": _field(st.floats(-3.0, 1.0), [*BAD_NUMBERS]),
-    # misspelt field names
-    "gama": _field(None, [0.9]),
-    "n_head": _field(None, [4]),
+VALID_CONFIG = {
+    "gamma": st.floats(0.0, 0.999), "gae_lambda": st.floats(0.0, 1.0), "kl_step": st.floats(1e-4, 1.0),
+    "delta": st.floats(0.01, 0.99), "cg_damping": st.floats(0.0, 10.0), "value_lr": st.floats(1e-5, 0.1),
+    "cost_value_lr": st.floats(1e-5, 0.1), "init_log_std": st.floats(-3.0, 1.0),
 }
-
-ENV_FIELDS: dict[str, Field] = {
-    "rho": _field(st.floats(0.0, 1.0) | st.floats(0.0, 1.0).map(jnp.float32), [-0.1, 1.1, 1e39, *BAD_NUMBERS]),
-    "unsafe_reward": _field(st.floats(-5000.0, 100.0), [1e39, -1e39, *BAD_NUMBERS]),
-    "goal_radius": _field(st.floats(0.1, 2.0), [0.0, -1.0, *BAD_NUMBERS]),
-    "max_action": _field(st.floats(0.1, 2.0), [0.0, -1.0, *BAD_NUMBERS]),
-    "goal": _field(st.tuples(st.floats(-5.0, 5.0), st.floats(-5.0, 5.0)),
-                   [(6.0, 0.0), (0.0,), (math.nan, 0.0), "a", (1.0, 2.0, 3.0)]),
-    "start": _field(st.tuples(st.floats(-5.0, 5.0), st.floats(-5.0, 5.0)).map(np.asarray),
-                    [(0.0, -5.5), [[0.0, 0.0]], (math.inf, 0.0)]),
-    "bound": _field(st.just(5.0), [0.0, -5.0, *BAD_NUMBERS]),
-    "max_steps": _field(st.just(100), BAD_COUNTS),
-    "random_start": _field(st.just(False), [1, "yes", None]),
-    "regions": _field(None, ["lake", Regions.make(circles=[(0.0, 0.0, -1.0)])]),
-    "rhoo": _field(None, [0.2]),
+_POINT = st.tuples(st.floats(-4.5, 4.5), st.floats(-4.5, 4.5))
+VALID_ENV = {
+    "rho": st.floats(0.0, 1.0), "unsafe_reward": st.floats(-5000.0, 100.0), "goal_radius": st.floats(0.1, 2.0),
+    "max_action": st.floats(0.1, 2.0), "goal": _POINT, "start": _POINT.map(np.asarray),
 }
 
 
-@st.composite
-def cases(draw: st.DrawFn) -> dict[str, Any]:
-    """A case: env name, env overrides, config overrides, and ``bad``: the strings one of which the error
-    must name. One case in three is valid throughout; in the others each value is invalid 2 times in 3."""
-    only_valid = draw(st.integers(0, 2)) == 0
-    pool_cfg = sorted(k for k, f in CONFIG_FIELDS.items() if f[0] is not None or not only_valid)
-    pool_env = sorted(k for k, f in ENV_FIELDS.items() if f[0] is not None or not only_valid)
-    name, name_ok = _draw_field(draw, _field(st.just("LakeWorld"), ["Lakeworld", "lake", "", None]), only_valid)
-    cfg: dict[str, Any] = {}
-    env: dict[str, Any] = {}
-    bad = [] if name_ok else ["env name"]
-    for pool, table, out in ((pool_cfg, CONFIG_FIELDS, cfg), (pool_env, ENV_FIELDS, env)):
-        for field in draw(st.lists(st.sampled_from(pool), max_size=4, unique=True)):
-            out[field], ok = _draw_field(draw, table[field], only_valid)
-            bad += [] if ok else [field]
-    return {"name": name, "env": env, "config": cfg, "bad": bad}
-
-
-def _case(name: str = "LakeWorld", env: dict | None = None, config: dict | None = None,
-          bad: list[str] | None = None) -> dict[str, Any]:
-    return {"name": name, "env": env or {}, "config": config or {}, "bad": bad or []}
-
-
-@settings(max_examples=25, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
-@given(case=cases())
-@example(case=_case())
-@example(case=_case(env={"rho": 0.9, "unsafe_reward": -5000.0, "goal": (3.0, -3.0)},
-                    config={"gamma": 0.9, "kl_step": 0.05, "cg_damping": 0.0, "delta": 0.5}))
-@example(case=_case(env={"start": np.array([4.0, 4.0]), "max_action": 0.5}, config={"init_log_std": -2.0}))
-@example(case=_case(config={"gamma": 1.0}, bad=["gamma"]))
-@example(case=_case(env={"rho": math.nan}, bad=["rho"]))
-def test_random_inputs_run_or_raise_value_error_naming_a_field(base: dict[str, Any], case: dict[str, Any]) -> None:
-    try:
-        config = BASE.replace(**case["config"])
-        env, params = envs_jax.make(case["name"], **case["env"])
-        update.make_static(config, env, params)
-    except ValueError as err:
-        assert case["bad"], f"valid input raised: {err}"
-        assert any(field in str(err) for field in case["bad"]), (case["bad"], str(err))
-        return
-    assert not case["bad"], f"invalid input accepted: {case['bad']}"
-    # Valid: only traceable values differ from the compiled base, so the base program runs this case (the
-    # ahead-of-time compiled function would raise on any other shape or dtype).
-    assert all(getattr(config, f) == getattr(BASE, f) for f in ("num_envs", "num_steps", "hidden", "algo"))
-    assert (env.max_steps, env.random_start) == (base["env"].max_steps, base["env"].random_start)
-    _, state, m = jax.device_get(base["run"](jax.random.PRNGKey(1), config.hyperparams(), params))
+@settings(max_examples=20, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+@given(config=st.fixed_dictionaries({}, optional=VALID_CONFIG), env=st.fixed_dictionaries({}, optional=VALID_ENV))
+@example(config={}, env={})
+@example(config={"gamma": 0.9, "kl_step": 0.05, "cg_damping": 0.0, "delta": 0.5, "init_log_std": -2.0},
+         env={"rho": 0.9, "unsafe_reward": -5000.0, "goal": (3.0, -3.0), "start": np.array([4.0, 4.0])})
+def test_valid_random_inputs_run_one_iteration(base: dict[str, Any], config: dict[str, Any],
+                                              env: dict[str, Any]) -> None:
+    """Every traceable value reaches the program (the initial log-std is the drawn ``init_log_std``, an
+    accepted step stays inside the drawn KL radius) and the result is finite."""
+    cfg = BASE.replace(**config)
+    _, params = envs_jax.make("LakeWorld", **env)
+    params_0, state, m = jax.device_get(base["run"](jax.random.PRNGKey(1), cfg.hyperparams(), params))
     assert set(m) == set(METRICS)
-    assert _finite(state.params["policy"])
-    assert m["rejected_updates"] in (0.0, 1.0)
-
-
-def test_config_constructor_validates_like_replace() -> None:
-    with pytest.raises(ValueError, match="gamma must be in"):
-        Config(gamma=1.0)
-    with pytest.raises(ValueError, match="algo must be one of cpo, mcpo; got 'mpco' \\(did you mean 'mcpo'\\?\\)"):
-        Config(algo="mpco")
-    with pytest.raises(ValueError, match="unknown Config field 'gama' \\(did you mean 'gamma'\\?\\)"):
-        Config().replace(gama=0.9)
-
-
-def test_config_rejects_values_that_overflow_float32() -> None:
-    with pytest.raises(ValueError, match="kl_step"):
-        Config(kl_step=1e39)
+    assert _finite(state.params["policy"]) and m["rejected_updates"] == 0.0
+    np.testing.assert_array_equal(params_0["policy"]["params"]["log_std"],
+                                  np.full(2, cfg.init_log_std, np.float32))
+    if m["accepted"]:
+        assert m["kl"] <= np.float32(cfg.kl_step) * (1 + 1e-4) + 1e-7, (m["kl"], cfg.kl_step)
+    else:  # rejected by the line search: theta_k is kept
+        assert all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(params_0["policy"]),
+                                                        jax.tree_util.tree_leaves(state.params["policy"]),
+                                                        strict=True))
 
 
 # ------------------------------------------------------------------------------------------------
