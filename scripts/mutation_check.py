@@ -202,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
         _check_imports_resolve_to(copy)
         hints = sorted({h for m in chosen for h in m.hint})
         print(f"baseline: {len(hints)} hint test files, unmutated ...", flush=True)
-        ok, line = _pytest(copy, ["-p", "no:xdist", *hints], args.timeout)
+        ok, line = _pytest(copy, ["-n", "0", *hints], args.timeout)
         if not ok:
             raise SystemExit(f"the unmutated hint tests fail ({line}); fix them first")
         for m in chosen:
@@ -211,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
             path.write_text(original.replace(m.old, m.new, 1))
             t0 = time.time()
             try:
-                passed, line = _pytest(copy, ["-p", "no:xdist", *m.hint], args.timeout)
+                passed, line = _pytest(copy, ["-n", "0", *m.hint], args.timeout)
                 stage = "hint tests"
                 if passed:
                     passed, line = _pytest(copy, ["-n", args.workers, "--dist", "loadfile"], args.timeout)
