@@ -32,7 +32,11 @@ def enable(path: str | os.PathLike | None = None) -> Path | None:
     folder = cache_dir(path)
     if folder is None:
         return None
-    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ValueError(f"--jax-cache (or MCPO_JAX_CACHE): cannot use {folder} as the compilation cache folder "
+                         f"({err.strerror}); give a writable folder, or 'none' to run without the cache") from None
     jax.config.update("jax_compilation_cache_dir", str(folder))
     # Every program of a run is worth keeping: the smallest compile in seconds, not the default 1 s.
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
