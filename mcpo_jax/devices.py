@@ -45,8 +45,14 @@ def use_host_devices(n: int) -> None:
 def select_devices(devices: int | Sequence[jax.Device] | None, rows: int) -> tuple[jax.Device, ...]:
     """The devices a run of ``rows`` rows uses: ``None`` takes the most of ``jax.devices()`` that divide
     ``rows`` (no padding), an integer the first that many, a sequence those devices. Raises ``ValueError``
-    naming ``devices`` before anything is compiled."""
+    naming ``devices`` before anything is compiled.
+
+    In a multi-process run (``jax.distributed``) every process trains some rows: ``None`` takes every device
+    of every process (rows padded to a multiple), an integer ``n`` (a multiple of the process count) the first
+    ``n / process count`` devices of each process, and a sequence must hold devices of every process."""
     available = jax.devices()
+    if jax.process_count() > 1:
+        return _select_global(devices, available)
     if devices is None:
         n = max(d for d in range(1, len(available) + 1) if rows % d == 0)
         return tuple(available[:n])
@@ -61,6 +67,32 @@ def select_devices(devices: int | Sequence[jax.Device] | None, rows: int) -> tup
     devices = tuple(devices)
     if not devices or any(not isinstance(d, jax.Device) for d in devices) or len(set(devices)) != len(devices):
         raise ValueError(f"devices must be a non-empty sequence of distinct jax devices, got {devices!r}")
+    return devices
+
+
+def _select_global(devices: int | Sequence[jax.Device] | None,
+                   available: Sequence[jax.Device]) -> tuple[jax.Device, ...]:
+    procs = jax.process_count()
+    if devices is None:
+        return tuple(available)
+    per_process = {p: [d for d in available if d.process_index == p] for p in range(procs)}
+    fewest = min(len(v) for v in per_process.values())
+    allowed = f"a multiple of the process count {procs} up to {procs * fewest}"
+    if isinstance(devices, bool):
+        raise ValueError(f"devices must be {allowed}, got {devices!r}")
+    if isinstance(devices, (int, np.integer)):
+        if not (1 <= devices <= procs * fewest and devices % procs == 0):
+            raise ValueError(f"devices must be {allowed} in a run of {procs} processes (each process trains "
+                             f"rows on the same number of its own devices), got {devices!r}")
+        k = int(devices) // procs
+        return tuple(d for p in range(procs) for d in per_process[p][:k])
+    devices = tuple(devices)
+    if not devices or any(not isinstance(d, jax.Device) for d in devices) or len(set(devices)) != len(devices):
+        raise ValueError(f"devices must be a non-empty sequence of distinct jax devices, got {devices!r}")
+    absent = sorted(set(range(procs)) - {d.process_index for d in devices})
+    if absent:
+        raise ValueError(f"devices must include devices of every process of the run; none of process(es) "
+                         f"{', '.join(map(str, absent))}")
     return devices
 
 

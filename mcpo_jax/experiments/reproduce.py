@@ -179,22 +179,25 @@ def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, forc
         timing["runs"][r.run_id] = t_run
         files += [f"{r.run_id}/{name}" for name in ("metrics.json", "metrics.csv", "params.npz", "config.json")]
     t_plot = time.time()
-    if exp.kind == "fields":
+    writer = jax.process_index() == 0  # only process 0 of a multi-process run writes
+    if writer and exp.kind == "fields":
         plots.vector_fields(exp_dir / f"{exp.name}.png", exp_dir / f"{exp.name}.csv", exp.title, field_panels)
-    else:
+    elif writer:
         delta = exp.runs[0].delta
         plots.learning_curves(exp_dir / f"{exp.name}.png", exp_dir / f"{exp.name}.csv", exp.title, curves, exp.panels,
                               bounds={"unsafe_prob": (1.0 - delta, f"1 - delta = {1.0 - delta:g}")},
                               task=task if exp.task_panel else None)
-    _write_final_csv(exp_dir / "final.csv", runs)
+    if writer:
+        _write_final_csv(exp_dir / "final.csv", runs)
     tr = timing["runs"].values()
     timing.update({k: sum(t[k] for t in tr) for k in ("compile_s", "run_s", "eval_s", "env_steps")})
     timing.update(plot_s=time.time() - t_plot, wall_s=time.time() - t_start,
                   resumed=any(t["resumed_from"] > 0 for t in tr))
     result = {"experiment": exp.name, "title": exp.title, "kind": exp.kind, "settings": rec, "chunk": settings.chunk,
               "runs": runs, "timing": timing, "provenance": provenance(), "files": files}
-    checkpoint.atomic_write_text(exp_dir / "timing.json", json.dumps(timing, indent=2))
-    checkpoint.atomic_write_text(exp_dir / "result.json", json.dumps(result, indent=1))
+    if writer:
+        checkpoint.atomic_write_text(exp_dir / "timing.json", json.dumps(timing, indent=2))
+        checkpoint.atomic_write_text(exp_dir / "result.json", json.dumps(result, indent=1))
     return result
 
 
@@ -218,9 +221,11 @@ def reproduce(names: list[str], settings: Settings, out: str | Path, *, force: b
         exp = EXPERIMENTS[name]
         log(f"[{i + 1}/{len(names)}] {exp.title}")
         result = run_experiment(exp, settings, out, force=force, progress=progress, log=log)
-        write_summary(out)
+        if jax.process_index() == 0:
+            write_summary(out)
         if not result.get("reused"):
             log(f"{name}: done in {result['timing']['wall_s']:.1f}s -> {out / name}")
-    path = write_summary(out)
-    print(f"{len(names)} experiment(s) in {time.time() - t0:.1f}s; summary: {path}")
+    if jax.process_index() == 0:
+        path = write_summary(out)
+        print(f"{len(names)} experiment(s) in {time.time() - t0:.1f}s; summary: {path}")
     return 0
