@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from mcpo_jax import compile_cache
+from mcpo_jax import compile_cache, distributed
 from mcpo_jax.config import ADVANTAGES, ALGOS, Config
 from mcpo_jax.devices import use_host_devices
 
@@ -90,6 +90,26 @@ def _common(p: argparse.ArgumentParser, host_devices: bool = True) -> None:
                        help="on the CPU, show XLA N devices (one per core is a good choice) so that the runs can be "
                             "split over every core")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    _distributed_flags(p)
+
+
+def _distributed_flags(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("several processes (jax.distributed; docs/scaling.md)")
+    g.add_argument("--distributed", action="store_true",
+                   help="run as one process of several; alone, JAX finds the others under SLURM, Open MPI or "
+                        "Kubernetes")
+    g.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="address of process 0 and a free port (implies --distributed)")
+    g.add_argument("--num-processes", type=int, default=None, metavar="N", help="number of processes")
+    g.add_argument("--process-id", type=int, default=None, metavar="I", help="this process, in [0, N-1]")
+    g.add_argument("--heartbeat-timeout", type=int, default=distributed.DEFAULT_TIMEOUT_S, metavar="SECONDS",
+                   help=f"when a process dies, the others stop within this many seconds "
+                        f"(default {distributed.DEFAULT_TIMEOUT_S})")
+
+
+def _wants_distributed(args: argparse.Namespace) -> bool:
+    return bool(getattr(args, "distributed", False)) or any(
+        getattr(args, k, None) is not None for k in ("coordinator", "num_processes", "process_id"))
 
 
 def _size_flags(p: argparse.ArgumentParser, defaults: str) -> None:
@@ -367,16 +387,41 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
+    multi = False
     try:
-        # Before anything starts JAX's backends: XLA reads the host device count then.
+        # Before anything starts JAX's backends: XLA reads the host device count then, and
+        # jax.distributed.initialize must come first.
+        if _wants_distributed(args):
+            distributed.check(args.coordinator, args.num_processes, args.process_id, args.heartbeat_timeout)
         if getattr(args, "host_devices", None) is not None and args.command != "bench":
             use_host_devices(args.host_devices)
         if args.command != "table1":
             compile_cache.enable(args.jax_cache)
-        return HANDLERS[args.command](args)
-    except ValueError as err:
+        if _wants_distributed(args):
+            distributed.initialize(args.coordinator, args.num_processes, args.process_id,
+                                   timeout=args.heartbeat_timeout)
+            multi = True
+        code = HANDLERS[args.command](args)
+    except BaseException as err:
+        if multi and (isinstance(err, ValueError) and "gloo" in str(err).lower()
+                      or not isinstance(err, (ValueError, SystemExit, KeyboardInterrupt))):
+            # A collective failed (usually: another process died) or something unexpected: say so and leave
+            # at once, without the shutdown barrier's wait for processes that may be dead.
+            if not isinstance(err, (RuntimeError, ValueError)):
+                import traceback
+
+                traceback.print_exc()
+            print(f"mcpo: error: {distributed.stopped(err)}", file=sys.stderr)
+            distributed.exit_now(1)
+        if not isinstance(err, ValueError):
+            raise
         print(f"mcpo: error: {' '.join(str(err).split())}", file=sys.stderr)
+        if multi:
+            distributed.exit_now(2)
         return 2
+    if multi:
+        distributed.finish()
+    return code
 
 
 if __name__ == "__main__":
