@@ -53,6 +53,7 @@ SECTIONS: tuple[tuple[str, tuple[str, ...], str], ...] = (
     ("mcpo_jax.evaluate", ("evaluate", "deterministic_trajectory", "vector_field", "risk_free"), "Evaluation"),
     ("mcpo_jax.checkpoint", ("save", "load", "read_meta"), "Checkpoints"),
     ("mcpo_jax.compile_cache", ("enable",), "Compilation cache"),
+    ("mcpo_jax.distributed", ("initialize", "check", "agree", "finish"), "Several processes"),
     ("mcpo_jax.experiments.reproduce", ("run_experiment", "reproduce"), "The paper's experiments"),
     ("mcpo_jax.experiments.claims", ("check_claims", "write_summary"), "Claims and summary.md"),
     ("mcpo_jax.experiments.table1", ("write_table1",), "Table 1"),
