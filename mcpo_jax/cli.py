@@ -1,7 +1,8 @@
-"""The ``mcpo`` command: ``train``, ``sweep``, ``reproduce``, ``table1``, ``bench``.
+"""The ``mcpo`` command: ``train``, ``sweep``, ``reproduce``, ``table1``, ``bench``, ``eval``, ``plot``.
 
 This is the only argument parser of the package. Bad input is reported as one line ``mcpo: error: ...`` with
-exit code 2, before anything compiles. Every command uses JAX's persistent compilation cache
+exit code 2, before anything compiles; Ctrl-C ends a run with one line (where it stopped, how to resume) and
+exit code 130. Every command uses JAX's persistent compilation cache
 (``mcpo_jax.compile_cache``: ``--jax-cache DIR``, ``MCPO_JAX_CACHE`` or ``~/.cache/mcpo-jax/jax``).
 The modules that start JAX are imported inside the commands, after ``--host-devices`` is applied: XLA reads
 the host device count when its backends start.
@@ -20,7 +21,14 @@ from mcpo_jax import compile_cache, distributed
 from mcpo_jax.config import ADVANTAGES, ALGOS, Config
 from mcpo_jax.devices import use_host_devices
 
-COMMANDS = ("train", "sweep", "reproduce", "table1", "bench")
+COMMANDS = ("train", "sweep", "reproduce", "table1", "bench", "eval", "plot")
+#: ``envs_jax.registered()``, spelled out so that ``--help`` does not import the envs (which create arrays, and so
+#: start JAX's backends before ``--host-devices`` is applied); a test checks that the two agree.
+ENV_NAMES = ("CoastWorld", "Foraging", "LakeWorld")
+ENV_HELP = f"environment: one of {', '.join(ENV_NAMES)}"
+#: The fields of a run's ``config.json`` that ``mcpo train --config`` reads.
+CONFIG_FILE_FIELDS = ("format", "config", "env", "env_overrides", "grid", "seeds", "seed0", "eval_episodes",
+                      "devices", "fast_compile")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -114,7 +122,7 @@ def _wants_distributed(args: argparse.Namespace) -> bool:
 
 def _size_flags(p: argparse.ArgumentParser, defaults: str) -> None:
     p.add_argument("--seeds", type=int, default=None, help=f"seeds per run ({defaults})")
-    p.add_argument("--seed0", type=int, default=0, help="seed k uses PRNGKey(seed0 + k)")
+    p.add_argument("--seed0", type=int, default=None, help="seed k uses PRNGKey(seed0 + k) (default 0)")
     p.add_argument("--iterations", type=int, default=None, help="training iterations")
     p.add_argument("--num-envs", type=int, default=None, help="parallel envs per seed (paper: 500)")
     p.add_argument("--num-steps", type=int, default=None, help="steps per env and iteration (paper: 100)")
@@ -129,22 +137,31 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     p = sub.add_parser("train", help="train CPO or MCPO on one env over several seeds (vmapped, resumable)")
-    p.add_argument("--env", default="LakeWorld", help="an envs_jax env name (default LakeWorld)")
-    p.add_argument("--algo", default="mcpo", help=f"one of {', '.join(ALGOS)} (default mcpo)")
-    p.add_argument("--advantage", default="gae", help=f"one of {', '.join(ADVANTAGES)} (masked_mc: MCPO only)")
+    p.add_argument("--config", default=None, metavar="FILE",
+                   help="a run's config.json (or the same fields in YAML); the flags given override it")
+    p.add_argument("--env", default=None, help=f"{ENV_HELP} (default LakeWorld)")
+    p.add_argument("--algo", default=None, help=f"one of {', '.join(ALGOS)} (default mcpo)")
+    p.add_argument("--advantage", default=None, help=f"one of {', '.join(ADVANTAGES)} (default gae; masked_mc: "
+                                                     f"MCPO only)")
     p.add_argument("--delta", type=float, default=None, help="safety level (bound 1 - delta); default per env")
     p.add_argument("--unsafe-reward", type=float, default=None, help="reward of the unsafe transition")
-    p.add_argument("--random-start", action="store_true", help="navigation envs: random start states")
+    p.add_argument("--random-start", action="store_true", default=None, help="navigation envs: random start states")
     _size_flags(p, "default 10")
+    p.add_argument("--eval-episodes", type=int, default=None,
+                   help="after training, evaluate each seed's final policy on this many episodes (default 0: no)")
+    p.add_argument("--fast-compile", action="store_true", default=None,
+                   help="compile with XLA's backend optimisation off: faster compiles, slower runs (smoke runs)")
     p.add_argument("--devices", type=int, default=None,
                    help="split the seeds over this many of jax.devices() (default: as many as divide --seeds)")
-    p.add_argument("--out", default="runs/train", help="run folder (checkpoint, metrics, params)")
+    p.add_argument("--out", default="runs/train", help="run folder (checkpoint, metrics, params; default runs/train)")
     p.add_argument("--force", action="store_true", help="replace a run folder of another run")
+    p.add_argument("--log", default=None, metavar="tensorboard,wandb",
+                   help="also stream the metrics to TensorBoard (OUT/tensorboard) and/or W&B (OUT/wandb)")
     _common(p)
 
     p = sub.add_parser("sweep", help="a grid of unsafe rewards, deltas or other traceable fields x seeds, "
                                      "one compiled program per algorithm")
-    p.add_argument("--env", default="LakeWorld", help="an envs_jax env name (default LakeWorld)")
+    p.add_argument("--env", default="LakeWorld", help=f"{ENV_HELP} (default LakeWorld)")
     p.add_argument("--algo", default="cpo,mcpo", help="comma-separated algorithms (default cpo,mcpo)")
     p.add_argument("--advantage", default="gae", help="MCPO's estimator: gae or masked_mc (CPO uses gae)")
     p.add_argument("--unsafe-rewards", default=None, metavar="R1,R2,...", help="unsafe rewards to sweep")
@@ -160,6 +177,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--devices", type=int, default=None, help="use the first N of jax.devices() (default all)")
     p.add_argument("--out", default=None, help="output folder (default results/sweeps/<env>)")
     p.add_argument("--force", action="store_true", help="replace run folders of another sweep")
+    p.add_argument("--log", default=None, metavar="tensorboard,wandb",
+                   help="also stream each algorithm's metrics to TensorBoard and/or W&B (under OUT/ALGO)")
     _common(p)
 
     p = sub.add_parser("reproduce", help="the experiments of the paper's Section 5: figures, data, summary.md")
@@ -194,6 +213,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-phases", action="store_true", help="train section: skip the per-phase timings")
     p.add_argument("--out", default="bench.json", help="JSON output (default bench.json)")
     p.add_argument("--jax-cache", default=None, metavar="DIR", help="persistent compilation cache (see train)")
+
+    p = sub.add_parser("eval", help="evaluate the final policies of a run folder on fresh episodes; writes "
+                                    "RUN/eval.json")
+    p.add_argument("run", metavar="RUN", help="a run folder (of mcpo train, sweep or reproduce)")
+    p.add_argument("--episodes", type=int, default=1000, help="episodes per seed and grid point (default 1000)")
+    p.add_argument("--zero-risk", action="store_true",
+                   help="only the task performance: every risk set to 0 (default: also with the true risk)")
+    _common(p)
+
+    p = sub.add_parser("plot", help="learning curves of run folders side by side (and the paths of the final "
+                                    "policies for navigation envs)")
+    p.add_argument("runs", nargs="+", metavar="RUN", help="run folders")
+    p.add_argument("--out", required=True, metavar="FILE.png", help="the PNG to write")
+    p.add_argument("--title", default=None, help="figure title (default: the runs and their envs)")
+    _common(p)
     return parser
 
 
@@ -205,34 +239,105 @@ def _pick(given: Any, default: Any) -> Any:
     return default if given is None else given
 
 
+def _config_file(path: str) -> dict[str, Any]:
+    """The fields of a run's ``config.json`` (JSON, or YAML when the file ends in .yaml/.yml and PyYAML is
+    installed), checked against :data:`CONFIG_FILE_FIELDS`."""
+    file = Path(path)
+    try:
+        text = file.read_text()
+    except OSError as err:
+        raise ValueError(f"--config {path}: {err.strerror or err}") from None
+    if file.suffix.lower() in (".yaml", ".yml"):
+        try:
+            import yaml
+        except ImportError:
+            raise ValueError(f"--config {path}: reading YAML needs PyYAML (pip install pyyaml); or give the "
+                             f"file as JSON") from None
+        try:
+            data = yaml.safe_load(text)
+        except yaml.YAMLError as err:
+            raise ValueError(f"--config {path} is not valid YAML: {err}") from None
+    else:
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as err:
+            raise ValueError(f"--config {path} is not valid JSON: {err}") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"--config {path} must hold a mapping of the fields {', '.join(CONFIG_FILE_FIELDS)}")
+    unknown = sorted(set(data) - set(CONFIG_FILE_FIELDS))
+    if unknown:
+        raise ValueError(f"--config {path}: unknown field {unknown[0]!r}; the fields are "
+                         f"{', '.join(CONFIG_FILE_FIELDS)}")
+    if data.get("grid"):
+        raise ValueError(f"--config {path} has a grid ({', '.join(data['grid'])}): train it with mcpo sweep")
+    for name, kind in (("config", dict), ("env_overrides", dict)):
+        if name in data and not isinstance(data[name], kind):
+            raise ValueError(f"--config {path}: {name} must be a mapping, got {data[name]!r}")
+    return data
+
+
+def _summary(m: dict[str, Any]) -> str:
+    from mcpo_jax.runner import last_means
+
+    means = last_means(m, ("return", "unsafe_prob", "safe_return"))
+    if means is None:
+        return ("no episode ended in the final iteration, so there is no return to report (longer segments, "
+                "--num-steps, let episodes end)")
+    return (f"final return {means['return']:.2f}  unsafe_prob {means['unsafe_prob']:.3f}  "
+            f"safe_return {means['safe_return']:.2f}")
+
+
 def cmd_train(args: argparse.Namespace) -> int:
-    """``mcpo train``: one ``runner.run`` without a grid; prints the final metrics and timing."""
-    _check_env(args.env)
-    config = Config(algo=args.algo, advantage=args.advantage, num_envs=_pick(args.num_envs, 500),
-                    num_steps=_pick(args.num_steps, 100), num_iterations=_pick(args.iterations, 100),
-                    delta=args.delta if args.delta is not None else _env_delta(args.env))
+    """``mcpo train``: one ``runner.run`` without a grid; prints the final metrics and timing. Flags override
+    ``--config FILE``, which overrides the defaults."""
+    file = _config_file(args.config) if args.config else {}
+    env_name = _pick(args.env, file.get("env", "LakeWorld"))
+    _check_env(env_name)
+    if "config" in file:
+        config = Config.from_dict(file["config"])
+    else:
+        config = Config(num_envs=500, num_steps=100, num_iterations=100, delta=_env_delta(env_name))
+    flags = {"algo": args.algo, "advantage": args.advantage, "num_envs": args.num_envs, "num_steps": args.num_steps,
+             "num_iterations": args.iterations, "delta": args.delta}
+    config = config.replace(**{k: v for k, v in flags.items() if v is not None})
     config = config.replace(**_assignments(args.set, "--set"))
-    overrides: dict[str, Any] = {}
+    overrides: dict[str, Any] = dict(file.get("env_overrides", {}))
     if args.unsafe_reward is not None:
         overrides["unsafe_reward"] = args.unsafe_reward
     if args.random_start:
         overrides["random_start"] = True
-    import numpy as np
+    loggers = None
+    if args.log:
+        from mcpo_jax import loggers as loggers_lib
 
-    from mcpo_jax.runner import run
+        loggers_lib.check_names(_names(args.log))
+    from mcpo_jax.runner import Interrupted, run
 
-    res = run(config, args.env, overrides, seeds=_pick(args.seeds, 10), seed0=args.seed0, out=args.out,
-              chunk=_pick(args.chunk, 10), devices=args.devices, force=args.force, progress=not args.quiet,
-              label=f"{config.algo} {args.env}")
-    m, t = res["metrics"], res["timing"]
-    last = {k: m[k][:, -1] for k in ("return", "unsafe_prob", "safe_return")}
-    if all(np.isfinite(v).any() for v in last.values()):
-        print(f"final return {np.nanmean(last['return']):.2f}  unsafe_prob {np.nanmean(last['unsafe_prob']):.3f}"
-              f"  safe_return {np.nanmean(last['safe_return']):.2f}")
-    else:
-        print("final iteration: no episode ended in some seeds (no return to report)")
+    out = Path(args.out)
+    kwargs = dict(seeds=_pick(args.seeds, file.get("seeds", 10)), seed0=_pick(args.seed0, file.get("seed0", 0)),
+                  out=out, chunk=_pick(args.chunk, 10), devices=_pick(args.devices, file.get("devices")),
+                  eval_episodes=_pick(args.eval_episodes, file.get("eval_episodes", 0)),
+                  fast_compile=bool(_pick(args.fast_compile, file.get("fast_compile", False))), force=args.force,
+                  progress=not args.quiet, label=f"{config.algo} {env_name}")
+    if args.log:
+        loggers = loggers_lib.make(_names(args.log), out)
+        kwargs["callback"] = loggers
+    try:
+        res = run(config, env_name, overrides, **kwargs)
+    except Interrupted as err:
+        raise Interrupted(err.done, err.total, None) from None  # one folder: the message needs no name
+    finally:
+        if loggers is not None:
+            loggers.close()
+    t = res["timing"]
+    if t["resumed_from"] >= config.num_iterations:
+        print(f"{out} is complete ({config.num_iterations} iterations, {res['rows']} seeds); nothing to train")
+        print(_summary(res["metrics"]))
+        return 0
+    print(_summary(res["metrics"]))
     rate = f"{t['env_steps'] / t['run_s']:,.0f} env steps/s" if t["run_s"] > 0 else "nothing left to run"
-    print(f"compile {t['compile_s']:.1f}s  run {t['run_s']:.1f}s  ({rate})  -> {args.out}")
+    resumed = f", resumed at {t['resumed_from']}" if t["resumed_from"] else ""
+    print(f"compile {t['compile_s']:.1f}s  run {t['run_s']:.1f}s  ({rate}{resumed})  -> {out}")
     return 0
 
 
@@ -279,25 +384,51 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                 num_steps=_pick(args.num_steps, sizes["num_steps"]),
                 num_iterations=_pick(args.iterations, sizes["iterations"]), **sizes["config"], **sets)
     configs = {a: Config(algo=a, advantage=args.advantage if a == "mcpo" else "gae", **base) for a in algos}
-    from mcpo_jax import sweep_report
-    from mcpo_jax.runner import run, validate_grid
+    from mcpo_jax.runner import validate_grid
 
     for config in configs.values():  # everything validated before the first compilation
         validate_grid(config, args.env, env_overrides, grid)
     out = Path(args.out) if args.out else Path("results/sweeps") / args.env
+    log_names = []
+    if args.log:
+        from mcpo_jax import loggers as loggers_lib
+
+        log_names = loggers_lib.check_names(_names(args.log))
+    import contextlib
+
+    import jax
+
+    from mcpo_jax import runlock
+
+    lock = runlock.hold(out, "sweep folder") if jax.process_index() == 0 else contextlib.nullcontext()
+    with lock:
+        return _sweep(args, configs, grid, env_overrides, sizes, out, log_names)
+
+
+def _sweep(args: argparse.Namespace, configs: dict[str, Config], grid: dict[str, list[float]],
+           env_overrides: dict[str, Any], sizes: dict[str, Any], out: Path, log_names: list[str]) -> int:
+    import jax
+
+    from mcpo_jax import loggers as loggers_lib
+    from mcpo_jax import sweep_report
+    from mcpo_jax.runner import run
+
     results = {}
     for algo, config in configs.items():
-        res = run(config, args.env, env_overrides, grid=grid, seeds=_pick(args.seeds, sizes["seeds"]),
-                  seed0=args.seed0, out=out / algo, chunk=_pick(args.chunk, 10), devices=args.devices,
-                  eval_episodes=_pick(args.eval_episodes, sizes["eval_episodes"]), force=args.force,
-                  progress=not args.quiet, label=f"{algo} {args.env}")
+        loggers = loggers_lib.make(log_names, out / algo) if log_names else None
+        try:
+            res = run(config, args.env, env_overrides, grid=grid, seeds=_pick(args.seeds, sizes["seeds"]),
+                      seed0=_pick(args.seed0, 0), out=out / algo, chunk=_pick(args.chunk, 10), devices=args.devices,
+                      eval_episodes=_pick(args.eval_episodes, sizes["eval_episodes"]), force=args.force,
+                      progress=not args.quiet, label=f"{algo} {args.env}", callback=loggers)
+        finally:
+            if loggers is not None:
+                loggers.close()
         t = res["timing"]
         rate = f"{t['env_steps'] / t['run_s']:,.0f} env steps/s" if t["run_s"] > 0 else "already trained"
         print(f"{algo}: {res['rows']} runs on {res['num_devices']} device(s): compile {t['compile_s']:.1f}s, "
               f"train {t['run_s']:.1f}s ({rate}), eval {t['eval_s']:.1f}s", flush=True)
         results[algo] = res
-    import jax
-
     if jax.process_index() == 0:
         written = sweep_report.write_outputs(out, results, args.env)
         for row in sweep_report.point_summary(results):
@@ -342,9 +473,16 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         exp = paper.EXPERIMENTS[name]
         for r in exp.runs:
             paper.run_config(exp, r, settings)
+    import contextlib
+
+    import jax
+
+    from mcpo_jax import runlock
     from mcpo_jax.experiments import reproduce
 
-    return reproduce.reproduce(names, settings, out, force=args.force, progress=not args.quiet)
+    lock = runlock.hold(out, "results folder") if jax.process_index() == 0 else contextlib.nullcontext()
+    with lock:
+        return reproduce.reproduce(names, settings, out, force=args.force, progress=not args.quiet)
 
 
 def cmd_table1(args: argparse.Namespace) -> int:
@@ -368,8 +506,50 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_eval(args: argparse.Namespace) -> int:
+    """``mcpo eval RUN``: :func:`mcpo_jax.runs.evaluate_run` of the run folder, written to ``RUN/eval.json``."""
+    if isinstance(args.episodes, bool) or args.episodes < 1:
+        raise ValueError(f"--episodes must be an integer >= 1, got {args.episodes!r}")
+    import numpy as np
+
+    from mcpo_jax import checkpoint, runlock
+    from mcpo_jax.runs import evaluate_run, load_run
+
+    run = load_run(args.run)
+    with runlock.hold(run.path):
+        res = evaluate_run(run, episodes=args.episodes, zero_risk=args.zero_risk)
+        checkpoint.atomic_write_text(run.path / "eval.json", json.dumps(res, allow_nan=True))
+    for part, what in (("task", "risks 0"), ("eval", "true risk")):
+        if part in res:
+            r = {f: float(np.mean(v)) for f, v in res[part].items()}
+            print(f"{part} ({what}, {args.episodes} episodes x {run.seeds} seeds): return {r['return']:.2f}  "
+                  f"unsafe_prob {r['unsafe_prob']:.3f}  goal_prob {r['goal_prob']:.3f}  length {r['length']:.1f}")
+    print(f"-> {run.path / 'eval.json'}")
+    return 0
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    """``mcpo plot RUN [RUN ...] --out FILE.png``: :func:`mcpo_jax.runs.plot_runs`."""
+    if not args.out.lower().endswith(".png"):
+        raise ValueError(f"--out must name a .png file, got {args.out!r}")
+    from mcpo_jax.runs import load_run, plot_runs
+
+    runs = [load_run(r) for r in args.runs]
+    print(f"-> {plot_runs(runs, args.out, title=args.title)}")
+    return 0
+
+
 HANDLERS = {"train": cmd_train, "sweep": cmd_sweep, "reproduce": cmd_reproduce, "table1": cmd_table1,
-            "bench": cmd_bench}
+            "bench": cmd_bench, "eval": cmd_eval, "plot": cmd_plot}
+
+
+def _interrupted(err: KeyboardInterrupt) -> str:
+    """The one line of a Ctrl-C: where the run stopped and how to resume."""
+    done, total, out = (getattr(err, k, None) for k in ("done", "total", "out"))
+    where = f"interrupted at {done}/{total} iterations" if done is not None else "interrupted"
+    if out is not None:
+        where += f" of {out}"
+    return f"{where}; run the same command to resume"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -413,6 +593,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                 traceback.print_exc()
             print(f"mcpo: error: {distributed.stopped(err)}", file=sys.stderr)
             distributed.exit_now(1)
+        if isinstance(err, KeyboardInterrupt):
+            print(_interrupted(err), file=sys.stderr)
+            if multi:
+                distributed.exit_now(130)
+            return 130
         if not isinstance(err, ValueError):
             raise
         print(f"mcpo: error: {' '.join(str(err).split())}", file=sys.stderr)

@@ -315,25 +315,36 @@ def last_means(metrics: Mapping[str, np.ndarray], names: Sequence[str] = ("retur
 
 
 class Progress:
-    """The progress display on stderr (tqdm): iteration, ETA, env steps/s, and the last iteration's mean
-    return and unsafe probability (or that no episode ended in it)."""
+    """The progress display on stderr (tqdm): iteration, time so far, ETA, env steps/s, and the last
+    iteration's mean return and unsafe probability (or that no episode ended in it). The ETA and the rate
+    count training time only (compilation excluded)."""
 
     def __init__(self, total: int, label: str, enabled: bool = True, initial: int = 0):
         from tqdm.auto import tqdm
 
         self.bar = tqdm(total=total, initial=initial, desc=label, disable=not enabled, file=sys.stderr,
-                        unit="it", leave=True, mininterval=0.0,
-                        bar_format="{desc} [{bar:24}] {n_fmt}/{total_fmt} {elapsed}<{remaining}{postfix}")
+                        unit="it", leave=True, mininterval=0.0, dynamic_ncols=False,
+                        bar_format="{desc} [{bar:24}] {n_fmt}/{total_fmt} {elapsed}{postfix}")
+        self.run_s, self.iterations = 0.0, 0
 
     def update(self, chunk: Chunk) -> None:
         """Advance to ``chunk.done`` and show its rate and last iteration."""
+        from tqdm import tqdm
+
+        self.run_s += chunk.run_s
+        self.iterations += chunk.done - chunk.start
+        eta = tqdm.format_interval((chunk.total - chunk.done) * self.run_s / max(self.iterations, 1))
         means = last_means(chunk.metrics)
         stats = (f"return {means['return']:.2f}, unsafe_prob {means['unsafe_prob']:.3f}" if means
                  else "no episode ended in the last iteration")
-        self.bar.set_postfix_str(f"{chunk.env_steps_per_s:,.0f} env steps/s, {stats}", refresh=False)
+        self.bar.set_postfix_str(f"ETA {eta}, {chunk.env_steps_per_s:,.0f} env steps/s, {stats}", refresh=False)
         self.bar.update(chunk.done - self.bar.n)
 
-    def close(self) -> None:
+    def close(self, done: int | None = None) -> None:
+        """End the display (at ``done`` iterations, if given: an interrupted run's last finished chunk)."""
+        if done is not None and done != self.bar.n:
+            self.bar.n = done
+            self.bar.refresh()
         self.bar.close()
 
 
@@ -489,7 +500,8 @@ def run(config: Config, env_name: str, env_overrides: Mapping[str, Any] | None =
 
         result: dict[str, Any] = {"axes": [a.name for a in axes], "grid": {a.name: a.values.tolist() for a in axes},
                                   "shape": shape, "seeds": seeds}
-        bar = Progress(total, label or f"{config.algo} {env_name} ({rows} runs)", progress, initial=done)
+        bar = Progress(total, label or f"{config.algo} {env_name} ({rows} runs)", progress and done < total,
+                       initial=done)
         programs: dict[int, Any] = {}
         try:
             while done < total:
@@ -518,7 +530,7 @@ def run(config: Config, env_name: str, env_overrides: Mapping[str, Any] | None =
                 if callback is not None:
                     callback(info)
         except KeyboardInterrupt:
-            bar.close()
+            bar.close(done)
             raise Interrupted(done, total, out) from None
         bar.close()
         if eval_episodes:

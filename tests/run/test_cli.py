@@ -164,7 +164,7 @@ def test_a_damaged_checkpoint_gives_a_one_line_error(reference: Path, tmp_path: 
         ckpt.write_bytes(np.random.default_rng(0).bytes(4096))
     elif damage == "flip_leaf":  # the metadata still reads, one array does not
         ckpt.write_bytes(data)
-        offset, size = _leaf_data_offset(ckpt, "leaf_00003.npy")
+        offset, size = _leaf_data_offset(ckpt, "state/params/policy/params/mean/Dense_0/kernel.npy")
         damaged = bytearray(data)
         damaged[offset + size - 3] ^= 0xFF
         ckpt.write_bytes(bytes(damaged))
