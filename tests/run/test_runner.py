@@ -240,8 +240,21 @@ def test_resume_after_a_partial_run_is_bit_identical_and_counts_only_its_own_ste
     assert checkpoint.read_meta(out / "checkpoint.npz")["done"] == 1
     # stopped after the first chunk's checkpoint, before its metrics.csv (the lock file stays, unlocked)
     assert sorted(p.name for p in out.iterdir()) == [".lock", "checkpoint.npz"]
-    res = run(MCPO, ENV, OVERRIDES, grid=GRID, out=out, **RUN_KW)
+    chunks, csv_rows = [], []
+
+    def callback(chunk: runner.Chunk) -> None:  # after the chunk's checkpoint and metrics.csv
+        chunks.append(chunk)
+        csv_rows.append(len((out / "metrics.csv").read_text().splitlines()) - 1)
+
+    res = run(MCPO, ENV, OVERRIDES, grid=GRID, out=out, callback=callback, **RUN_KW)
     assert calls == [1, 2, 3]  # resumed at iteration 1
+    assert [(c.start, c.done, c.total) for c in chunks] == [(1, 2, 3), (2, 3, 3)]
+    assert csv_rows == [2 * ROWS, 3 * ROWS]  # metrics.csv grows with every chunk
+    for c in chunks:
+        assert c.axes == ["unsafe_reward", "delta"] and c.grid == GRID and c.seeds == SEEDS and c.spec == res["spec"]
+        assert c.env_steps == STEPS_PER_ITERATION and c.run_s > 0 and c.env_steps_per_s > 0
+        for name in METRICS:  # the chunk's own iterations, grid-shaped
+            assert np.array_equal(c.metrics[name], mcpo["metrics"][name][..., c.start:c.done], equal_nan=True), name
     assert _results_equal(res, mcpo)
     assert res["timing"]["resumed_from"] == 1 and mcpo["timing"]["resumed_from"] == 0
     assert res["timing"]["env_steps"] == 2 * STEPS_PER_ITERATION
