@@ -198,7 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="rerun the exhaustive single-rate layout search (about half a minute)")
 
     p = sub.add_parser("bench", help="env and training throughput, compile time, memory, FLOP/s")
-    p.add_argument("--what", default="env", help="sections among env, train, sweep, matmul (default env)")
+    p.add_argument("--what", default="env", help="sections among env, train, sweep, matmul, distributed (default env)")
     p.add_argument("--envs", default="LakeWorld,CoastWorld", help="env names (the train section uses the first)")
     p.add_argument("--num-envs", default="1,16,256,4096,65536", help="env section: vmapped env counts")
     p.add_argument("--num-steps", type=int, default=1000, help="env section: scan length per call")
@@ -311,8 +311,11 @@ def cmd_train(args: argparse.Namespace) -> int:
         from mcpo_jax import loggers as loggers_lib
 
         loggers_lib.check_names(_names(args.log))
-    from mcpo_jax.runner import Interrupted, run
+    from mcpo_jax.runner import FORMAT, Interrupted, run
 
+    if file.get("format", FORMAT) != FORMAT:
+        raise ValueError(f"--config {args.config} is a run of format {file['format']}; this mcpo-jax reads format "
+                         f"{FORMAT}")
     out = Path(args.out)
     kwargs = dict(seeds=_pick(args.seeds, file.get("seeds", 10)), seed0=_pick(args.seed0, file.get("seed0", 0)),
                   out=out, chunk=_pick(args.chunk, 10), devices=_pick(args.devices, file.get("devices")),

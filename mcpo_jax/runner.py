@@ -320,7 +320,7 @@ class Progress:
     count training time only (compilation excluded)."""
 
     def __init__(self, total: int, label: str, enabled: bool = True, initial: int = 0):
-        from tqdm.auto import tqdm
+        from tqdm import tqdm
 
         self.bar = tqdm(total=total, initial=initial, desc=label, disable=not enabled, file=sys.stderr,
                         unit="it", leave=True, mininterval=0.0, dynamic_ncols=False,
