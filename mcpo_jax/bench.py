@@ -71,6 +71,19 @@ Sections
     only: init, compilation and evaluation excluded), ``steps_per_s = env_steps / run_s`` counting every
     point and seed.
 
+``distributed``
+    One process with 2 host devices against 2 processes (``jax.distributed`` on 127.0.0.1, gloo) with 1
+    device each: the same 2 devices in all, the same rows per device, so the same bits. Per algorithm of
+    ``algos``, at ``train_envs`` x ``train_steps`` env steps per seed and iteration (paper: 500 x 100) and the
+    largest seed count of ``seeds`` (default 10), one ``runner.run`` of ``2 + repeats`` iterations with
+    ``chunk=1`` in fresh subprocesses (``JAX_PLATFORMS=cpu``, no compilation cache): ``compile_s`` (the
+    slowest process's), ``iter_s`` (median of the chunks after the first: the update plus the gather of the
+    chunk's metrics to every process, which is what a multi-process run adds), ``steps_per_s = seeds * batch
+    / iter_s``, and ``vs_one_process`` (this row's ``steps_per_s`` over the one-process row's). Both rows'
+    final parameters are compared (``same_bits``). The 2048^3 matmul (``peak_gflops``) is measured in this
+    process before and after the section (``matmul_before_gflops``, ``matmul_after_gflops``): a drop means
+    the machine was busy with something else.
+
 FLOP counts
 -----------
 XLA's ``compiled.cost_analysis()`` (a dict, or a list of one dict per program in some jax versions: the
@@ -143,7 +156,7 @@ from mcpo_jax.config import ALGOS, Config
 from mcpo_jax.runner import run as runner_run
 from mcpo_jax.runner import seed_keys
 
-SECTIONS = ("env", "train", "sweep", "matmul")
+SECTIONS = ("env", "train", "sweep", "matmul", "distributed")
 DEFAULT_NUM_ENVS = (1, 16, 256, 4096, 65536)
 #: ``(m, k, n)`` of the matmul section; the first is the peak the train section compares with.
 MATMUL_SHAPES: tuple[tuple[int, int, int], ...] = ((2048, 2048, 2048), (50000, 64, 32), (3125, 64, 32))
@@ -668,6 +681,132 @@ SWEEP_COLUMNS = (
 
 
 # ----------------------------------------------------------------------------------------------
+# Section: distributed
+
+
+def distributed_throughput(spec: dict[str, Any]) -> dict[str, Any]:
+    """In this process (one of the section's subprocesses; with ``spec["coordinator"]`` it has joined the
+    multi-process run already): one ``runner.run`` of ``spec["algo"]`` over ``spec["seeds"]`` seeds with
+    ``chunk=1``, timed per chunk (module docstring). Also returns a digest of the final parameters."""
+    import hashlib
+
+    from mcpo_jax import distributed
+
+    config = Config(algo=spec["algo"], num_envs=spec["num_envs"], num_steps=spec["num_steps"],
+                    num_iterations=spec["iterations"])
+    chunks: list[float] = []
+    res = runner_run(config, spec["env"], {}, seeds=spec["seeds"], chunk=1, devices=None, progress=False,
+                     callback=lambda c: chunks.append(c.run_s), fast_compile=bool(spec.get("fast_compile")))
+    iter_s = statistics.median(chunks[1:] or chunks)
+    digest = hashlib.sha256()
+    for leaf in jax.tree_util.tree_leaves(res["params"]):
+        digest.update(np.ascontiguousarray(leaf).tobytes())
+    row = {"algo": spec["algo"], "env": spec["env"], "processes": jax.process_count(),
+           "process": jax.process_index(), "local_devices": jax.local_device_count(), "devices": res["num_devices"],
+           "seeds": spec["seeds"], "num_envs": spec["num_envs"], "num_steps": spec["num_steps"],
+           "batch": config.batch_size, "iterations": spec["iterations"],
+           "compile_s": res["timing"]["compile_s"], "chunk_s": chunks, "iter_s": iter_s,
+           "steps_per_s": spec["seeds"] * config.batch_size / iter_s, "params_sha256": digest.hexdigest(),
+           "peak_rss_mib": peak_rss_mib(), "device": device_description()}
+    distributed.finish()
+    return row
+
+
+#: Seconds any subprocess of the distributed section may take.
+DISTRIBUTED_TIMEOUT_S = 1800
+
+
+def _distributed_rows(spec: dict[str, Any], processes: int) -> list[dict[str, Any]]:
+    """:func:`distributed_throughput` in ``processes`` fresh interpreters (one with 2 host devices when
+    ``processes`` is 1; else a ``jax.distributed`` run on 127.0.0.1 with 1 device each); their rows."""
+    import socket
+
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    env["XLA_FLAGS"] = devices_lib.host_device_flags(env.get("XLA_FLAGS", ""), 2 // processes)
+    root = str(Path(__file__).resolve().parent.parent)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH", "")) if p)
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    # jax.distributed starts before anything creates an array (importing envs_jax does).
+    code = ("import json, sys; spec = json.loads(sys.argv[1]); from mcpo_jax import distributed\n"
+            "if 'coordinator' in spec: distributed.initialize(spec['coordinator'], spec['num_processes'], "
+            "spec['process_id'])\n"
+            "from mcpo_jax import bench; print('BENCH_ROW ' + json.dumps(bench.distributed_throughput(spec)))")
+    procs = []
+    with tempfile.TemporaryDirectory(prefix="mcpo-bench-distributed-") as logs:
+        for i in range(processes):
+            extra = (dict(coordinator=f"127.0.0.1:{port}", num_processes=processes, process_id=i)
+                     if processes > 1 else {})
+            log = open(Path(logs) / f"{i}.log", "w+")  # closed below
+            procs.append((subprocess.Popen([sys.executable, "-c", code, json.dumps(dict(spec, **extra))], env=env,
+                                           stdout=subprocess.PIPE, stderr=log, text=True), log))
+        rows = []
+        try:
+            for proc, log in procs:
+                stdout, _ = proc.communicate(timeout=DISTRIBUTED_TIMEOUT_S)
+                lines = [ln for ln in stdout.splitlines() if ln.startswith("BENCH_ROW ")]
+                log.seek(0)
+                if proc.returncode != 0 or not lines:
+                    raise RuntimeError(f"distributed benchmark subprocess failed ({proc.returncode}):\n"
+                                       f"{log.read()[-3000:]}")
+                rows.append(json.loads(lines[-1][len("BENCH_ROW "):]))
+        finally:
+            for proc, log in procs:
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
+                log.close()
+    return rows
+
+
+def section_distributed(a: dict[str, Any]) -> list[dict[str, Any]]:
+    """1 process x 2 host devices, then 2 processes x 1 device, per algorithm (module docstring)."""
+    seeds = max(a["seeds"])
+    spec = dict(env=a["envs"][0], seeds=seeds, num_envs=a["train_envs"], num_steps=a["train_steps"],
+                iterations=2 + a["repeats"], fast_compile=COMPILER_OPTIONS is not None)
+    before = bench_matmul(*PEAK_SHAPE, repeats=a["repeats"], seed=a["seed"])["gflops"]
+    rows = []
+    for algo in a["algos"]:
+        one = None
+        for processes in (1, 2):
+            _log(f"distributed: {algo} {spec['env']} seeds={seeds}, {processes} process(es) x "
+                 f"{2 // processes} device(s)")
+            per_process = _distributed_rows(dict(spec, algo=algo), processes)
+            row = dict(per_process[0], compile_s=max(r["compile_s"] for r in per_process),
+                       iter_s=max(r["iter_s"] for r in per_process),
+                       processes_iter_s=[r["iter_s"] for r in per_process],
+                       processes_compile_s=[r["compile_s"] for r in per_process],
+                       peak_rss_mib=max(r["peak_rss_mib"] for r in per_process))
+            row["steps_per_s"] = seeds * row["batch"] / row["iter_s"]
+            row["setup"] = f"{processes} x {2 // processes}"
+            one = one or row
+            row["vs_one_process"] = row["steps_per_s"] / one["steps_per_s"]
+            row["same_bits"] = all(r["params_sha256"] == one["params_sha256"] for r in per_process)
+            rows.append(row)
+    after = bench_matmul(*PEAK_SHAPE, repeats=a["repeats"], seed=a["seed"])["gflops"]
+    for row in rows:
+        row.update(matmul_before_gflops=before, matmul_after_gflops=after)
+    _log(f"distributed: matmul {PEAK_SHAPE[0]}^3 {before:.1f} GFLOP/s before, {after:.1f} after")
+    return rows
+
+
+DISTRIBUTED_COLUMNS = (
+    ("algo", "algo", ""),
+    ("setup", "processes x devices", ""),
+    ("seeds", "seeds", "d"),
+    ("batch", "env steps per seed and iteration", ",d"),
+    ("compile_s", "compile s (slowest process)", ".1f"),
+    ("iter_s", "s / iteration", ".3f"),
+    ("steps_per_s", "env steps/s", ",.0f"),
+    ("vs_one_process", "vs 1 process", ".3f"),
+    ("same_bits", "same bits", ""),
+    ("peak_rss_mib", "peak RSS MiB (per process)", ".0f"),
+)
+
+
+# ----------------------------------------------------------------------------------------------
 # Validation and the entry point
 
 
@@ -836,6 +975,11 @@ def run_benchmarks(what: Sequence[str], *, envs: Sequence[str] = ("LakeWorld", "
             phase_rows = phase_table_rows(rows)
             if phase_rows:
                 tables["train_phases"] = markdown_table(phase_rows, PHASE_COLUMNS)
+        elif section == "distributed":
+            rows = section_distributed(a)
+            tables["distributed"] = markdown_table(rows, DISTRIBUTED_COLUMNS)
+            print(f"\nmatmul {PEAK_SHAPE[0]}^3 float32 in this process: {rows[0]['matmul_before_gflops']:.1f} "
+                  f"GFLOP/s before the section, {rows[0]['matmul_after_gflops']:.1f} after", flush=True)
         else:
             rows = section_sweep(a)
             tables["sweep"] = markdown_table(rows, SWEEP_COLUMNS)
