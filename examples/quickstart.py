@@ -13,6 +13,25 @@
 # `examples/quickstart.py` is this notebook as a script (`python examples/build_notebook.py` rebuilds the
 # notebook from it). The tests run it with `MCPO_QUICKSTART_FAST=1`, which shrinks the run to seconds.
 
+# %% [markdown]
+# ## Install
+#
+# The next cell installs mcpo-jax into this kernel's Python from the repository the notebook is in (the folder
+# above `examples/`), unless it is installed already. Elsewhere, run `pip install -e .` in a clone first.
+
+# %%
+import importlib.util
+import subprocess
+import sys
+from pathlib import Path
+
+if importlib.util.find_spec("mcpo_jax") is None:
+    repo = Path(__file__).resolve().parents[1] if "__file__" in globals() else Path.cwd().parent
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "-e", str(repo)], check=True)
+import mcpo_jax
+
+print("mcpo-jax", mcpo_jax.__version__)
+
 # %%
 import os
 import time
