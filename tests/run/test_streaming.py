@@ -262,3 +262,35 @@ def test_an_unknown_or_missing_logger_is_refused_before_anything_compiles(tmp_pa
     err = capsys.readouterr().err
     assert rc == 2 and "--log must be among tensorboard, wandb; got 'tensorbord'" in err, err
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("command", [
+    ["train", "--iterations", "2"],
+    ["sweep", "--quick", "--unsafe-rewards", "0,-500", "--algo", "mcpo"],
+    ["reproduce", "--quick", "--only", "fig3"],
+])
+def test_a_folder_held_by_a_live_process_is_refused_naming_it(command: list[str], sub_env: dict[str, str],
+                                                              tmp_path: Path, capsys: pytest.CaptureFixture[str]
+                                                              ) -> None:
+    """Another process holds the folder's lock (as a running train, sweep or reproduce does): every writing
+    command is refused with one line naming that process, before anything compiles; once the holder is
+    gone (killed), the lock is free."""
+    from mcpo_jax import cli, runlock
+
+    out = tmp_path / "held"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys\nfrom mcpo_jax import runlock\nwith runlock.hold(sys.argv[1]):\n"
+         "    print('held', flush=True)\n    sys.stdin.read()\n", str(out)],
+        env=sub_env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        rc = cli.main([*command, "--out", str(out), "--quiet", "--jax-cache", "none"])
+        err = capsys.readouterr().err
+        assert rc == 2 and err.strip().count("\n") == 0, err
+        assert f"{out} is being written by another process (pid {holder.pid} on host " in err, err
+        assert not (out / "checkpoint.npz").exists() and not (out / "summary.md").exists()
+    finally:
+        holder.kill()
+        holder.wait(timeout=60)
+    with runlock.hold(out):  # a killed holder leaves no stuck lock
+        pass
