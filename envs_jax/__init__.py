@@ -6,7 +6,7 @@ import difflib
 from collections.abc import Callable
 from typing import Any
 
-from envs_jax.core import Box, Env
+from envs_jax.core import Box, Discrete, Env
 
 _REGISTRY: dict[str, Callable[..., tuple[Env, Any]]] = {}
 
@@ -47,4 +47,4 @@ def _register_builtin() -> None:
 
 _register_builtin()
 
-__all__ = ["Box", "Env", "make", "register", "registered"]
+__all__ = ["Box", "Discrete", "Env", "make", "register", "registered"]

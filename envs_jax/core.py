@@ -37,6 +37,23 @@ class Box:
         return jnp.all((x >= self.low) & (x <= self.high))
 
 
+@struct.dataclass
+class Discrete:
+    """A discrete space of ``n`` actions ``0, ..., n - 1`` (``n`` is static); actions are int32 scalars."""
+
+    n: int = struct.field(pytree_node=False)
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return ()
+
+    def sample(self, key: PRNGKey) -> Array:
+        return jax.random.randint(key, (), 0, self.n, dtype=jnp.int32)
+
+    def contains(self, x: Array) -> Array:
+        return (x >= 0) & (x < self.n)
+
+
 class Env:
     """Base class: subclasses implement ``reset_env``, ``step_env``, the spaces and ``default_params``.
 

@@ -27,9 +27,10 @@ class EpisodeStatsState:
 
 
 class EpisodeStats(Env):
-    """Wraps an env and tracks the running episode's return and length."""
+    """Wraps any env of the contract (``envs_jax.contract``) and tracks the running episode's return and
+    length."""
 
-    def __init__(self, env: Env):
+    def __init__(self, env: Any):
         self._env = env
 
     def __getattr__(self, name: str) -> Any:
@@ -59,7 +60,7 @@ class EpisodeStats(Env):
         return self._env.action_space(params)
 
     def reset_env(self, key, params):
-        obs, env_state = self._env.reset_env(key, params)
+        obs, env_state = self._env.reset(key, params)
         zero = jnp.zeros((), jnp.float32)
         return obs, EpisodeStatsState(env_state, zero, jnp.zeros((), jnp.int32))
 

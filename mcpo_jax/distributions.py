@@ -1,22 +1,28 @@
-"""Diagonal Gaussian policy distribution with a state-independent log-std.
+"""Policy distributions: a diagonal Gaussian (Box actions) and a categorical (Discrete actions).
 
-The policy of CPO and MCPO (paper Section 4, design.md "Algorithm") is a diagonal Gaussian whose mean comes
-from an MLP and whose log standard deviation is a free parameter vector, independent of the state. The
-functions here are pure, jittable and vmappable; the last axis is the action axis and every leading axis is a
-batch axis. ``log_std`` of shape ``[A]`` broadcasts against a ``mean`` of shape ``[..., A]``.
+For continuous actions the policy of CPO and MCPO (paper Section 4, design.md "Algorithm") is a diagonal
+Gaussian whose mean comes from an MLP and whose log standard deviation is a free parameter vector,
+independent of the state. The functions here are pure, jittable and vmappable; the last axis is the action
+axis and every leading axis is a batch axis. ``log_std`` of shape ``[A]`` broadcasts against a ``mean`` of
+shape ``[..., A]``. For discrete actions the MLP gives the logits of a categorical distribution over ``n``
+actions; an action is an int32 index.
 
 The mean KL between the old and new policy is the trust-region constraint of Eq. (8) and its Hessian is the
-Fisher matrix H of Eqs. (9)-(12).
+Fisher matrix H of Eqs. (9)-(12). The update reads a distribution through :class:`PolicyDist`: its
+parameters are the tuple the policy network returns (``(mean, log_std)`` or ``(logits,)``).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 from jax.typing import ArrayLike
 
+Array = jax.Array
 _LOG_2PI = math.log(2.0 * math.pi)
 
 
@@ -70,3 +76,72 @@ def sample(key: jax.Array, mean: ArrayLike, log_std: ArrayLike) -> jax.Array:
         dtype = jnp.result_type(float)
     eps = jax.random.normal(key, shape, dtype=dtype)
     return mean + jnp.exp(log_std) * eps
+
+
+# ------------------------------------------------------------------------------------------------
+# Categorical
+
+
+def categorical_log_prob(logits: ArrayLike, action: ArrayLike) -> jax.Array:
+    """log pi(action) of the categorical with ``logits`` ``[..., n]`` at int ``action`` ``[...]``."""
+    logp = jax.nn.log_softmax(jnp.asarray(logits), axis=-1)
+    return jnp.take_along_axis(logp, jnp.asarray(action, jnp.int32)[..., None], axis=-1)[..., 0]
+
+
+def categorical_kl(logits_p: ArrayLike, logits_q: ArrayLike) -> jax.Array:
+    """KL(p || q) = sum_a p(a) (log p(a) - log q(a)) of two categoricals, over the last axis."""
+    logp = jax.nn.log_softmax(jnp.asarray(logits_p), axis=-1)
+    logq = jax.nn.log_softmax(jnp.asarray(logits_q), axis=-1)
+    return jnp.sum(jnp.exp(logp) * (logp - logq), axis=-1)
+
+
+def categorical_entropy(logits: ArrayLike) -> jax.Array:
+    """Entropy -sum_a p(a) log p(a), over the last axis."""
+    logp = jax.nn.log_softmax(jnp.asarray(logits), axis=-1)
+    return -jnp.sum(jnp.exp(logp) * logp, axis=-1)
+
+
+def categorical_sample(key: jax.Array, logits: ArrayLike) -> jax.Array:
+    """An int32 action per batch element."""
+    return jax.random.categorical(key, jnp.asarray(logits), axis=-1).astype(jnp.int32)
+
+
+# ------------------------------------------------------------------------------------------------
+# The distribution the update uses
+
+
+class PolicyDist(NamedTuple):
+    """A policy distribution as functions of its parameter tuple ``d`` (what the policy network returns).
+
+    ``state_independent_entropy``: the entropy is the same at every state (the Gaussian's log-std is a free
+    vector), so one sample gives the policy's entropy exactly."""
+
+    log_prob: Callable[[tuple, Array], Array]
+    kl: Callable[[tuple, tuple], Array]
+    entropy: Callable[[tuple], Array]
+    sample: Callable[[jax.Array, tuple], Array]
+    mode: Callable[[tuple], Array]
+    state_independent_entropy: bool
+
+
+GAUSSIAN = PolicyDist(
+    log_prob=lambda d, x: log_prob(d[0], d[1], x),
+    kl=lambda p, q: kl(p[0], p[1], q[0], q[1]),
+    entropy=lambda d: entropy(d[1], d[0]),
+    sample=lambda key, d: sample(key, d[0], d[1]),
+    mode=lambda d: d[0],
+    state_independent_entropy=True,
+)
+CATEGORICAL = PolicyDist(
+    log_prob=lambda d, a: categorical_log_prob(d[0], a),
+    kl=lambda p, q: categorical_kl(p[0], q[0]),
+    entropy=lambda d: categorical_entropy(d[0]),
+    sample=lambda key, d: categorical_sample(key, d[0]),
+    mode=lambda d: jnp.argmax(d[0], axis=-1).astype(jnp.int32),
+    state_independent_entropy=False,
+)
+
+
+def for_space(action_space: Any) -> PolicyDist:
+    """The policy distribution of an action space: categorical for a ``Discrete``, else Gaussian."""
+    return CATEGORICAL if hasattr(action_space, "n") else GAUSSIAN

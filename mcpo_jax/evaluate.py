@@ -5,8 +5,11 @@
   of which complete the task or run out of time).
 - ``deterministic_trajectory``: the path of the mean action from the start (Fig. 2).
 - ``vector_field``: the mean action on a grid of positions (Fig. 2).
-Episodes run for a fixed ``max_steps`` under ``step_env`` with an "alive" mask (no auto-reset), so
-everything is a fixed-cost scan.
+Episodes run for a fixed ``max_steps`` under the env's ``step`` with an "alive" mask (what follows the end
+of an episode is ignored), so everything is a fixed-cost scan and any env of the contract
+(``envs_jax.contract``) can be evaluated. The task performance needs the env's risk-free variant: its
+``risk_free(params)`` method, or else a ``rho``/``risk``/``patch_risk`` field set to 0
+(:func:`has_risk_free`).
 """
 
 from __future__ import annotations
@@ -19,20 +22,33 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from envs_jax.contract import env_name
 from mcpo_jax import distributions
 
 Array = jax.Array
-PolicyFn = Callable[[Any, Array], tuple[Array, Array]]
+PolicyFn = Callable[[Any, Array], tuple[Array, ...]]
 
 RISK_FIELDS = ("rho", "risk", "risks", "patch_risk")
 
 
-def risk_free(env_params: Any) -> Any:
-    """``env_params`` with every risk field set to 0 (rho for navigation, the patch risks for foraging)."""
+def has_risk_free(env: Any, env_params: Any) -> bool:
+    """Whether ``env`` has a risk-free variant for the task performance (see the module docstring)."""
+    env = getattr(env, "unwrapped", env)
+    return callable(getattr(env, "risk_free", None)) or any(hasattr(env_params, f) for f in RISK_FIELDS)
+
+
+def risk_free(env_params: Any, env: Any = None) -> Any:
+    """``env_params`` of the task without its risk: ``env.risk_free(env_params)`` when ``env`` defines it,
+    else every risk field set to 0 (rho for navigation, the patch risks for foraging)."""
+    base = getattr(env, "unwrapped", env)
+    if callable(getattr(base, "risk_free", None)):
+        return base.risk_free(env_params)
     changes = {f: jnp.zeros_like(jnp.asarray(getattr(env_params, f))) for f in RISK_FIELDS
                if hasattr(env_params, f)}
     if not changes:
-        raise ValueError(f"{type(env_params).__name__} has no risk field (looked for {', '.join(RISK_FIELDS)})")
+        raise ValueError(f"{env_name(base) if base is not None else type(env_params).__name__} has no risk-free "
+                         f"variant: define risk_free(params) on the env or a params field among "
+                         f"{', '.join(RISK_FIELDS)} (docs/envs.md)")
     return env_params.replace(**changes)
 
 
@@ -46,7 +62,7 @@ def _check_env_params(env: Any, env_params: Any) -> None:
     """``env_params`` must be the params type of ``env`` (e.g. not Foraging's params for LakeWorld)."""
     expected = type(env.default_params)
     if not isinstance(env_params, expected):
-        raise ValueError(f"env_params must be the params of {env.name} (a {expected.__name__}), "
+        raise ValueError(f"env_params must be the params of {env_name(env)} (a {expected.__name__}), "
                          f"got {type(env_params).__name__}")
 
 
@@ -67,19 +83,20 @@ def evaluate(env: Any, env_params: Any, policy: PolicyFn, policy_params: Any, ke
     env = getattr(env, "unwrapped", env)
     _check_env_params(env, env_params)
     _check_key(key)
-    ep = risk_free(env_params) if zero_risk else env_params
+    ep = risk_free(env_params, env) if zero_risk else env_params
     max_steps = env.max_steps
+    dist = distributions.for_space(env.action_space(ep))
 
     def episode(k: Array) -> dict[str, Array]:
         k_reset, k_run = jax.random.split(k)
-        obs, state = env.reset_env(k_reset, ep)
+        obs, state = env.reset(k_reset, ep)
 
         def step(carry, ks):
             obs, state, alive, ret, length, unsafe, goal = carry
             k_act, k_env = jax.random.split(ks)
-            mean, log_std = policy(policy_params, obs)
-            action = mean if deterministic else distributions.sample(k_act, mean, log_std)
-            obs2, state2, reward, _, done, info = env.step_env(k_env, state, action, ep)
+            d = policy(policy_params, obs)
+            action = dist.mode(d) if deterministic else dist.sample(k_act, d)
+            obs2, state2, reward, _, done, info = env.step(k_env, state, action, ep)
             ret = ret + jnp.where(alive, reward, 0.0)
             length = length + alive.astype(jnp.int32)
             unsafe = unsafe | (alive & info["unsafe"])
@@ -102,7 +119,7 @@ def deterministic_trajectory(env: Any, env_params: Any, policy: PolicyFn, policy
     By default risks are off, so the drawn path is the one the policy intends, not one cut short."""
     env = getattr(env, "unwrapped", env)
     _check_env_params(env, env_params)
-    ep = risk_free(env_params) if zero_risk else env_params
+    ep = risk_free(env_params, env) if zero_risk else env_params
     obs, state = env.reset_env(jax.random.PRNGKey(0), ep)
     if start is not None:
         start = jnp.asarray(start, jnp.float32)

@@ -1,7 +1,8 @@
-"""Network factories: Gaussian policy, value model with output normalisation, cost value.
+"""Network factories: Gaussian or categorical policy, value model with output normalisation, cost value.
 
 All three share the paper's architecture (Section 5): an MLP with hidden layers (64, 32) and tanh.
-- Policy: the mean of a diagonal Gaussian; the log-std is a learned, state-independent vector.
+- Policy: the mean of a diagonal Gaussian (the log-std is a learned, state-independent vector) for Box
+  actions; the logits of a categorical for Discrete actions.
 - Value (CPO: one output; MCPO: n reward heads + one bootstrap head, Eqs. 15-17): a linear output
   layer followed by a per-output affine de-normalisation ``mu + sigma * y``. The statistics are
   refreshed from each batch's targets and the output layer is rescaled so that the function is
@@ -11,8 +12,8 @@ All three share the paper's architecture (Section 5): an MLP with hidden layers 
   the unsafe reward.
 - Cost value: one output with a sigmoid (the discounted probability of ending unsafe is in [0, 1]).
 
-Observations are mapped to [-1, 1] with the affine map of the env's observation box, a fixed
-function of the env, so it needs no running statistics.
+Observations are mapped to [-1, 1] with the affine map of the env's observation box, a fixed function of
+the env; a box with an infinite bound is normalised by running statistics instead (``mcpo_jax.obs_stats``).
 """
 
 from __future__ import annotations
@@ -54,6 +55,18 @@ class GaussianPolicy(nn.Module):
         return mean, jnp.broadcast_to(log_std, mean.shape)
 
 
+class CategoricalPolicy(nn.Module):
+    """``(logits,)`` of a categorical over ``num_actions`` actions (small initial logits: a near-uniform
+    initial policy, as the Gaussian's small initial mean)."""
+
+    hidden: Sequence[int]
+    num_actions: int
+
+    @nn.compact
+    def __call__(self, x: Array) -> tuple[Array]:
+        return (MLP(self.hidden, self.num_actions, out_scale=0.1, name="logits")(x),)
+
+
 class OutputNorm(NamedTuple):
     """Per-output de-normalisation ``mu + sigma * y`` of a value model."""
 
@@ -78,17 +91,21 @@ def obs_norm_from_box(low: Array, high: Array) -> ObsNorm:
 class Networks(NamedTuple):
     """The three models of one algorithm; ``apply`` functions take normalised observations."""
 
-    policy: GaussianPolicy
+    policy: GaussianPolicy | CategoricalPolicy
     value: MLP
     cost_value: MLP
     value_outputs: int
 
 
 def make_networks(hidden: Sequence[int], action_dim: int, value_outputs: int,
-                  init_log_std: float | Array = 0.0) -> Networks:
-    """Factory. ``value_outputs`` is 1 for CPO and ``n_heads + 1`` for MCPO."""
+                  init_log_std: float | Array = 0.0, discrete: bool = False) -> Networks:
+    """Factory. ``value_outputs`` is 1 for CPO and ``n_heads + 1`` for MCPO. ``discrete``: a categorical
+    policy over ``action_dim`` actions (``init_log_std`` unused), else a Gaussian over ``action_dim``
+    dimensions."""
+    policy = (CategoricalPolicy(tuple(hidden), action_dim) if discrete
+              else GaussianPolicy(tuple(hidden), action_dim, init_log_std))
     return Networks(
-        policy=GaussianPolicy(tuple(hidden), action_dim, init_log_std),
+        policy=policy,
         value=MLP(tuple(hidden), value_outputs),
         cost_value=MLP(tuple(hidden), 1),
         value_outputs=value_outputs,

@@ -8,8 +8,9 @@ pass twice. But each row's backward pass is linear in its cotangent, and both co
 gradients differ only in the final sums ``a^T diag(w_k) delta`` of each layer. So this module runs the
 forward and the error propagation once and forms the K weighted sums per layer.
 
-Written for the tanh MLP of ``networks.MLP`` under ``networks.GaussianPolicy`` (Dense layers ``Dense_0 ..
-Dense_{L-1}`` and ``out``); ``tests/test_policy_gradient.py`` checks it against ``jax.vjp`` of the surrogates.
+Written for the tanh MLP of ``networks.MLP`` under ``networks.GaussianPolicy`` (the mean; the log-std is a
+free vector) or ``networks.CategoricalPolicy`` (the logits): Dense layers ``Dense_0 .. Dense_{L-1}`` and
+``out``; ``tests/algo/test_policy_gradient.py`` checks it against ``jax.vjp`` of the surrogates.
 """
 
 from __future__ import annotations
@@ -44,30 +45,31 @@ def _weighted_sum(a: Array, delta: Array, w: Array) -> Array:
     return jnp.transpose((a.T @ wd).reshape(a.shape[1], k, delta.shape[1]), (1, 0, 2))
 
 
-def surrogate_grads(policy_params: Any, obs: Array, action: Array,
-                    weights_of: Callable[[Array, Array], Array]) -> tuple[Any, Array, Array, Array]:
-    """``(grads, mean, log_std, w)`` with ``w = weights_of(mean, log_std)`` ``[N, K]`` (not differentiated) and
-    ``grads`` the policy-parameter pytree with a leading axis of size K whose entry k is
-    ``sum_i w[i, k] * grad_theta log pi_theta(action_i | obs_i)``; ``mean`` and ``log_std`` ``[N, A]`` are the
-    policy's outputs (``GaussianPolicy.apply``). ``obs`` ``[N, obs_dim]`` is already normalised.
+def surrogate_grads(policy_params: Any, obs: Array, action: Array, weights_of: Callable[[tuple], Array],
+                    dist: distributions.PolicyDist = distributions.GAUSSIAN) -> tuple[Any, tuple, Array]:
+    """``(grads, d, w)`` with ``d`` the policy's distribution parameters at ``obs`` (``(mean, log_std)`` of
+    ``GaussianPolicy``, ``(logits,)`` of ``CategoricalPolicy``, ``[N, ...]``), ``w = weights_of(d)``
+    ``[N, K]`` (not differentiated) and ``grads`` the policy-parameter pytree with a leading axis of size K
+    whose entry k is ``sum_i w[i, k] * grad_theta log pi_theta(action_i | obs_i)``. ``obs`` ``[N, obs_dim]``
+    is already normalised.
 
     At theta_k the gradient of the surrogate ``mean_i(ratio_i * A_i)`` (Eq. 8) is ``mean_i(ratio_i * A_i *
     grad log pi_i)``, so ``weights_of`` returning ``ratio * A / N`` (one column per surrogate) gives g and b of
     Eq. 9, and ``w.sum(0)`` the surrogates themselves."""
     p = policy_params["params"]
-    layers = mlp_layers(p["mean"])
+    head = "logits" if "logits" in p else "mean"  # the MLP of CategoricalPolicy or of GaussianPolicy
+    layers = mlp_layers(p[head])
     acts = [obs]
     h = obs
     for kernel, bias in layers[:-1]:
         h = jnp.tanh(h @ kernel + bias)
         acts.append(h)
-    mean = h @ layers[-1][0] + layers[-1][1]
-    log_std = jnp.broadcast_to(p["log_std"], mean.shape)
-    w = jax.lax.stop_gradient(weights_of(mean, log_std))
-    # d log pi_i / d (mean_i, log_std_i), row by row (the sum couples no rows).
-    d_mean, d_log_std = jax.grad(lambda m, s: jnp.sum(distributions.log_prob(m, s, action)), argnums=(0, 1))(
-        mean, log_std)
-    delta = d_mean
+    out = h @ layers[-1][0] + layers[-1][1]
+    d = (out, jnp.broadcast_to(p["log_std"], out.shape)) if "log_std" in p else (out,)
+    w = jax.lax.stop_gradient(weights_of(d))
+    # d log pi_i / d (distribution parameters of row i), row by row (the sum couples no rows).
+    d_grads = jax.grad(lambda *dd: jnp.sum(dist.log_prob(dd, action)), argnums=tuple(range(len(d))))(*d)
+    delta = d_grads[0]
     layer_grads = []
     for i in reversed(range(len(layers))):
         layer_grads.append({"kernel": _weighted_sum(acts[i], delta, w), "bias": w.T @ delta})
@@ -75,5 +77,7 @@ def surrogate_grads(policy_params: Any, obs: Array, action: Array,
             delta = (delta @ layers[i][0].T) * (1.0 - jnp.square(acts[i]))
     layer_grads.reverse()
     names = [f"Dense_{i}" for i in range(len(layers) - 1)] + ["out"]
-    grads = {"params": {"mean": dict(zip(names, layer_grads, strict=True)), "log_std": w.T @ d_log_std}}
-    return grads, mean, log_std, w
+    grads = {"params": {head: dict(zip(names, layer_grads, strict=True))}}
+    if "log_std" in p:
+        grads["params"]["log_std"] = w.T @ d_grads[1]
+    return grads, d, w

@@ -20,7 +20,7 @@ Array = jax.Array
 
 class Batch(NamedTuple):
     obs: Array  # [T, N, obs_dim]
-    action: Array  # [T, N, act_dim], the sampled (unclipped) action
+    action: Array  # [T, N, act_dim], the sampled (unclipped) action; [T, N] int32 for Discrete actions
     log_prob: Array  # [T, N]
     reward: Array
     cost: Array
@@ -46,22 +46,25 @@ class EnvCarry(NamedTuple):
     state: Any
 
 
-def rollout(env: Any, env_params: Any, policy_fn: Callable[[Array], tuple[Array, Array]],
-            carry: EnvCarry, key: jax.Array, num_steps: int) -> tuple[EnvCarry, Batch, EpisodeStatsBatch]:
+def rollout(env: Any, env_params: Any, policy_fn: Callable[[Array], tuple[Array, ...]],
+            carry: EnvCarry, key: jax.Array, num_steps: int,
+            dist: distributions.PolicyDist = distributions.GAUSSIAN) -> tuple[EnvCarry, Batch, EpisodeStatsBatch]:
     """Run ``num_steps`` steps of ``env`` (an ``EpisodeStats``-wrapped env) for all envs in ``carry``.
 
-    ``policy_fn(obs [N, obs_dim]) -> (mean, log_std)``.
+    ``policy_fn(obs [N, obs_dim])`` gives ``dist``'s parameters (``(mean, log_std)`` or ``(logits,)``).
+    The cost the update reads is the unsafe indicator (the paper's constraint is on the probability of
+    ending unsafe); the env's own per-step ``cost`` output is not used by it.
     """
     num_envs = carry.obs.shape[0]
     step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
 
     def one_step(c: EnvCarry, k: jax.Array):
         k_act, k_env = jax.random.split(k)
-        mean, log_std = policy_fn(c.obs)
-        action = distributions.sample(k_act, mean, log_std)
-        log_prob = distributions.log_prob(mean, log_std, action)
-        obs, state, reward, cost, done, info = step(jax.random.split(k_env, num_envs), c.state, action,
-                                                    env_params)
+        d = policy_fn(c.obs)
+        action = dist.sample(k_act, d)
+        log_prob = dist.log_prob(d, action)
+        obs, state, reward, _, done, info = step(jax.random.split(k_env, num_envs), c.state, action, env_params)
+        cost = info["unsafe"].astype(jnp.float32)
         tr = Batch(c.obs, action, log_prob, reward, cost, info["terminated"], info["truncated"],
                    info["unsafe"], done, info["final_obs"])
         st = EpisodeStatsBatch(info["episode_done"], info["episode_return"], info["episode_unsafe"],

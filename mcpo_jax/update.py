@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from envs_jax.core import Env
+from envs_jax.contract import check_env, env_name
 from envs_jax.wrappers import EpisodeStats
 from mcpo_jax import advantages, distributions, policy_gradient, reward_heads, trust_region
 from mcpo_jax.blocked import blocked_sum
@@ -69,9 +69,10 @@ class Static(NamedTuple):
     config: Config
     env: EpisodeStats
     nets: Networks
+    dist: distributions.PolicyDist  # Gaussian (Box actions) or categorical (Discrete actions)
     obs_norm: ObsNorm
     obs_dim: int
-    act_dim: int
+    act_dim: int  # action dimensions (Box) or number of actions (Discrete)
     value_outputs: int  # 1 for CPO, n_heads + 1 for MCPO
     fvp_stride: int  # every fvp_stride-th sample enters the Fisher-vector products
     capacity: int  # truncation buffer of bootstrap.next_values
@@ -111,8 +112,7 @@ class PolicyBatch(NamedTuple):
 
     obs: Array
     action: Array
-    mean_k: Array
-    log_std_k: Array
+    dist_k: tuple[Array, ...]  # pi_k's distribution parameters: (mean, log_std) or (logits,)
     logp_k: Array
     adv: Array  # standardised reward advantages (0 where unweighted)
     cost_adv: Array
@@ -127,21 +127,22 @@ def make_static(config: Config, env: Any, env_params: Any) -> Static:
     if not isinstance(config, Config):
         raise ValueError(f"config must be an mcpo_jax.config.Config, got {type(config).__name__}")
     base = env._env if isinstance(env, EpisodeStats) else env
-    if not isinstance(base, Env):
-        raise ValueError(f"env must be an envs_jax.core.Env (e.g. from envs_jax.make), got {type(env).__name__}")
     if type(env_params) is not type(base.default_params):
-        raise ValueError(f"env_params must be {type(base.default_params).__name__} (the params of {base.name}), "
-                         f"got {type(env_params).__name__}")
-    env = env if isinstance(env, EpisodeStats) else EpisodeStats(env)
-    obs_box, act_box = env.observation_space(env_params), env.action_space(env_params)
+        raise ValueError(f"env_params must be {type(base.default_params).__name__} (the params of "
+                         f"{env_name(base)}), got {type(env_params).__name__}")
+    obs_box, act_space = check_env(base, env_params)  # names what a user's env lacks, before any compile
+    env = env if isinstance(env, EpisodeStats) else EpisodeStats(base)
     k_out = config.n_heads + 1 if config.algo == "mcpo" else 1
+    discrete = hasattr(act_space, "n")
+    act_dim = act_space.n if discrete else act_space.shape[0]
     return Static(
         config=config,
         env=env,
-        nets=make_networks(config.hidden, act_box.shape[0], k_out, config.init_log_std),
+        nets=make_networks(config.hidden, act_dim, k_out, config.init_log_std, discrete=discrete),
+        dist=distributions.for_space(act_space),
         obs_norm=obs_norm_from_box(obs_box.low, obs_box.high),
         obs_dim=obs_box.shape[0],
-        act_dim=act_box.shape[0],
+        act_dim=act_dim,
         value_outputs=k_out,
         fvp_stride=max(1, round(1.0 / config.fvp_fraction)),
         capacity=truncation_capacity(config.num_envs, config.num_steps, getattr(base, "max_steps", None)),
@@ -153,7 +154,8 @@ def init(static: Static, key: Array, hp: HyperParams, env_params: Any) -> TrainS
     """Fresh networks (the policy's log-std at ``hp.init_log_std``), Adam states and reset envs. Every leaf is
     strongly typed, so a fresh state and one loaded from a checkpoint run the same compiled program."""
     k_net, k_env, k_run = jax.random.split(key, 3)
-    nets = make_networks(static.config.hidden, static.act_dim, static.value_outputs, hp.init_log_std)
+    nets = make_networks(static.config.hidden, static.act_dim, static.value_outputs, hp.init_log_std,
+                         discrete=static.dist is distributions.CATEGORICAL)
     params = init_params(nets, k_net, static.obs_dim)
     k_out = static.value_outputs
     state = TrainState(
@@ -170,8 +172,9 @@ def init(static: Static, key: Array, hp: HyperParams, env_params: Any) -> TrainS
     return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=jnp.result_type(x)), state)
 
 
-def policy(static: Static, policy_params: Any, obs: Array) -> tuple[Array, Array]:
-    """``(mean, log_std)`` of the Gaussian policy at raw observations."""
+def policy(static: Static, policy_params: Any, obs: Array) -> tuple[Array, ...]:
+    """The policy's distribution parameters at raw observations: ``(mean, log_std)`` of the Gaussian (Box
+    actions) or ``(logits,)`` of the categorical (Discrete actions)."""
     return static.nets.policy.apply(policy_params, static.obs_norm(obs))
 
 
@@ -183,7 +186,7 @@ def collect(static: Static, policy_params: Any, carry: EnvCarry, env_params: Any
             ) -> tuple[EnvCarry, Batch, EpisodeStatsBatch]:
     """``num_steps`` steps of ``num_envs`` envs under pi_k (``rollout.rollout``)."""
     return rollout(static.env, env_params, lambda o: policy(static, policy_params, o), carry, key,
-                   static.config.num_steps)
+                   static.config.num_steps, static.dist)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -262,14 +265,13 @@ def estimate(static: Static, hp: HyperParams, state: TrainState, batch: Batch, s
 def policy_batch(static: Static, policy_params: Any, est: Estimates) -> PolicyBatch:
     """pi_k on the samples and the standardised reward advantages (the CPO step of Eqs. 10-12 is invariant
     to their scale; unweighted samples get 0)."""
-    mean_k, log_std_k = jax.lax.stop_gradient(static.nets.policy.apply(policy_params, est.obs))
+    dist_k = jax.lax.stop_gradient(static.nets.policy.apply(policy_params, est.obs))
     w = est.adv_weight
     wsum = jnp.maximum(jnp.sum(w), 1.0)
     a_mean = jnp.sum(w * est.adv) / wsum
     a_std = jnp.sqrt(jnp.sum(w * (est.adv - a_mean) ** 2) / wsum)
     adv = jnp.where(w > 0, (est.adv - a_mean) / (a_std + 1e-8), 0.0)
-    return PolicyBatch(est.obs, est.action, mean_k, log_std_k,
-                       distributions.log_prob(mean_k, log_std_k, est.action), adv, est.cost_adv)
+    return PolicyBatch(est.obs, est.action, dist_k, static.dist.log_prob(dist_k, est.action), adv, est.cost_adv)
 
 
 def surrogate_gradients(static: Static, policy_params: Any, pb: PolicyBatch) -> tuple[Array, Array, Array]:
@@ -281,11 +283,11 @@ def surrogate_gradients(static: Static, policy_params: Any, pb: PolicyBatch) -> 
     (``policy_gradient.surrogate_grads``)."""
     n = pb.obs.shape[0]
 
-    def weights_of(mean: Array, log_std: Array) -> Array:
-        ratio = jnp.exp(distributions.log_prob(mean, log_std, pb.action) - pb.logp_k)
+    def weights_of(d: tuple[Array, ...]) -> Array:
+        ratio = jnp.exp(static.dist.log_prob(d, pb.action) - pb.logp_k)
         return jnp.stack([ratio * pb.adv, ratio * pb.cost_adv], axis=-1) / n
 
-    grads, _, _, w = policy_gradient.surrogate_grads(policy_params, pb.obs, pb.action, weights_of)
+    grads, _, w = policy_gradient.surrogate_grads(policy_params, pb.obs, pb.action, weights_of, static.dist)
     g, b = (trust_region.flatten(jax.tree_util.tree_map(lambda x, i=i: x[i], grads))[0] for i in range(2))
     return g, b, jnp.sum(w, axis=0)
 
@@ -297,11 +299,11 @@ def fisher_product(static: Static, policy_params: Any, pb: PolicyBatch, damping:
     theta_k, unravel = trust_region.flatten(policy_params)
     obs = pb.obs[:: static.fvp_stride]
 
-    def dist(theta: Array) -> tuple[Array, Array]:
+    def dist(theta: Array) -> tuple[Array, ...]:
         return static.nets.policy.apply(unravel(theta), obs)
 
-    def mean_kl(d_k: tuple[Array, Array], d: tuple[Array, Array]) -> Array:
-        return jnp.mean(distributions.kl(d_k[0], d_k[1], d[0], d[1]))
+    def mean_kl(d_k: tuple[Array, ...], d: tuple[Array, ...]) -> Array:
+        return jnp.mean(static.dist.kl(d_k, d))
 
     return trust_region.fisher_vector_product(dist, theta_k, mean_kl, damping)
 
@@ -315,12 +317,12 @@ def surrogates_and_kl(static: Static, pb: PolicyBatch, theta: Array, unravel: Ca
                       ) -> tuple[Array, Array, Array]:
     """``(surr, cost_surr, kl)`` of Eq. 8 at flat parameters ``theta``, ``eval_block`` samples at a time."""
 
-    def per_sample(obs, action, logp, a, ca, m_k, ls_k):
-        mean, log_std = static.nets.policy.apply(unravel(theta), obs)
-        ratio = jnp.exp(distributions.log_prob(mean, log_std, action) - logp)
-        return jnp.stack([ratio * a, ratio * ca, distributions.kl(m_k, ls_k, mean, log_std)], axis=-1)
+    def per_sample(obs, action, logp, a, ca, *d_k):
+        d = static.nets.policy.apply(unravel(theta), obs)
+        ratio = jnp.exp(static.dist.log_prob(d, action) - logp)
+        return jnp.stack([ratio * a, ratio * ca, static.dist.kl(d_k, d)], axis=-1)
 
-    sums = blocked_sum(per_sample, (pb.obs, pb.action, pb.logp_k, pb.adv, pb.cost_adv, pb.mean_k, pb.log_std_k),
+    sums = blocked_sum(per_sample, (pb.obs, pb.action, pb.logp_k, pb.adv, pb.cost_adv, *pb.dist_k),
                        static.config.eval_block) / pb.obs.shape[0]
     return sums[0], sums[1], sums[2]
 
@@ -337,14 +339,16 @@ def line_search(static: Static, hp: HyperParams, policy_params: Any, pb: PolicyB
     theta_new = jnp.where(ok, theta_new, theta_k)
     accepted = ls["accepted"] & ok
     new_params = unravel(theta_new)
-    _, log_std_new = static.nets.policy.apply(new_params, pb.obs[:1])
+    # The Gaussian's entropy is the same at every state: one sample gives it exactly.
+    d_new = static.nets.policy.apply(new_params, pb.obs[:1] if static.dist.state_independent_entropy
+                                      else pb.obs[:: static.fvp_stride])
     return new_params, {
         "kl": jnp.where(accepted, ls["kl"], 0.0),
         "optim_case": step_info["case"].astype(jnp.float32),
         "step_frac": jnp.where(accepted, ls["step_frac"], 0.0),
         "accepted": accepted.astype(jnp.float32),
         "rejected_updates": (~ok).astype(jnp.float32),
-        "entropy": jnp.mean(distributions.entropy(log_std_new[0])),
+        "entropy": jnp.mean(static.dist.entropy(d_new)),
         "lam": jnp.where(step_info["finite"], step_info["lam"], jnp.nan),
         "nu": jnp.where(step_info["finite"], step_info["nu"], jnp.nan),
     }

@@ -47,8 +47,8 @@ MUTATIONS: tuple[Mutation, ...] = (
       "adv = jnp.where(w > 0, -(est.adv - a_mean) / (a_std + 1e-8), 0.0)",
       ("tests/algo/test_learning_smoke.py",), "reward advantage's sign flipped in the policy step"),
     M("cost_adv_sign", "mcpo_jax/update.py",
-      "log_prob(mean_k, log_std_k, est.action), adv, est.cost_adv)",
-      "log_prob(mean_k, log_std_k, est.action), adv, -est.cost_adv)",
+      "static.dist.log_prob(dist_k, est.action), adv, est.cost_adv)",
+      "static.dist.log_prob(dist_k, est.action), adv, -est.cost_adv)",
       ("tests/algo/test_step_direction.py",), "cost advantage negated in the policy step"),
     M("c_per_length", "mcpo_jax/update.py",
       "return (cost_est - (1.0 - delta)) / jnp.maximum(length_est, 1.0), cost_est, length_est",
@@ -141,8 +141,8 @@ MUTATIONS: tuple[Mutation, ...] = (
       "state = compiled(init_row, keys, row_values)(keys, row_values)",
       ("tests/run/test_runner.py",), "a resumed run restarts from a fresh state instead of the checkpoint"),
     M("kl_direction", "mcpo_jax/update.py",
-      "return jnp.stack([ratio * a, ratio * ca, distributions.kl(m_k, ls_k, mean, log_std)], axis=-1)",
-      "return jnp.stack([ratio * a, ratio * ca, distributions.kl(mean, log_std, m_k, ls_k)], axis=-1)",
+      "return jnp.stack([ratio * a, ratio * ca, static.dist.kl(d_k, d)], axis=-1)",
+      "return jnp.stack([ratio * a, ratio * ca, static.dist.kl(d, d_k)], axis=-1)",
       ("tests/algo/test_update.py",), "the line search's KL(pi_k || pi) reversed"),
 )
 

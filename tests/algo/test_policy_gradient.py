@@ -40,8 +40,8 @@ def _reference(policy, params, obs, action, weights):
 def test_weighted_gradients_match_autodiff(hidden, obs_dim, act_dim, k):
     policy, params, obs, action = _setup(hidden, obs_dim, act_dim, 300, seed=len(hidden) + obs_dim)
     weights = jax.random.normal(jax.random.PRNGKey(9), (obs.shape[0], k)) / obs.shape[0]
-    grads, mean, log_std, w = jax.jit(
-        lambda p, o, a, wt: policy_gradient.surrogate_grads(p, o, a, lambda m, s: wt))(params, obs, action, weights)
+    grads, (mean, log_std), w = jax.jit(
+        lambda p, o, a, wt: policy_gradient.surrogate_grads(p, o, a, lambda d: wt))(params, obs, action, weights)
     ref = jax.jit(lambda p, o, a, wt: _reference(policy, p, o, a, wt))(params, obs, action, weights)
     for got, want in zip(jax.tree_util.tree_leaves(grads), jax.tree_util.tree_leaves(ref), strict=True):
         assert got.shape == want.shape
@@ -66,10 +66,10 @@ def test_ratio_weights_give_the_gradients_of_the_surrogates():
         ratio = jnp.exp(distributions.log_prob(mean, log_std, action) - logp_k)
         return jnp.mean(ratio[:, None] * adv, axis=0)
 
-    def weights_of(mean, log_std):
-        return jnp.exp(distributions.log_prob(mean, log_std, action) - logp_k)[:, None] * adv / obs.shape[0]
+    def weights_of(d):
+        return jnp.exp(distributions.log_prob(d[0], d[1], action) - logp_k)[:, None] * adv / obs.shape[0]
 
-    grads, _, _, w = jax.jit(lambda p: policy_gradient.surrogate_grads(p, obs, action, weights_of))(params)
+    grads, _, w = jax.jit(lambda p: policy_gradient.surrogate_grads(p, obs, action, weights_of))(params)
     ref = jax.jit(jax.jacrev(surrogates))(params)
     for got, want in zip(jax.tree_util.tree_leaves(grads), jax.tree_util.tree_leaves(ref), strict=True):
         np.testing.assert_allclose(got, want, rtol=2e-4, atol=2e-6)
@@ -80,7 +80,7 @@ def test_vmapped_over_seeds_matches_each_seed_alone():
     policy, params, obs, action = _setup((64, 32), 2, 2, 200, seed=5)
     stacked = jax.tree_util.tree_map(lambda x: jnp.stack([x, 1.5 * x]), params)
     weights = jnp.ones((2, obs.shape[0], 2)) / obs.shape[0]
-    f = lambda p, w: policy_gradient.surrogate_grads(p, obs, action, lambda m, s: w)[0]
+    f = lambda p, w: policy_gradient.surrogate_grads(p, obs, action, lambda d: w)[0]
     together = jax.jit(jax.vmap(f))(stacked, weights)
     for i in range(2):
         alone = jax.jit(f)(jax.tree_util.tree_map(lambda x, i=i: x[i], stacked), weights[i])

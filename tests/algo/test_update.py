@@ -241,7 +241,7 @@ def _ref_policy_batch(static, policy_params, est):
     a_mean = jnp.sum(w * est.adv) / wsum
     a_std = jnp.sqrt(jnp.sum(w * (est.adv - a_mean) ** 2) / wsum)
     adv = jnp.where(w > 0, (est.adv - a_mean) / (a_std + 1e-8), 0.0)
-    return update.PolicyBatch(est.obs, est.action, mean_k, log_std_k,
+    return update.PolicyBatch(est.obs, est.action, (mean_k, log_std_k),
                               distributions.log_prob(mean_k, log_std_k, est.action), adv, est.cost_adv)
 
 
@@ -249,7 +249,7 @@ def _ref_surrogates_and_kl(static, pb, theta, unravel):
     """``([surr, cost_surr], kl)`` on the whole batch at once."""
     mean, log_std = static.nets.policy.apply(unravel(theta), pb.obs)
     ratio = jnp.exp(distributions.log_prob(mean, log_std, pb.action) - pb.logp_k)
-    kl = jnp.mean(distributions.kl(pb.mean_k, pb.log_std_k, mean, log_std))
+    kl = jnp.mean(distributions.kl(pb.dist_k[0], pb.dist_k[1], mean, log_std))
     return jnp.stack([jnp.mean(ratio * pb.adv), jnp.mean(ratio * pb.cost_adv)]), kl
 
 
@@ -265,7 +265,7 @@ def _ref_fvp(static, policy_params, pb, damping):
     """The Hessian-vector-product form: the jvp of the gradient of the mean KL on every stride-th sample."""
     theta_k, unravel = trust_region.flatten(policy_params)
     stride = max(1, round(1.0 / static.config.fvp_fraction))
-    obs, mean_k, log_std_k = pb.obs[::stride], pb.mean_k[::stride], pb.log_std_k[::stride]
+    obs, mean_k, log_std_k = pb.obs[::stride], pb.dist_k[0][::stride], pb.dist_k[1][::stride]
 
     def kl_sub(theta):
         mean, log_std = static.nets.policy.apply(unravel(theta), obs)
