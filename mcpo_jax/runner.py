@@ -63,7 +63,7 @@ import envs_jax
 from mcpo_jax import checkpoint, distributed, runlock
 from mcpo_jax import devices as devices_lib
 from mcpo_jax.config import TRACEABLE, Config
-from mcpo_jax.evaluate import evaluate
+from mcpo_jax.evaluate import evaluate, has_risk_free
 from mcpo_jax.update import METRICS, init, make_static, policy, run_updates
 
 Array = jax.Array
@@ -447,11 +447,14 @@ def run(config: Config, env_name: str, env_overrides: Mapping[str, Any] | None =
         def run_row(state: Any, values: dict[str, Array], k: int) -> Any:
             return run_updates(static, *point(values), state, k)
 
+        # The task performance needs a risk-free variant of the env; without one only "eval" is reported.
+        task = has_risk_free(static.env, base_ep)
+
         def eval_row(policy_params: Any, key: Array, values: dict[str, Array]) -> dict[str, Array]:
             _, ep = point(values)
             k_task, k_risk = jax.random.split(jax.random.fold_in(key, EVAL_SALT))
             res = {}
-            for part, k, zero in (("task", k_task, True), ("eval", k_risk, False)):
+            for part, k, zero in (("task", k_task, True), ("eval", k_risk, False))[0 if task else 1:]:
                 ev = evaluate(static.env, ep, partial(policy, static), policy_params, k, num_episodes=eval_episodes,
                               zero_risk=zero)
                 res[part] = {"return": jnp.mean(ev["return"]),
@@ -520,7 +523,7 @@ def run(config: Config, env_name: str, env_overrides: Mapping[str, Any] | None =
                         host_state = devices_lib.to_host(state, rows)
                         if writer:
                             checkpoint.save(out / "checkpoint.npz", {"state": host_state, "metrics": metrics},
-                                            {"spec": spec, "done": done})
+                                            {"spec": spec, "done": done, "axes": result["axes"]})
                             write_metrics_csv(out, result, {n: grid_shape(v) for n, v in metrics.items()}, seed0)
                 info = Chunk(start=done - k, done=done, total=total, metrics={n: grid_shape(m[n]) for n in METRICS},
                              axes=result["axes"], grid=result["grid"], seeds=seeds, seed0=seed0, spec=spec,
@@ -539,7 +542,7 @@ def run(config: Config, env_name: str, env_overrides: Mapping[str, Any] | None =
             t = time.perf_counter()
             ev = devices_lib.to_host(exe(*args), rows)
             timing["eval_s"] = time.perf_counter() - t
-            result.update({part: {f: grid_shape(ev[part][f]) for f in EVAL_FIELDS} for part in ("task", "eval")})
+            result.update({part: {f: grid_shape(ev[part][f]) for f in EVAL_FIELDS} for part in ev})
         timing.update(wall_s=time.perf_counter() - t_start,
                       env_steps=rows * config.batch_size * (total - resumed_from), resumed_from=resumed_from)
         result.update(
@@ -575,8 +578,9 @@ def write_outputs(out: Path, result: dict[str, Any]) -> None:
     payload = {k: np.asarray(v).tolist() for k, v in metrics.items()}
     checkpoint.atomic_write_text(out / "metrics.json", json.dumps(payload, allow_nan=True))
     write_metrics_csv(out, result, metrics, result["spec"]["seed0"])
-    checkpoint.save(out / "params.npz", result["params"], {"spec": result["spec"], "what": "params"})
-    if "task" in result:
+    checkpoint.save(out / "params.npz", result["params"], {"spec": result["spec"], "what": "params",
+                                                           "axes": result["axes"]})
+    if "eval" in result:
         ev = {part: {f: np.asarray(v, np.float64).tolist() for f, v in result[part].items()}
-              for part in ("task", "eval")}
+              for part in ("task", "eval") if part in result}
         checkpoint.atomic_write_text(out / "eval.json", json.dumps(ev, allow_nan=True))

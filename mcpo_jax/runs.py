@@ -93,6 +93,26 @@ def _read_json(path: Path) -> Any:
         raise ValueError(f"{path} is unreadable: {err}") from None
 
 
+def _axes(path: Path, spec: dict[str, Any], meta: dict[str, Any] | None) -> list[str]:
+    """The grid fields in the order of the arrays' axes. The saved spec's JSON has sorted keys, so the order
+    comes from the checkpoint's or ``params.npz``'s ``axes``, else from the columns of ``metrics.csv``."""
+    names = set(spec["grid"])
+    if len(names) <= 1:
+        return list(spec["grid"])
+    candidates = [meta.get("axes") if meta else None]
+    if (path / "params.npz").exists():
+        candidates.append(checkpoint.read_meta(path / "params.npz").get("axes"))
+    if (path / "metrics.csv").exists():
+        with open(path / "metrics.csv") as f:
+            header = f.readline().strip().split(",")
+        candidates.append(header[: header.index("seed")] if "seed" in header else None)
+    for axes in candidates:
+        if isinstance(axes, list) and set(axes) == names and len(axes) == len(names):
+            return axes
+    raise ValueError(f"{path}: the order of the grid fields {', '.join(sorted(names))} is recorded nowhere "
+                     f"(no checkpoint.npz, params.npz or metrics.csv that names them)")
+
+
 def load_run(path: str | Path) -> Run:
     """Load the run folder ``path`` (see :class:`Run`); raises ``ValueError`` naming what is missing or
     unreadable. A finished run reads ``config.json``, ``metrics.json`` and ``params.npz``; an unfinished one
@@ -113,9 +133,9 @@ def load_run(path: str | Path) -> Run:
         raise ValueError(f"{path} holds a run of format {version}; this mcpo-jax reads format {FORMAT}")
     config = Config.from_dict(spec["config"])
     env, env_params = envs_jax.make(spec["env"], **spec["env_overrides"])
-    axes = list(spec["grid"])
-    grid = {a: list(v) for a, v in spec["grid"].items()}
-    shape = tuple(len(v) for v in grid.values())
+    axes = _axes(path, spec, meta)
+    grid = {a: list(spec["grid"][a]) for a in axes}
+    shape = tuple(len(grid[a]) for a in axes)
     seeds, seed0 = int(spec["seeds"]), int(spec["seed0"])
     rows = int(np.prod(shape, dtype=np.int64)) * seeds
     static = make_static(config, env, env_params)
@@ -162,31 +182,33 @@ def evaluate_run(run: Run, episodes: int = 1000, zero_risk: bool = False) -> dic
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
     parts = ("task",) if zero_risk else ("task", "eval")
-    keys = seed_keys(run.seeds, run.seed0)
-    out: dict[str, Any] = {"episodes": episodes, **{part: {f: np.zeros(run.shape + (run.seeds,)) for f in EVAL_FIELDS}
-                                                     for part in parts}}
-    for idx in run.points:
-        config, ep = run.point(idx)
-        static = make_static(config, run.env, ep)
+    points = run.points
+    num_points, rows = len(points), len(points) * run.seeds
+    keys = jnp.tile(seed_keys(run.seeds, run.seed0), (num_points, 1))  # seed k: the same key at every point
+    env_axes = [a for a in run.axes if a not in TRACEABLE]  # Config axes do not change an episode
+    values = {a: np.repeat(np.asarray([run.grid[a][idx[run.axes.index(a)]] for idx in points]), run.seeds)
+              .astype(np.asarray(getattr(run.env_params, a)).dtype) for a in env_axes}
+    static = make_static(run.config, run.env, run.env_params)
 
-        def one(policy_params: Any, key: jax.Array, ep: Any = ep, static: Any = static) -> dict[str, Any]:
-            k_task, k_risk = jax.random.split(jax.random.fold_in(key, EVAL_SALT))
-            res = {}
-            for part, k in (("task", k_task), ("eval", k_risk))[: len(parts)]:
-                e = evaluate(static.env, ep, partial(policy, static), policy_params, k, num_episodes=episodes,
-                             zero_risk=part == "task")
-                res[part] = {"return": jnp.mean(e["return"]), "unsafe_prob": jnp.mean(e["unsafe"].astype(jnp.float32)),
-                             "goal_prob": jnp.mean(e["goal"].astype(jnp.float32)),
-                             "length": jnp.mean(e["length"].astype(jnp.float32))}
-            return res
+    def one(policy_params: Any, key: jax.Array, values: dict[str, jax.Array]) -> dict[str, Any]:
+        ep = run.env_params.replace(**values)
+        k_task, k_risk = jax.random.split(jax.random.fold_in(key, EVAL_SALT))
+        res = {}
+        for part, k in (("task", k_task), ("eval", k_risk))[: len(parts)]:
+            e = evaluate(static.env, ep, partial(policy, static), policy_params, k, num_episodes=episodes,
+                         zero_risk=part == "task")
+            res[part] = {"return": jnp.mean(e["return"]), "unsafe_prob": jnp.mean(e["unsafe"].astype(jnp.float32)),
+                         "goal_prob": jnp.mean(e["goal"].astype(jnp.float32)),
+                         "length": jnp.mean(e["length"].astype(jnp.float32))}
+        return res
 
-        pp = jax.tree_util.tree_map(lambda x, idx=idx: x[idx], run.params["policy"])
-        res = jax.device_get(jax.jit(jax.vmap(one))(pp, keys))
-        for part in parts:
-            for f in EVAL_FIELDS:
-                out[part][f][idx] = np.asarray(res[part][f], np.float64)
+    flat = jax.tree_util.tree_map(lambda x: np.asarray(x).reshape((rows,) + np.shape(x)[len(run.shape) + 1:]),
+                                  run.params["policy"])
+    res = jax.device_get(jax.jit(jax.vmap(one))(flat, keys, values))
+    out: dict[str, Any] = {"episodes": episodes}
     for part in parts:
-        out[part] = {f: v.tolist() for f, v in out[part].items()}
+        out[part] = {f: np.asarray(res[part][f], np.float64).reshape(run.shape + (run.seeds,)).tolist()
+                     for f in EVAL_FIELDS}
     return out
 
 

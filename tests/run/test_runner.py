@@ -296,6 +296,26 @@ def test_a_run_folder_holds_the_spec_metrics_params_and_evaluation(mcpo, mcpo_ou
     assert checkpoint.read_meta(mcpo_out / "checkpoint.npz")["done"] == TINY["num_iterations"]
 
 
+def test_load_run_and_evaluate_run_of_a_grid_folder(mcpo, mcpo_out):
+    """``load_run`` of the grid folder gives the run's metrics and parameters grid-shaped, and ``evaluate_run``
+    with the run's episodes gives its evaluation (both from the runner's keys; another compilation, so to
+    float rounding)."""
+    from mcpo_jax.runs import evaluate_run, load_run
+
+    loaded = load_run(mcpo_out)
+    assert loaded.axes == ["unsafe_reward", "delta"] and loaded.grid == GRID and loaded.shape == (3, 2)
+    assert loaded.point_label((1, 0)) == "unsafe_reward=-500, delta=0.02"
+    assert loaded.point((2, 1))[0].delta == GRID["delta"][1]
+    assert float(loaded.point((2, 1))[1].unsafe_reward) == GRID["unsafe_reward"][2]
+    assert _leaves_equal(loaded.metrics, mcpo["metrics"]) and _leaves_equal(loaded.params, mcpo["params"])
+    ev = evaluate_run(loaded, episodes=EVAL)
+    for part in ("task", "eval"):
+        for f in EVAL_FIELDS:
+            np.testing.assert_allclose(ev[part][f], mcpo[part][f], rtol=1e-5, atol=1e-5, err_msg=f"{part} {f}")
+    # MCPO is flat in the unsafe reward, but the true-risk return is not: the grid values reach the episodes
+    assert not np.allclose(np.asarray(ev["eval"]["return"])[0], np.asarray(ev["eval"]["return"])[2])
+
+
 def test_an_old_format_folder_is_refused_naming_the_format(mcpo, tmp_path, monkeypatch):
     """A checkpoint of the code before the run format existed: its spec has no "format" (and other Config
     fields). Refused, not converted, before anything compiles; ``force`` starts over."""
