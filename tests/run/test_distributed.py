@@ -7,6 +7,7 @@ bits comparable (a batch of another size may round differently).
   and ends with files bit-identical to the uninterrupted one-process sweep, written by process 0 only;
 * ``mcpo train --seeds 4`` (CPO) in two processes writes files bit-identical to the one-process run (``-m slow``);
 * bad flags give one-line errors naming the flag before anything starts.
+* ``mcpo bench --what distributed`` at tiny sizes gives its two rows with the same bits (``-m slow``).
 
 The uninterrupted two-process sweep is ``-m slow`` too (the resumed one above already ends with the same files):
 each two-process run costs a compilation, and the fast suite has a budget.
@@ -258,3 +259,19 @@ def test_bare_distributed_outside_a_cluster_says_what_to_give(sub_env: dict[str,
         "mcpo: error: --distributed found no cluster to join (SLURM, Open MPI, Kubernetes or a TPU pod); outside "
         "one, give --coordinator HOST:PORT --num-processes N --process-id I")
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.slow
+def test_the_distributed_benchmark_compares_one_and_two_processes(tmp_path: Path) -> None:
+    """``mcpo bench --what distributed`` at tiny sizes: a 1 x 2 and a 2 x 1 row per algorithm, with the same bits."""
+    from mcpo_jax import bench
+
+    out = tmp_path / "bench.json"
+    result = bench.run_benchmarks(["distributed"], envs=["LakeWorld"], algos=["cpo"], seeds=[4], train_envs=8,
+                                  train_steps=20, repeats=1, out=str(out))
+    rows = json.loads(out.read_text())["distributed"]
+    assert [(r["setup"], r["processes"], r["devices"]) for r in rows] == [("1 x 2", 1, 2), ("2 x 1", 2, 2)]
+    assert all(r["same_bits"] for r in rows) and rows[0]["vs_one_process"] == 1.0
+    assert all(r["iterations"] == 3 and len(r["chunk_s"]) == 3 and r["steps_per_s"] > 0 for r in rows)
+    assert len(rows[1]["processes_iter_s"]) == 2
+    assert rows[0]["matmul_before_gflops"] > 0 and "distributed" in result["tables"]
