@@ -53,7 +53,11 @@ def check_env(env: Any, params: Any = None) -> tuple[Box, Box | Discrete]:
     if missing:
         raise ValueError(f"env {name} does not meet the env contract (docs/envs.md): missing or invalid "
                          f"{', '.join(missing)}")
-    params = env.default_params if params is None else params
+    if params is None:
+        params = env.default_params
+    elif type(params) is not type(env.default_params):
+        raise ValueError(f"env_params must be {type(env.default_params).__name__} (the params of {name}), "
+                         f"got {type(params).__name__}")
     obs_space, act_space = env.observation_space(params), env.action_space(params)
     problems = []
     if not isinstance(obs_space, Box) or len(obs_space.shape) != 1:

@@ -82,12 +82,6 @@ class ObsNorm(NamedTuple):
         return (obs - self.center) / self.half_range
 
 
-def obs_norm_from_box(low: Array, high: Array) -> ObsNorm:
-    low, high = jnp.asarray(low, jnp.float32), jnp.asarray(high, jnp.float32)
-    half = jnp.where(high > low, (high - low) / 2.0, 1.0)
-    return ObsNorm((high + low) / 2.0, half)
-
-
 class Networks(NamedTuple):
     """The three models of one algorithm; ``apply`` functions take normalised observations."""
 

@@ -36,9 +36,9 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from envs_jax.contract import check_env, env_name
+from envs_jax.contract import check_env
 from envs_jax.wrappers import EpisodeStats
-from mcpo_jax import advantages, distributions, policy_gradient, reward_heads, trust_region
+from mcpo_jax import advantages, distributions, obs_stats, policy_gradient, reward_heads, trust_region
 from mcpo_jax.blocked import blocked_sum
 from mcpo_jax.bootstrap import next_values, truncation_capacity
 from mcpo_jax.config import Config, HyperParams
@@ -49,7 +49,6 @@ from mcpo_jax.networks import (
     cost_value,
     init_params,
     make_networks,
-    obs_norm_from_box,
     refresh_output_norm,
 )
 from mcpo_jax.rollout import Batch, EnvCarry, EpisodeStatsBatch, episode_metrics, reset_envs, rollout
@@ -70,7 +69,10 @@ class Static(NamedTuple):
     env: EpisodeStats
     nets: Networks
     dist: distributions.PolicyDist  # Gaussian (Box actions) or categorical (Discrete actions)
-    obs_norm: ObsNorm
+    obs_norm: ObsNorm  # the box's fixed map (finite boxes)
+    running_obs: bool  # a bound is infinite: running statistics normalise (mcpo_jax.obs_stats)
+    obs_low: Array
+    obs_high: Array
     obs_dim: int
     act_dim: int  # action dimensions (Box) or number of actions (Discrete)
     value_outputs: int  # 1 for CPO, n_heads + 1 for MCPO
@@ -89,6 +91,7 @@ class TrainState(NamedTuple):
     cost_estimate: Array  # J_C of the last batch in which an episode ended
     length_estimate: Array  # mean episode length of that batch
     iteration: Array
+    obs_stats: obs_stats.ObsStats | None = None  # running observation statistics (unbounded boxes only)
 
 
 class Estimates(NamedTuple):
@@ -127,9 +130,8 @@ def make_static(config: Config, env: Any, env_params: Any) -> Static:
     if not isinstance(config, Config):
         raise ValueError(f"config must be an mcpo_jax.config.Config, got {type(config).__name__}")
     base = env._env if isinstance(env, EpisodeStats) else env
-    if type(env_params) is not type(base.default_params):
-        raise ValueError(f"env_params must be {type(base.default_params).__name__} (the params of "
-                         f"{env_name(base)}), got {type(env_params).__name__}")
+    if env_params is None:
+        raise ValueError("env_params must be the env's params (e.g. the second value of envs_jax.make), got None")
     obs_box, act_space = check_env(base, env_params)  # names what a user's env lacks, before any compile
     env = env if isinstance(env, EpisodeStats) else EpisodeStats(base)
     k_out = config.n_heads + 1 if config.algo == "mcpo" else 1
@@ -140,7 +142,10 @@ def make_static(config: Config, env: Any, env_params: Any) -> Static:
         env=env,
         nets=make_networks(config.hidden, act_dim, k_out, config.init_log_std, discrete=discrete),
         dist=distributions.for_space(act_space),
-        obs_norm=obs_norm_from_box(obs_box.low, obs_box.high),
+        obs_norm=obs_stats.normaliser(obs_stats.empty_stats(obs_box.shape[0]), obs_box.low, obs_box.high),
+        running_obs=not bool(jnp.all(jnp.isfinite(obs_box.low) & jnp.isfinite(obs_box.high))),
+        obs_low=jnp.asarray(obs_box.low, jnp.float32),
+        obs_high=jnp.asarray(obs_box.high, jnp.float32),
         obs_dim=obs_box.shape[0],
         act_dim=act_dim,
         value_outputs=k_out,
@@ -157,6 +162,11 @@ def init(static: Static, key: Array, hp: HyperParams, env_params: Any) -> TrainS
     nets = make_networks(static.config.hidden, static.act_dim, static.value_outputs, hp.init_log_std,
                          discrete=static.dist is distributions.CATEGORICAL)
     params = init_params(nets, k_net, static.obs_dim)
+    stats = None
+    if static.running_obs:  # the normaliser travels with the policy parameters (mcpo_jax.obs_stats)
+        stats = obs_stats.empty_stats(static.obs_dim)
+        params["policy"] = dict(params["policy"], obs_norm=obs_stats.normaliser(stats, static.obs_low,
+                                                                                static.obs_high))
     k_out = static.value_outputs
     state = TrainState(
         params=params,
@@ -168,6 +178,7 @@ def init(static: Static, key: Array, hp: HyperParams, env_params: Any) -> TrainS
         cost_estimate=jnp.zeros(()),
         length_estimate=jnp.asarray(float(static.config.num_steps)),
         iteration=jnp.zeros((), jnp.int32),
+        obs_stats=stats,
     )
     return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=jnp.result_type(x)), state)
 
@@ -175,7 +186,17 @@ def init(static: Static, key: Array, hp: HyperParams, env_params: Any) -> TrainS
 def policy(static: Static, policy_params: Any, obs: Array) -> tuple[Array, ...]:
     """The policy's distribution parameters at raw observations: ``(mean, log_std)`` of the Gaussian (Box
     actions) or ``(logits,)`` of the categorical (Discrete actions)."""
-    return static.nets.policy.apply(policy_params, static.obs_norm(obs))
+    return static.nets.policy.apply(network(policy_params), obs_normaliser(static, policy_params)(obs))
+
+
+def network(policy_params: Any) -> dict[str, Any]:
+    """The policy network's own variables (what the CPO step moves), without a carried normaliser."""
+    return {"params": policy_params["params"]}
+
+
+def obs_normaliser(static: Static, policy_params: Any) -> ObsNorm:
+    """The observation map: the box's (finite boxes) or the running statistics' carried with the policy."""
+    return policy_params["obs_norm"] if static.running_obs else static.obs_norm
 
 
 # ------------------------------------------------------------------------------------------------
@@ -226,9 +247,10 @@ def estimate(static: Static, hp: HyperParams, state: TrainState, batch: Batch, s
     """Advantages (Eqs. 13/14), cost advantages (Eq. 13), value targets (Eqs. 15-17) and c (Eq. 9)."""
     config = static.config
     params = state.params
-    x = static.obs_norm(batch.obs)
-    v_fn = lambda o: reward_value(static, params["value"], state.value_norm, static.obs_norm(o), hp.gamma)
-    vc_fn = lambda o: cost_value_of(static, params["cost_value"], static.obs_norm(o))
+    norm = obs_normaliser(static, params["policy"])
+    x = norm(batch.obs)
+    v_fn = lambda o: reward_value(static, params["value"], state.value_norm, norm(o), hp.gamma)
+    vc_fn = lambda o: cost_value_of(static, params["cost_value"], norm(o))
     v = reward_value(static, params["value"], state.value_norm, x, hp.gamma)
     vc = cost_value_of(static, params["cost_value"], x)
     # V(next_obs) mostly equals V(obs[t + 1]), already computed (bootstrap.next_values).
@@ -356,16 +378,19 @@ def line_search(static: Static, hp: HyperParams, policy_params: Any, pb: PolicyB
 
 def policy_step(static: Static, hp: HyperParams, policy_params: Any, est: Estimates
                 ) -> tuple[Any, dict[str, Array]]:
-    """Steps 3-6: g and b (Eq. 9), H^-1 g and H^-1 b, the CPO step (Eqs. 10-12), the line search."""
-    pb = policy_batch(static, policy_params, est)
-    g, b, surr_k = surrogate_gradients(static, policy_params, pb)
-    fvp = fisher_product(static, policy_params, pb, hp.cg_damping)
+    """Steps 3-6: g and b (Eq. 9), H^-1 g and H^-1 b, the CPO step (Eqs. 10-12), the line search. Only the
+    network's parameters move (a carried observation normaliser is passed through)."""
+    net = network(policy_params)
+    pb = policy_batch(static, net, est)
+    g, b, surr_k = surrogate_gradients(static, net, pb)
+    fvp = fisher_product(static, net, pb, hp.cg_damping)
     hinv_g = conjugate_gradient(static, fvp, g)
     hinv_b = conjugate_gradient(static, fvp, b)
     x, info = trust_region.cpo_direction(hinv_g, hinv_b, g @ hinv_g, g @ hinv_b, b @ hinv_b, est.c, hp.kl_step)
     finite = all_finite((g, b, hinv_g, hinv_b, x, est.c, info["lam"], info["nu"]))
-    return line_search(static, hp, policy_params, pb, jnp.where(finite, x, 0.0), dict(info, finite=finite),
-                       surr_k, est.c)
+    new_net, pinfo = line_search(static, hp, net, pb, jnp.where(finite, x, 0.0), dict(info, finite=finite),
+                                 surr_k, est.c)
+    return dict(policy_params, params=new_net["params"]), pinfo
 
 
 # ------------------------------------------------------------------------------------------------
@@ -411,10 +436,16 @@ def update(static: Static, hp: HyperParams, env_params: Any, state: TrainState
     policy_params, pinfo = policy_step(static, hp, state.params["policy"], est)
     vparams, norm, vopt, cparams, copt, vinfo = fit_values(static, hp, state, est, k_fit)
     metrics = dict(episode_metrics(stats), cost_estimate=est.cost_estimate, **pinfo, **vinfo)
+    new_stats = state.obs_stats
+    if static.running_obs:  # this rollout's observations join the statistics; the next rollout uses them
+        new_stats = obs_stats.merge(state.obs_stats, batch.obs)
+        policy_params = dict(policy_params, obs_norm=obs_stats.normaliser(new_stats, static.obs_low,
+                                                                          static.obs_high))
     new_state = TrainState(
         params={"policy": policy_params, "value": vparams, "cost_value": cparams},
         value_norm=norm, value_opt=vopt, cost_opt=copt, env=carry, key=key,
-        cost_estimate=est.cost_estimate, length_estimate=est.length_estimate, iteration=state.iteration + 1)
+        cost_estimate=est.cost_estimate, length_estimate=est.length_estimate, iteration=state.iteration + 1,
+        obs_stats=new_stats)
     return new_state, {k: metrics[k] for k in METRICS}
 
 

@@ -528,7 +528,7 @@ def test_make_static_rejects_a_bad_config_env_or_env_params():
     config = Config(algo="cpo", **TINY)
     with pytest.raises(ValueError, match="config must be an mcpo_jax.config.Config"):
         update.make_static(config.to_dict(), env, params)
-    with pytest.raises(ValueError, match="env must be an envs_jax.core.Env"):
+    with pytest.raises(ValueError, match="env str does not meet the env contract .* missing or invalid reset, step"):
         update.make_static(config, "LakeWorld", params)
     with pytest.raises(ValueError, match="env_params must be"):
         update.make_static(config, env, forage_params)

@@ -107,7 +107,7 @@ def test_the_tables_cover_every_field() -> None:
     nav = set(navigation._STATIC) | set(navigation.NavParams.__dataclass_fields__)
     assert set(NAVIGATION) == nav
     assert set(FORAGING) == set(foraging._ALLOWED)
-    assert set(ENVS) == set(envs_jax.registered())
+    assert set(ENVS) == set(navigation.REGISTRY) | set(foraging.REGISTRY)  # the built-in envs
 
 
 CONFIG_CASES = [(f, v) for f, (_, bad) in CONFIG.items() for v in bad]
