@@ -6,9 +6,15 @@ import difflib
 from collections.abc import Callable
 from typing import Any
 
+from envs_jax.brax_env import from_brax, make_brax
 from envs_jax.core import Box, Discrete, Env
+from envs_jax.gymnax_env import from_gymnax, make_gymnax, to_gymnax
 
 _REGISTRY: dict[str, Callable[..., tuple[Env, Any]]] = {}
+#: Name prefixes ``make`` dispatches to the adapters (``gymnax/CartPole-v1``, ``brax/hopper``).
+GYMNAX_PREFIX = "gymnax/"
+BRAX_PREFIX = "brax/"
+ADAPTER_PREFIXES = (GYMNAX_PREFIX, BRAX_PREFIX)
 
 
 def register(name: str, factory: Callable[..., tuple[Env, Any]]) -> None:
@@ -27,13 +33,25 @@ def make(name: str, **overrides: Any) -> tuple[Env, Any]:
     Overrides may name any field of the env's params (numeric, traceable) or a static option of the
     env (for example ``max_steps``, ``random_start``). Unknown names or bad values raise ``ValueError``
     naming the field and what is allowed, before anything is compiled.
+
+    Besides the names of :func:`registered`, ``gymnax/<id>`` wraps a gymnax env
+    (:func:`envs_jax.gymnax_env.make_gymnax`, overrides ``unsafe_reward``, ``max_steps``, ...) and
+    ``brax/<name>`` a Brax env with falling unsafe (:func:`envs_jax.brax_env.make_brax`, overrides
+    ``unsafe_reward``, ``max_steps``, ``healthy_reward``, ``backend``); they need the optional extras
+    ``mcpo-jax[gymnax]`` and ``mcpo-jax[brax]``.
     """
+    if isinstance(name, str) and name.startswith(GYMNAX_PREFIX) and name not in _REGISTRY:
+        return make_gymnax(name[len(GYMNAX_PREFIX):], **overrides)
+    if isinstance(name, str) and name.startswith(BRAX_PREFIX) and name not in _REGISTRY:
+        return make_brax(name[len(BRAX_PREFIX):], **overrides)
     if not isinstance(name, str) or name not in _REGISTRY:
         by_lower = {n.lower(): n for n in registered()}
         hint = difflib.get_close_matches(str(name).lower(), list(by_lower), n=1)
         hint = [by_lower[h] for h in hint]
         extra = f" (did you mean {hint[0]!r}?)" if hint else ""
-        raise ValueError(f"unknown env name {name!r}{extra}; valid names: {', '.join(registered())}")
+        raise ValueError(f"unknown env name {name!r}{extra}; valid names: {', '.join(registered())}, "
+                         f"or {GYMNAX_PREFIX}<gymnax id> (e.g. gymnax/CartPole-v1, needs the gymnax extra) or "
+                         f"{BRAX_PREFIX}<Brax env> (e.g. brax/hopper, needs the brax extra)")
     return _REGISTRY[name](**overrides)
 
 
@@ -47,4 +65,4 @@ def _register_builtin() -> None:
 
 _register_builtin()
 
-__all__ = ["Box", "Discrete", "Env", "make", "register", "registered"]
+__all__ = ["Box", "Discrete", "Env", "from_brax", "from_gymnax", "make", "register", "registered", "to_gymnax"]
