@@ -382,7 +382,7 @@ def test_command_writes_csv_json_and_figures(mcpo, mcpo_out, tmp_path, capsys, m
                                               "line_search_steps")]
     assert cli.main(argv) == 0
     names = sorted(p.name for p in out.iterdir())
-    assert names == ["delta.png", "mcpo", "sweep.csv", "sweep.json", "unsafe_reward.png"]
+    assert names == [".lock", "delta.png", "mcpo", "sweep.csv", "sweep.json", "unsafe_reward.png"]
     for png in ("delta.png", "unsafe_reward.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # The command's sweep is the API's run: the same spec and the same numbers.
