@@ -72,17 +72,19 @@ Sections
     point and seed.
 
 ``distributed``
-    One process with 2 host devices against 2 processes (``jax.distributed`` on 127.0.0.1, gloo) with 1
-    device each: the same 2 devices in all, the same rows per device, so the same bits. Per algorithm of
-    ``algos``, at ``train_envs`` x ``train_steps`` env steps per seed and iteration (paper: 500 x 100) and the
-    largest seed count of ``seeds`` (default 10), one ``runner.run`` of ``2 + repeats`` iterations with
+    One process with 2 host devices against 2 processes (``jax.distributed`` on 127.0.0.1, gloo) with 1 device
+    each: the same 2 devices in all, the same rows per device, so the same bits. Per algorithm of ``algos``,
+    in the order 1, 2, 2, 1 processes (:data:`DISTRIBUTED_ORDER`, so that a load that drifts weighs on both
+    setups alike), at ``train_envs`` x ``train_steps`` env steps per seed and iteration (paper: 500 x 100) and
+    the largest seed count of ``seeds`` (default 10), one ``runner.run`` of ``2 + repeats`` iterations with
     ``chunk=1`` in fresh subprocesses (``JAX_PLATFORMS=cpu``, no compilation cache): ``compile_s`` (the
     slowest process's), ``iter_s`` (median of the chunks after the first: the update plus the gather of the
-    chunk's metrics to every process, which is what a multi-process run adds), ``steps_per_s = seeds * batch
-    / iter_s``, and ``vs_one_process`` (this row's ``steps_per_s`` over the one-process row's). Both rows'
-    final parameters are compared (``same_bits``). The 2048^3 matmul (``peak_gflops``) is measured in this
-    process before and after the section (``matmul_before_gflops``, ``matmul_after_gflops``): a drop means
-    the machine was busy with something else.
+    chunk's metrics to every process, which is what a multi-process run adds), ``steps_per_s = seeds * batch /
+    iter_s``, and ``vs_one_process`` (this row's ``steps_per_s`` over the mean of the one-process rows').
+    Every process's final parameters are compared with the first row's (``same_bits``);
+    ``distributed_summary`` averages each setup's rows. The 2048^3 matmul (``peak_gflops``) is measured in
+    this process before and after the section (``matmul_before_gflops``, ``matmul_after_gflops``): a drop
+    means the machine was busy with something else.
 
 FLOP counts
 -----------
@@ -761,16 +763,22 @@ def _distributed_rows(spec: dict[str, Any], processes: int) -> list[dict[str, An
     return rows
 
 
+#: The setups of the distributed section in the order they run (processes; 2 devices in all): A B B A, so
+#: that a load that drifts during the section weighs on both setups alike.
+DISTRIBUTED_ORDER = (1, 2, 2, 1)
+
+
 def section_distributed(a: dict[str, Any]) -> list[dict[str, Any]]:
-    """1 process x 2 host devices, then 2 processes x 1 device, per algorithm (module docstring)."""
+    """1 process x 2 host devices and 2 processes x 1 device, in the order :data:`DISTRIBUTED_ORDER`, per
+    algorithm (module docstring)."""
     seeds = max(a["seeds"])
     spec = dict(env=a["envs"][0], seeds=seeds, num_envs=a["train_envs"], num_steps=a["train_steps"],
                 iterations=2 + a["repeats"], fast_compile=COMPILER_OPTIONS is not None)
     before = bench_matmul(*PEAK_SHAPE, repeats=a["repeats"], seed=a["seed"])["gflops"]
     rows = []
     for algo in a["algos"]:
-        one = None
-        for processes in (1, 2):
+        mine = []
+        for order, processes in enumerate(DISTRIBUTED_ORDER, 1):
             _log(f"distributed: {algo} {spec['env']} seeds={seeds}, {processes} process(es) x "
                  f"{2 // processes} device(s)")
             per_process = _distributed_rows(dict(spec, algo=algo), processes)
@@ -778,13 +786,16 @@ def section_distributed(a: dict[str, Any]) -> list[dict[str, Any]]:
                        iter_s=max(r["iter_s"] for r in per_process),
                        processes_iter_s=[r["iter_s"] for r in per_process],
                        processes_compile_s=[r["compile_s"] for r in per_process],
-                       peak_rss_mib=max(r["peak_rss_mib"] for r in per_process))
+                       processes_sha256=[r["params_sha256"] for r in per_process],
+                       peak_rss_mib=max(r["peak_rss_mib"] for r in per_process), order=order,
+                       setup=f"{processes} x {2 // processes}")
             row["steps_per_s"] = seeds * row["batch"] / row["iter_s"]
-            row["setup"] = f"{processes} x {2 // processes}"
-            one = one or row
-            row["vs_one_process"] = row["steps_per_s"] / one["steps_per_s"]
-            row["same_bits"] = all(r["params_sha256"] == one["params_sha256"] for r in per_process)
-            rows.append(row)
+            mine.append(row)
+        one = statistics.mean(r["steps_per_s"] for r in mine if r["processes"] == 1)
+        for row in mine:
+            row["vs_one_process"] = row["steps_per_s"] / one
+            row["same_bits"] = all(h == mine[0]["params_sha256"] for h in row["processes_sha256"])
+        rows += mine
     after = bench_matmul(*PEAK_SHAPE, repeats=a["repeats"], seed=a["seed"])["gflops"]
     for row in rows:
         row.update(matmul_before_gflops=before, matmul_after_gflops=after)
@@ -792,8 +803,34 @@ def section_distributed(a: dict[str, Any]) -> list[dict[str, Any]]:
     return rows
 
 
+def distributed_summary(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per algorithm and setup of the distributed section: the mean env steps/s over its rows and the ratio to
+    the one-process setup's."""
+    out = []
+    for algo in dict.fromkeys(r["algo"] for r in rows):
+        mine = [r for r in rows if r["algo"] == algo]
+        for setup in dict.fromkeys(r["setup"] for r in mine):
+            these = [r for r in mine if r["setup"] == setup]
+            out.append({"algo": algo, "setup": setup, "rows": len(these),
+                        "steps_per_s": statistics.mean(r["steps_per_s"] for r in these),
+                        "vs_one_process": statistics.mean(r["vs_one_process"] for r in these),
+                        "same_bits": all(r["same_bits"] for r in these)})
+    return out
+
+
+DISTRIBUTED_SUMMARY_COLUMNS = (
+    ("algo", "algo", ""),
+    ("setup", "processes x devices", ""),
+    ("rows", "runs", "d"),
+    ("steps_per_s", "mean env steps/s", ",.0f"),
+    ("vs_one_process", "vs 1 process", ".3f"),
+    ("same_bits", "same bits", ""),
+)
+
+
 DISTRIBUTED_COLUMNS = (
     ("algo", "algo", ""),
+    ("order", "order", "d"),
     ("setup", "processes x devices", ""),
     ("seeds", "seeds", "d"),
     ("batch", "env steps per seed and iteration", ",d"),
@@ -978,13 +1015,16 @@ def run_benchmarks(what: Sequence[str], *, envs: Sequence[str] = ("LakeWorld", "
         elif section == "distributed":
             rows = section_distributed(a)
             tables["distributed"] = markdown_table(rows, DISTRIBUTED_COLUMNS)
+            result["distributed_summary"] = distributed_summary(rows)
+            tables["distributed_summary"] = markdown_table(result["distributed_summary"],
+                                                           DISTRIBUTED_SUMMARY_COLUMNS)
             print(f"\nmatmul {PEAK_SHAPE[0]}^3 float32 in this process: {rows[0]['matmul_before_gflops']:.1f} "
                   f"GFLOP/s before the section, {rows[0]['matmul_after_gflops']:.1f} after", flush=True)
         else:
             rows = section_sweep(a)
             tables["sweep"] = markdown_table(rows, SWEEP_COLUMNS)
         result[section] = rows
-        for name in (section, f"{section}_phases"):
+        for name in (section, f"{section}_phases", f"{section}_summary"):
             if name in tables:
                 print(f"\n## {name} {header}\n")
                 print(tables[name], flush=True)

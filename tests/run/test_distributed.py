@@ -263,15 +263,20 @@ def test_bare_distributed_outside_a_cluster_says_what_to_give(sub_env: dict[str,
 
 @pytest.mark.slow
 def test_the_distributed_benchmark_compares_one_and_two_processes(tmp_path: Path) -> None:
-    """``mcpo bench --what distributed`` at tiny sizes: a 1 x 2 and a 2 x 1 row per algorithm, with the same bits."""
+    """``mcpo bench --what distributed`` at tiny sizes: rows 1 x 2, 2 x 1, 2 x 1, 1 x 2, all with the same bits."""
     from mcpo_jax import bench
 
     out = tmp_path / "bench.json"
     result = bench.run_benchmarks(["distributed"], envs=["LakeWorld"], algos=["cpo"], seeds=[4], train_envs=8,
                                   train_steps=20, repeats=1, out=str(out))
-    rows = json.loads(out.read_text())["distributed"]
-    assert [(r["setup"], r["processes"], r["devices"]) for r in rows] == [("1 x 2", 1, 2), ("2 x 1", 2, 2)]
-    assert all(r["same_bits"] for r in rows) and rows[0]["vs_one_process"] == 1.0
+    data = json.loads(out.read_text())
+    rows = data["distributed"]
+    assert [(r["setup"], r["processes"], r["devices"]) for r in rows] == [
+        ("1 x 2", 1, 2), ("2 x 1", 2, 2), ("2 x 1", 2, 2), ("1 x 2", 1, 2)]
+    assert all(r["same_bits"] for r in rows)
+    assert len({h for r in rows for h in r["processes_sha256"]}) == 1
+    assert rows[0]["vs_one_process"] + rows[3]["vs_one_process"] == pytest.approx(2.0)
     assert all(r["iterations"] == 3 and len(r["chunk_s"]) == 3 and r["steps_per_s"] > 0 for r in rows)
-    assert len(rows[1]["processes_iter_s"]) == 2
-    assert rows[0]["matmul_before_gflops"] > 0 and "distributed" in result["tables"]
+    assert [len(r["processes_iter_s"]) for r in rows] == [1, 2, 2, 1]
+    assert [(s["setup"], s["rows"]) for s in data["distributed_summary"]] == [("1 x 2", 2), ("2 x 1", 2)]
+    assert rows[0]["matmul_before_gflops"] > 0 and "distributed_summary" in result["tables"]
