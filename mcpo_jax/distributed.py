@@ -12,11 +12,12 @@ Faults. Each process sends the coordinator (which runs in process 0) a heartbeat
 stops them, and then the others stop within ``timeout`` seconds (the heartbeat timeout, default
 :data:`DEFAULT_TIMEOUT_S`): at once when they wait on the dead process in a collective (the connection
 closes; ``mcpo`` then prints one line naming the cause and exits with code 1), at the latest when the
-coordinator misses its heartbeats (JAX's runtime then aborts the process, exit code 134, with a message
-that another task died). If process 0 dies, the others lose the coordinator and abort at once. Rerunning
-every process with the same command resumes from the last checkpoint. At the end, :func:`finish` waits until
-every process is done (process 0 may still be writing figures) and shuts the runtime down, so that a slow
-writer is not taken for a dead one. A process that hangs while alive is not detected.
+coordinator misses its heartbeats (JAX's runtime then aborts the process, exit code 134, with a message that
+another task died). If process 0 dies, the others lose the coordinator as well and stop at once. Processes
+that have not all connected within :data:`INIT_TIMEOUT_S` abort the same way. Rerunning every process with
+the same command resumes from the last checkpoint. At the end, :func:`finish` waits until every process is
+done (process 0 may still be writing figures) and shuts the runtime down, so that a slow writer is not taken
+for a dead one. A process that hangs while alive is not detected.
 
 On the CPU the cross-process collectives are JAX's gloo (TCP) implementation, selected here unless another
 is configured.
@@ -97,6 +98,9 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
         raise ValueError("--distributed must be set up before JAX starts its backends")
     if not jax.config.jax_cpu_collectives_implementation:
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    if coordinator is not None:  # said first: a process that cannot join is ended by JAX's runtime, not Python
+        print(f"mcpo: process {process_id} of {num_processes} joining {coordinator} (waiting up to "
+              f"{INIT_TIMEOUT_S} s for every process)", file=sys.stderr, flush=True)
     try:
         jax.distributed.initialize(coordinator, num_processes, process_id, initialization_timeout=INIT_TIMEOUT_S,
                                    heartbeat_timeout_seconds=timeout, shutdown_timeout_seconds=timeout)
