@@ -78,13 +78,13 @@ Sections
     setups alike), at ``train_envs`` x ``train_steps`` env steps per seed and iteration (paper: 500 x 100) and
     the largest seed count of ``seeds`` (default 10), one ``runner.run`` of ``2 + repeats`` iterations with
     ``chunk=1`` in fresh subprocesses (``JAX_PLATFORMS=cpu``, no compilation cache): ``compile_s`` (the
-    slowest process's), ``iter_s`` (median of the chunks after the first: the update plus the gather of the
-    chunk's metrics to every process, which is what a multi-process run adds), ``steps_per_s = seeds * batch /
-    iter_s``, and ``vs_one_process`` (this row's ``steps_per_s`` over the mean of the one-process rows').
-    Every process's final parameters are compared with the first row's (``same_bits``);
-    ``distributed_summary`` averages each setup's rows. The 2048^3 matmul (``peak_gflops``) is measured in
-    this process before and after the section (``matmul_before_gflops``, ``matmul_after_gflops``): a drop
-    means the machine was busy with something else.
+    slowest process's), ``iter_s`` (the slowest process's median of the chunks after the first: the update
+    plus the gather of the chunk's metrics to every process, which is what a multi-process run adds),
+    ``steps_per_s = seeds * batch / iter_s``, and ``vs_one_process`` (this row's ``steps_per_s`` over the mean
+    of the one-process rows'). Every process's final parameters are compared with the first row's
+    (``same_bits``); ``distributed_summary`` averages each setup's rows. The 2048^3 matmul (``peak_gflops``)
+    is measured in this process before and after the section (``matmul_before_gflops``,
+    ``matmul_after_gflops``): a drop means the machine was busy with something else.
 
 FLOP counts
 -----------
