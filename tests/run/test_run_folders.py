@@ -28,8 +28,9 @@ from mcpo_jax.runner import EVAL_FIELDS
 from mcpo_jax.update import METRICS
 
 ROOT = Path(__file__).resolve().parents[2]
+# The sizes and chunk of test_streaming.py: the same compiled chunk program (a cache hit for whichever is second)
 EPISODES = 16
-TINY = ["train", "--num-envs", "8", "--num-steps", "20", "--seeds", "2", "--set", "n_heads=4", "--chunk", "2",
+TINY = ["train", "--num-envs", "8", "--num-steps", "20", "--seeds", "2", "--set", "n_heads=4", "--chunk", "1",
         "--iterations", "3", "--eval-episodes", str(EPISODES), "--quiet"]
 
 
@@ -43,11 +44,12 @@ def _mcpo(env: dict[str, str], *args: str) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="module")
 def runs(sub_env: dict[str, str], tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    """Two tiny evaluated MCPO runs on LakeWorld, at delta 0.2 and 0.4 (delta is traced: one compiled program)."""
+    """Two tiny evaluated MCPO runs on LakeWorld with other seeds (the seeds' keys are arguments of the
+    programs, so the second run loads the first's from the compilation cache)."""
     base = tmp_path_factory.mktemp("runs")
     _mcpo(sub_env, *TINY, "--out", str(base / "mcpo"))
-    _mcpo(sub_env, *TINY, "--delta", "0.4", "--seed0", "3", "--out", str(base / "delta04"))
-    return base / "mcpo", base / "delta04"
+    _mcpo(sub_env, *TINY, "--seed0", "3", "--out", str(base / "seeds3"))
+    return base / "mcpo", base / "seeds3"
 
 
 def test_load_run_returns_what_the_files_hold(runs: tuple[Path, Path]) -> None:
