@@ -294,3 +294,20 @@ def test_a_folder_held_by_a_live_process_is_refused_naming_it(command: list[str]
         holder.wait(timeout=60)
     with runlock.hold(out):  # a killed holder leaves no stuck lock
         pass
+
+
+def test_scalars_are_the_seed_means_per_grid_point_skipping_nan() -> None:
+    """The logged values of a chunk, against sums written out by hand: one tag per metric (per grid point with
+    a grid), NaN seeds skipped, a metric with no seed left not logged."""
+    from mcpo_jax.loggers import scalars
+    from mcpo_jax.runner import Chunk
+
+    nan = float("nan")
+    ret = np.asarray([[[1.0, nan], [3.0, nan]], [[5.0, 6.0], [nan, 8.0]]])  # [2 points, 2 seeds, 2 iterations]
+    chunk = Chunk(start=4, done=6, total=10, metrics={"return": ret}, axes=["delta"], grid={"delta": [0.1, 0.25]},
+                  seeds=2, seed0=0, spec={}, env_steps=100, run_s=0.5, wall_s=1.0)
+    assert list(scalars(chunk)) == [(4, {"return/delta=0.1": 2.0, "return/delta=0.25": 5.0}),
+                                    (5, {"return/delta=0.25": 7.0})]
+    assert chunk.env_steps_per_s == 200.0
+    flat = chunk._replace(metrics={"return": ret[1]}, axes=[], grid={})
+    assert list(scalars(flat)) == [(4, {"return": 5.0}), (5, {"return": 7.0})]
