@@ -38,12 +38,16 @@ def make(name: str, **overrides: Any) -> tuple[Env, Any]:
     (:func:`envs_jax.gymnax_env.make_gymnax`, overrides ``unsafe_reward``, ``max_steps``, ...) and
     ``brax/<name>`` a Brax env with falling unsafe (:func:`envs_jax.brax_env.make_brax`, overrides
     ``unsafe_reward``, ``max_steps``, ``healthy_reward``, ``backend``); they need the optional extras
-    ``mcpo-jax[gymnax]`` and ``mcpo-jax[brax]``.
+    ``mcpo-jax[gymnax]`` and ``mcpo-jax[brax]``. ``module.path:factory`` imports ``module.path`` and calls
+    its ``factory(**overrides) -> (env, params)``: a user's own env by name, also on the command line
+    (``mcpo train --env my_envs:make_ledge``) and in a run's saved spec.
     """
     if isinstance(name, str) and name.startswith(GYMNAX_PREFIX) and name not in _REGISTRY:
         return make_gymnax(name[len(GYMNAX_PREFIX):], **overrides)
     if isinstance(name, str) and name.startswith(BRAX_PREFIX) and name not in _REGISTRY:
         return make_brax(name[len(BRAX_PREFIX):], **overrides)
+    if isinstance(name, str) and ":" in name and name not in _REGISTRY:
+        return _from_module(name, overrides)
     if not isinstance(name, str) or name not in _REGISTRY:
         by_lower = {n.lower(): n for n in registered()}
         hint = difflib.get_close_matches(str(name).lower(), list(by_lower), n=1)
@@ -51,8 +55,23 @@ def make(name: str, **overrides: Any) -> tuple[Env, Any]:
         extra = f" (did you mean {hint[0]!r}?)" if hint else ""
         raise ValueError(f"unknown env name {name!r}{extra}; valid names: {', '.join(registered())}, "
                          f"or {GYMNAX_PREFIX}<gymnax id> (e.g. gymnax/CartPole-v1, needs the gymnax extra) or "
-                         f"{BRAX_PREFIX}<Brax env> (e.g. brax/hopper, needs the brax extra)")
+                         f"{BRAX_PREFIX}<Brax env> (e.g. brax/hopper, needs the brax extra), or module.path:factory")
     return _REGISTRY[name](**overrides)
+
+
+def _from_module(name: str, overrides: dict[str, Any]) -> tuple[Env, Any]:
+    """``module.path:factory`` -> ``factory(**overrides)``; a bad name raises ``ValueError`` naming it."""
+    import importlib
+
+    module_name, _, attr = name.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as err:
+        raise ValueError(f"env name {name!r}: cannot import module {module_name!r} ({err})") from None
+    factory = getattr(module, attr, None)
+    if not callable(factory):
+        raise ValueError(f"env name {name!r}: module {module_name!r} has no callable {attr!r}")
+    return factory(**overrides)
 
 
 def _register_builtin() -> None:

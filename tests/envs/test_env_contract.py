@@ -220,3 +220,24 @@ def test_an_env_without_a_risk_free_variant_is_evaluated_at_its_true_risk(doc: A
     finally:
         envs_jax._REGISTRY.pop("RiskyLedge", None)
     assert "eval" in res and "task" not in res
+
+
+def test_a_user_env_by_module_and_factory_name(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``module.path:factory`` reaches a user's env from ``envs_jax.make``, the runner and the command line."""
+    blocks = re.findall(r"```python\n(.*?)```", DOC.read_text(), flags=re.S)
+    (tmp_path / "my_ledge.py").write_text(blocks[0])
+    monkeypatch.syspath_prepend(str(tmp_path))
+    try:
+        env, params = envs_jax.make("my_ledge:make_ledge", slip=0.3, length=5)
+        assert (env.length, float(params.slip)) == (5, 0.3)
+        with pytest.raises(ValueError, match="cannot import module 'no_such_module'"):
+            envs_jax.make("no_such_module:make")
+        with pytest.raises(ValueError, match="module 'my_ledge' has no callable 'nope'"):
+            envs_jax.make("my_ledge:nope")
+        res = run(Config(algo="mcpo", num_envs=8, num_steps=16, num_iterations=1, hidden=(8,), n_heads=2,
+                         value_minibatches=2, cg_iters=2, line_search_steps=2), "my_ledge:make_ledge",
+                  {"slip": 0.0}, seeds=1, progress=False, fast_compile=True)
+        assert res["spec"]["env"] == "my_ledge:make_ledge"
+        assert np.all(np.isfinite(np.asarray(res["metrics"]["return"])))
+    finally:
+        envs_jax._REGISTRY.pop("Ledge", None)
