@@ -30,8 +30,9 @@ Decisions.
   ``eval_episodes`` episodes twice, with every risk set to 0 (``task``: the paper's task performance) and
   with the true risk (``eval``), keys ``fold_in(PRNGKey(seed0 + k), EVAL_SALT)`` at every point.
 
-Files under ``out``: ``checkpoint.npz``, ``config.json`` (the spec), ``metrics.json`` (name -> nested list
-``[*grid shape, seeds, iterations]``), ``metrics.csv`` (one row per grid point, seed and iteration),
+Files under ``out``: ``checkpoint.npz`` and ``metrics.csv`` (one row per grid point, seed and iteration),
+both rewritten after every chunk, ``.lock`` (:mod:`mcpo_jax.runlock`), and at the end ``config.json`` (the
+spec), ``metrics.json`` (name -> nested list ``[*grid shape, seeds, iterations]``),
 ``params.npz`` (final parameters, leaves ``[*grid shape, seeds, ...]``) and, with evaluation,
 ``eval.json``; all written atomically.
 """
