@@ -65,7 +65,17 @@ def _from_module(name: str, overrides: dict[str, Any]) -> tuple[Env, Any]:
 
     module_name, _, attr = name.partition(":")
     try:
-        module = importlib.import_module(module_name)
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError:
+            # As `python -m` does (the `mcpo` script does not): the current folder is searched too.
+            import os
+            import sys
+
+            if os.getcwd() in sys.path:
+                raise
+            sys.path.insert(0, os.getcwd())
+            module = importlib.import_module(module_name)
     except ImportError as err:
         raise ValueError(f"env name {name!r}: cannot import module {module_name!r} ({err})") from None
     factory = getattr(module, attr, None)
