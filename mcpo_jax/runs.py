@@ -213,8 +213,9 @@ def evaluate_run(run: Run, episodes: int = 1000, zero_risk: bool = False) -> dic
 
 
 def _curve_label(run: Run, idx: tuple[int, ...], names: dict[Path, str]) -> str:
-    point = run.point_label(idx)
-    return f"{names[run.path]} ({run.config.algo}{', ' + point if point else ''})"
+    name, point = names[run.path], run.point_label(idx)
+    extra = [x for x in (run.config.algo if run.config.algo not in name.split("/")[-1] else "", point) if x]
+    return f"{name} ({', '.join(extra)})" if extra else name
 
 
 def plot_runs(runs: Sequence[Run], png: str | Path, title: str | None = None) -> Path:
