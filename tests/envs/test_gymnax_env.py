@@ -84,6 +84,25 @@ def test_validation_names_the_field() -> None:
             fn()
 
 
+def test_missing_gymnax_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
+    import builtins
+    import sys
+
+    real_import = builtins.__import__
+
+    def no_gymnax(name, *args, **kwargs):
+        if name == "gymnax" or name.startswith("gymnax."):
+            raise ImportError(f"No module named {name!r}")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_gymnax)
+    for mod in [m for m in sys.modules if m == "gymnax" or m.startswith("gymnax.")]:
+        monkeypatch.delitem(sys.modules, mod)
+    for fn in (lambda: envs_jax.make("gymnax/CartPole-v1"), lambda: from_gymnax("CartPole-v1")):
+        with pytest.raises(ImportError, match=r'pip install "mcpo-jax\[gymnax\]"'):
+            fn()
+
+
 # ------------------------------------------------------------------------------------------------
 # Steps against gymnax's own step
 
