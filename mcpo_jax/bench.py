@@ -280,9 +280,9 @@ def _log(msg: str) -> None:
 
 def make_env_scan(env: envs_jax.Env, params: Any, num_envs: int, num_steps: int) -> Callable[[jax.Array], Any]:
     """``run(key)``: reset ``num_envs`` envs, then scan ``num_steps`` vmapped auto-resetting steps under
-    uniform random actions. Returns the final states, the sum of rewards and the number of episode
-    ends, so that the work of every step is live (the cost is a function of ``done``, the observation
-    is the state)."""
+    uniform random actions (over the box, or the ``n`` actions of a ``Discrete`` space). Returns the final
+    states, the sum of rewards and the number of episode ends, so that the work of every step is live (the
+    cost is a function of ``done``, the observation is the state)."""
     space = env.action_space(params)
     v_reset = jax.vmap(env.reset, in_axes=(0, None))
     v_step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
@@ -294,7 +294,10 @@ def make_env_scan(env: envs_jax.Env, params: Any, num_envs: int, num_steps: int)
         def body(carry: Any, k: jax.Array) -> tuple[Any, None]:
             state, reward_sum, ends = carry
             k_act, k_step = jax.random.split(k)
-            action = jax.random.uniform(k_act, (num_envs, *space.shape), minval=space.low, maxval=space.high)
+            if isinstance(space, envs_jax.Discrete):
+                action = jax.random.randint(k_act, (num_envs,), 0, space.n, dtype=jnp.int32)
+            else:
+                action = jax.random.uniform(k_act, (num_envs, *space.shape), minval=space.low, maxval=space.high)
             _, state, reward, _, done, _ = v_step(jax.random.split(k_step, num_envs), state, action, params)
             return (state, reward_sum + jnp.sum(reward), ends + jnp.sum(done)), None
 
@@ -859,6 +862,16 @@ def _names(name: str, value: Any, allowed: Sequence[str]) -> list[str]:
     return list(dict.fromkeys(values))
 
 
+def _env_names(value: Any) -> list[str]:
+    """``_names`` over the registered envs, plus ``gymnax/<id>`` and ``brax/<name>``, each checked by building it
+    (``envs_jax.make`` raises the ``ValueError`` naming the id, or the ``ImportError`` naming the extra)."""
+    adapters = [v for v in value if isinstance(v, str) and v.startswith(envs_jax.ADAPTER_PREFIXES)] \
+        if isinstance(value, (list, tuple)) else []
+    for name in adapters:
+        envs_jax.make(name)
+    return _names("envs", value, [*envs_jax.registered(), *adapters])
+
+
 def _is_int(value: Any) -> bool:
     return not isinstance(value, (bool, np.bool_)) and isinstance(value, (int, np.integer))
 
@@ -884,7 +897,7 @@ def validate(what: Any, envs: Any, num_envs: Any, num_steps: Any, max_env_steps:
     """Every argument of :func:`run_benchmarks` checked and normalised; ``ValueError`` names a bad one."""
     args = {
         "what": _names("what", what, SECTIONS),
-        "envs": _names("envs", envs, envs_jax.registered()),
+        "envs": _env_names(envs),
         "num_envs": _ints("num_envs", num_envs),
         "num_steps": _int("num_steps", num_steps, 1),
         "max_env_steps": _int("max_env_steps", max_env_steps, 1),
