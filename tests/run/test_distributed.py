@@ -280,3 +280,66 @@ def test_the_distributed_benchmark_compares_one_and_two_processes(tmp_path: Path
     assert [len(r["processes_iter_s"]) for r in rows] == [1, 2, 2, 1]
     assert [(s["setup"], s["rows"]) for s in data["distributed_summary"]] == [("1 x 2", 2), ("2 x 1", 2)]
     assert rows[0]["matmul_before_gflops"] > 0 and "distributed_summary" in result["tables"]
+
+
+AGREE = """
+import sys
+from mcpo_jax import distributed
+port, pid, value, nap = sys.argv[1], int(sys.argv[2]), sys.argv[3], float(sys.argv[4])
+distributed.initialize(f"127.0.0.1:{port}", 2, pid, timeout=3)
+import time
+time.sleep(nap)  # in Python, away from any collective: only the heartbeats can tell that the other died
+try:
+    distributed.agree(value, "the test value")
+except ValueError as err:
+    print("DISAGREE", err, flush=True)
+    distributed.exit_now(2)
+print("AGREE", flush=True)
+distributed.finish()
+"""
+
+
+def _two_scripts(values: tuple[str, str], naps: tuple[float, float], env: dict[str, str]) -> list[subprocess.Popen]:
+    port = _free_port()
+    return [subprocess.Popen([sys.executable, "-c", AGREE, str(port), str(i), values[i], str(naps[i])], env=env,
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for i in range(2)]
+
+
+def test_processes_agree_or_name_each_value(sub_env: dict[str, str]) -> None:
+    """``agree``: equal values pass (and ``finish`` ends both cleanly); unequal ones fail in every process
+    with each process's value."""
+    for values, expected in ((("iteration 4", "iteration 4"), "AGREE"), (("iteration 4", "iteration 0"), "DISAGREE")):
+        procs = _two_scripts(values, (0.0, 0.0), sub_env)
+        outs = [p.communicate(timeout=120)[0] for p in procs]
+        assert [p.returncode for p in procs] == ([0, 0] if expected == "AGREE" else [2, 2]), outs
+        for out in outs:
+            assert expected in out, out
+            if expected == "DISAGREE":
+                assert ("the processes of this run disagree on the test value: process 0: iteration 4, "
+                        "process 1: iteration 0") in out
+
+
+def test_a_dead_process_is_found_by_the_heartbeats_within_the_timeout(sub_env: dict[str, str]) -> None:
+    """Process 1 is killed while process 0 is busy outside any collective: the missed heartbeats end
+    process 0 (JAX's runtime aborts it) within the 3 s heartbeat timeout, plus slack."""
+    procs = _two_scripts(("x", "x"), (60.0, 60.0), sub_env)
+    try:
+        deadline = time.monotonic() + 120
+        while procs[0].stdout is not None and time.monotonic() < deadline:
+            line = procs[0].stdout.readline()
+            if "mcpo: process 0 of 2 (" in line or not line:
+                break
+        time.sleep(1.0)  # both are asleep now
+        procs[1].kill()
+        t_kill = time.monotonic()
+        code = procs[0].wait(timeout=3 + SLACK_S)
+        stopped_after = time.monotonic() - t_kill
+        out = procs[0].communicate()[0]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+            p.wait()
+    assert code != 0 and "AGREE" not in out
+    assert "another task died" in out, out[-3000:]
+    assert stopped_after < 3 + SLACK_S
