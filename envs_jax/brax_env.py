@@ -23,10 +23,11 @@ Observations are Brax's (an unbounded box: the trainer normalises them by runnin
 clipped to the actuators' control range (``[-1, 1]`` for the locomotion envs).
 
 Pipeline: ``backend="spring"`` by default, the fastest on a 2-core CPU. Measured on Hopper through this wrapper
-(uniform random actions, auto-reset included; see docs/envs.md): spring 32,000, positional 17,000 and
-generalized 6,800 env steps/s with 256 envs, mjx about 1,200 without the wrapper. Spring is Brax's cheapest
-contact model (impulses and springs instead of a position-based or generalized-coordinate solve); for physics
-closest to MuJoCo's pass ``backend="generalized"``.
+(256 envs x 200 steps of uniform random actions, auto-reset included, other jobs sharing the cores; docs/envs.md):
+spring 45,700, positional 17,400 and generalized 6,100 env steps/s; mjx about 1,200 (Brax alone). The
+pipelines differ in physics: under random actions the generalized hopper falls about 4 times as often as the
+spring and positional ones. Spring is Brax's cheapest contact model; generalized is the closest to MuJoCo's, so
+pass ``backend="generalized"`` when results must carry over to MuJoCo's Hopper.
 """
 
 from __future__ import annotations
@@ -156,7 +157,13 @@ class BraxEnv(Env):
 def from_brax(name: str, *, backend: str = DEFAULT_BACKEND, healthy_reward: float = 0.0,
               max_steps: int = DEFAULT_MAX_STEPS, **env_kwargs: Any) -> tuple[BraxEnv, BraxParams]:
     """``env, params = from_brax("hopper")``: a Brax env (``brax.envs.get_environment(name, backend=backend,
-    healthy_reward=healthy_reward, **env_kwargs)``) under the envs_jax contract, falling unsafe (module docstring).
+    healthy_reward=healthy_reward, **env_kwargs)``) under the envs_jax contract.
+
+    Brax's own termination (the body leaving its healthy range: falling) is ``unsafe`` and ``terminated``,
+    costs 1 and pays ``params.unsafe_reward`` (default 0.0) instead of Brax's reward; ``max_steps`` is the
+    truncation; the auto-reset draws a fresh random start; ``info["final_obs"]`` is the observation after the
+    fall; ``info`` also holds Brax's metrics as ``brax_<metric>``. Observations are an unbounded box, actions
+    are clipped to the control range.
 
     ``backend`` is one of ``generalized``, ``positional``, ``spring`` (default: the fastest here), ``mjx``;
     ``healthy_reward`` a finite number (nonzero only for envs whose constructor takes it); ``max_steps`` the

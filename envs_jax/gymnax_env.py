@@ -201,7 +201,14 @@ def from_gymnax(env: Any, env_params: Any = None, *, unsafe_fn: Callable[..., Ar
                 cost_fn: Callable[..., Array] | None = None, terminal_is_unsafe: bool = False,
                 terminal_is_goal: bool = False, name: str | None = None) -> tuple[GymnaxEnv, GymnaxParams]:
     """Wrap a gymnax environment (an instance, or a gymnax id such as ``"CartPole-v1"``) under the envs_jax
-    contract: ``env, params = from_gymnax(...)``; see the module docstring for what each option marks.
+    contract: ``env, params = from_gymnax(...)``.
+
+    gymnax's ``step_env`` is stepped and the auto-reset done here, so ``info["final_obs"]`` is gymnax's final
+    observation. ``truncated`` is gymnax's time limit (``is_truncated``) unless the transition also terminated.
+    A transition is ``unsafe`` (and ends the episode) when ``unsafe_fn`` says so or, with ``terminal_is_unsafe``,
+    whenever gymnax terminates; it pays ``params.unsafe_reward`` (default 0.0) instead of gymnax's reward.
+    ``cost`` is ``cost_fn``'s value, else the unsafe flag. ``goal`` is False unless ``terminal_is_goal`` (then
+    every safe termination is a goal). gymnax's float32-max bounds become infinite; Box actions are clipped.
 
     ``env_params`` defaults to the env's ``default_params``; its ``max_steps_in_episode`` is the wrapper's static
     ``max_steps``. ``unsafe_fn`` and ``cost_fn`` are called as ``f(state, action, next_state)`` on gymnax states

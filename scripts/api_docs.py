@@ -40,6 +40,9 @@ result = run(config, "LakeWorld", grid={"unsafe_reward": [0.0, -500.0]}, seeds=4
 SECTIONS: tuple[tuple[str, tuple[str, ...], str], ...] = (
     ("envs_jax", ("make", "registered", "register"), "Environments"),
     ("envs_jax.core", ("Env", "Box"), "The env contract"),
+    ("envs_jax.gymnax_env", ("from_gymnax", "to_gymnax", "make_gymnax", "pendulum_overspeed", "GymnaxView"),
+     "gymnax adapters"),
+    ("envs_jax.brax_env", ("from_brax", "make_brax", "BACKENDS"), "Brax adapter"),
     ("mcpo_jax.config", ("Config", "HyperParams", "TRACEABLE"), "Configuration"),
     ("mcpo_jax.update", ("make_train", "make_static", "init", "update", "run_updates", "collect", "estimate",
                          "constraint_value", "policy_batch", "surrogate_gradients", "fisher_product",
