@@ -7,7 +7,7 @@ import os
 import stat
 import zipfile
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -51,6 +51,23 @@ def test_round_trip_is_exact_and_keeps_meta(tmp_path: Path) -> None:
     with np.load(path) as z:  # named by pytree path: readable without the package
         assert np.array_equal(z["w"], tree["w"]) and np.array_equal(z["nested/1"], tree["nested"][1])
     assert sorted(checkpoint.read_arrays(path, "nested/")) == ["nested/0", "nested/1"]
+
+
+class _Fields(NamedTuple):  # field order is not name order, as in the train state
+    zeta: np.ndarray
+    alpha: np.ndarray
+    mid: tuple
+
+
+def test_round_trip_of_fields_out_of_name_order(tmp_path: Path) -> None:
+    """Arrays are paired with leaves by name, not by position: equal shapes in a non-alphabetical order
+    come back in their own places (a restore by sorted names would swap them)."""
+    tree = _Fields(np.full(3, 1.0, np.float32), np.full(3, 2.0, np.float32),
+                   (np.full(3, 3.0, np.float32), np.full(3, 4.0, np.float32)))
+    checkpoint.save(tmp_path / "f.npz", tree, {})
+    out, _ = checkpoint.load(tmp_path / "f.npz", jax.tree_util.tree_map(np.zeros_like, tree))
+    assert isinstance(out, _Fields)
+    _assert_same(out, tree)
 
 
 def test_leaf_names_follow_the_pytree_path_and_refuse_clashes() -> None:
