@@ -30,7 +30,9 @@ import pytest
 
 from mcpo_jax import checkpoint, cli, distributed
 
-TINY = ["--num-envs", "8", "--num-steps", "20", "--chunk", "1", "--quiet"]
+TINY = ["--num-envs", "8", "--num-steps", "20", "--chunk", "1", "--quiet",  # small programs compile sooner
+        *(f"--set={kv}" for kv in ("line_search_steps=2", "cg_iters=2", "value_epochs=1", "value_minibatches=2",
+                                   "n_heads=4", "hidden=[16]"))]
 SWEEP = ["sweep", "--env", "LakeWorld", "--algo", "mcpo", "--unsafe-rewards", "0,-500", "--seeds", "2",
          "--iterations", "6", "--eval-episodes", "8", *TINY]
 TRAIN = ["train", "--env", "LakeWorld", "--algo", "cpo", "--seeds", "4", "--iterations", "3", *TINY]
