@@ -60,6 +60,25 @@ def test_contract_and_spaces() -> None:
     assert np.all(np.isfinite(np.asarray(penv.observation_space(pparams).high)))
 
 
+def test_registry_defaults() -> None:
+    """gymnax/Pendulum-v1's overspeed event on gymnax states, and the per-id options."""
+    from gymnax.environments.classic_control.pendulum import EnvState
+
+    env, _ = envs_jax.make("gymnax/Pendulum-v1")
+    fast = lambda v: env._unsafe_fn(None, None, EnvState(theta=0.0, theta_dot=jnp.float32(v), last_u=0.0, time=0))
+    assert bool(fast(6.01)) and bool(fast(-6.01)) and not bool(fast(5.99)) and not bool(fast(-5.99))
+    slow, _ = envs_jax.make("gymnax/Pendulum-v1", unsafe_speed=2.0)
+    assert bool(slow._unsafe_fn(None, None, EnvState(theta=0.0, theta_dot=2.5, last_u=0.0, time=0)))
+    cart, _ = envs_jax.make("gymnax/CartPole-v1")
+    assert cart.terminal_is_unsafe and not cart.terminal_is_goal and cart._unsafe_fn is None
+    cart, _ = envs_jax.make("gymnax/CartPole-v1", terminal_is_unsafe=False)
+    assert not cart.terminal_is_unsafe
+    acro, _ = envs_jax.make("gymnax/Acrobot-v1")
+    assert acro.terminal_is_goal and not acro.terminal_is_unsafe
+    other, params = envs_jax.make("gymnax/Catch-bsuite", unsafe_reward=-3.0)
+    assert not (other.terminal_is_goal or other.terminal_is_unsafe) and float(params.unsafe_reward) == -3.0
+
+
 def test_validation_names_the_field() -> None:
     cases = [
         (lambda: envs_jax.make("gymnax/CartPol-v1"), "gymnax/CartPole-v1"),
@@ -183,11 +202,12 @@ def test_unsafe_fn_marks_and_pays_exactly_the_unsafe_transitions(pendulum_run: d
     np.testing.assert_array_equal(r["reward"][~info["unsafe"]], r["g_reward"][~info["unsafe"]])
 
 
-def _cartpole_fall(terminal_is_unsafe: bool, max_steps: int, unsafe_reward: float = -7.0):
+def _cartpole_fall(terminal_is_unsafe: bool, max_steps: int, unsafe_reward: float = -7.0,
+                   terminal_is_goal: bool = False):
     genv, gparams = gymnax.make("CartPole-v1")
     gparams = gparams.replace(max_steps_in_episode=max_steps)
     env, params = from_gymnax(genv, gparams, terminal_is_unsafe=terminal_is_unsafe,
-                              cost_fn=lambda s, a, ns: jnp.abs(ns.x))
+                              terminal_is_goal=terminal_is_goal, cost_fn=lambda s, a, ns: jnp.abs(ns.x))
     params = params.replace(unsafe_reward=jnp.float32(unsafe_reward))
     actions = jnp.zeros((40,), jnp.int32)  # always push left: the pole falls within about 10 steps
     return _roll(env, params, genv, gparams, actions, jax.random.PRNGKey(1))
@@ -204,11 +224,17 @@ def test_terminal_is_unsafe_and_termination_on_the_last_step() -> None:
     np.testing.assert_array_equal(r["cost"], np.abs(info["final_obs"][:, 0]))  # cost_fn: |x| after the move
     np.testing.assert_array_equal(r["obs"], r["g_obs"])
     np.testing.assert_array_equal(info["final_obs"], r["g_final"])
-    # without terminal_is_unsafe a termination is safe and pays gymnax's reward
-    safe = _cartpole_fall(False, 500)
+    assert not info["goal"].any()
+    # without terminal_is_unsafe a termination is safe and pays gymnax's reward; terminal_is_goal makes it a goal
+    safe = _cartpole_fall(False, 500, terminal_is_goal=True)
     assert not safe["info"]["unsafe"].any()
     np.testing.assert_array_equal(safe["info"]["terminated"], r["g_term"])
+    np.testing.assert_array_equal(safe["info"]["goal"], r["g_term"])
     np.testing.assert_array_equal(safe["reward"], r["g_reward"])
+    # both: the termination is unsafe, never a goal
+    both = _cartpole_fall(True, 500, terminal_is_goal=True)
+    np.testing.assert_array_equal(both["info"]["unsafe"], r["g_term"])
+    assert not both["info"]["goal"].any()
     # time limit on the very step the pole falls: gymnax says terminated and truncated, we say terminated
     first_fall = int(np.argmax(r["g_term"])) + 1
     same_step = _cartpole_fall(True, first_fall)
