@@ -403,3 +403,14 @@ def test_cpo_trains_on_cartpole_discrete() -> None:
             assert np.all(np.isfinite(metrics[k])), k
     assert int(np.sum(metrics["rejected_updates"])) == 0
     assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(state.params))
+
+
+def test_bench_env_scan_samples_discrete_actions() -> None:
+    """``mcpo bench --what env`` on a Discrete env: CartPole under uniform random actions ends its episodes (the
+    pole falls within about 20 steps), with rewards of 1 per step and the unsafe reward on the falls."""
+    from mcpo_jax.bench import make_env_scan
+
+    env, params = envs_jax.make("gymnax/CartPole-v1", unsafe_reward=0.0)
+    _, reward_sum, ends = jax.jit(make_env_scan(env, params, 8, 60))(jax.random.PRNGKey(0))
+    assert 8 <= int(ends) <= 8 * 60 // 8  # every env fell at least once, no episode under 8 steps
+    assert float(reward_sum) == 8 * 60 - int(ends)  # 1 per step, 0 on each fall
