@@ -25,7 +25,7 @@ from envs_jax.core import Box, Discrete  # noqa: E402
 from envs_jax.gymnax_env import from_gymnax, to_gymnax  # noqa: E402
 from envs_jax.wrappers import EpisodeStats  # noqa: E402
 
-FAST_COMPILE = {"xla_backend_optimization_level": 0}
+FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 F32_MAX = float(np.finfo(np.float32).max)
 
 
@@ -386,6 +386,8 @@ def test_mcpo_on_pendulum_ignores_the_unsafe_reward_cpo_does_not() -> None:
 
 
 def test_cpo_trains_on_cartpole_discrete() -> None:
+    """CPO on gymnax CartPole (Discrete(2), every termination unsafe, an unbounded observation box): finite
+    metrics and parameters, no rejected update."""
     from mcpo_jax.update import make_train
 
     env, params = envs_jax.make("gymnax/CartPole-v1", unsafe_reward=-10.0)
@@ -395,6 +397,9 @@ def test_cpo_trains_on_cartpole_discrete() -> None:
         if "Discrete" in str(err):
             pytest.skip(f"no categorical policy yet: {err}")
         raise
+    from mcpo_jax.update import make_static
+
+    assert make_static(_tiny("cpo", 3), env, params).running_obs  # CartPole's velocity bounds are infinite
     state, metrics = jax.jit(train).lower(jax.random.PRNGKey(0)).compile(FAST_COMPILE)(jax.random.PRNGKey(0))
     metrics = jax.tree.map(np.asarray, metrics)
     assert np.all(metrics["unsafe_prob"] > 0)  # short random-policy episodes all end with the pole falling
