@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -25,7 +26,8 @@ COMMANDS = ("train", "sweep", "reproduce", "table1", "bench", "eval", "plot")
 #: ``envs_jax.registered()``, spelled out so that ``--help`` does not import the envs (which create arrays, and so
 #: start JAX's backends before ``--host-devices`` is applied); a test checks that the two agree.
 ENV_NAMES = ("CoastWorld", "Foraging", "LakeWorld")
-ENV_HELP = f"environment: one of {', '.join(ENV_NAMES)}"
+ENV_HELP = (f"environment: one of {', '.join(ENV_NAMES)}; gymnax/<id> (e.g. gymnax/CartPole-v1) or brax/<name> "
+            f"(e.g. brax/hopper) with the gymnax or brax extra; or your own, module.path:factory (docs/envs.md)")
 #: The fields of a run's ``config.json`` that ``mcpo train --config`` reads.
 CONFIG_FILE_FIELDS = ("format", "config", "env", "env_overrides", "grid", "seeds", "seed0", "eval_episodes",
                       "devices", "fast_compile")
@@ -283,8 +285,9 @@ def _summary(m: dict[str, Any]) -> str:
     if means is None:
         return ("no episode ended in the final iteration, so there is no return to report (longer segments, "
                 "--num-steps, let episodes end)")
-    return (f"final return {means['return']:.2f}  unsafe_prob {means['unsafe_prob']:.3f}  "
-            f"safe_return {means['safe_return']:.2f}")
+    safe = (f"{means['safe_return']:.2f}" if math.isfinite(means["safe_return"])
+            else "n/a (every episode ended unsafe)")
+    return f"final return {means['return']:.2f}  unsafe_prob {means['unsafe_prob']:.3f}  safe_return {safe}"
 
 
 def cmd_train(args: argparse.Namespace) -> int:

@@ -308,11 +308,12 @@ class Chunk(NamedTuple):
 def last_means(metrics: Mapping[str, np.ndarray], names: Sequence[str] = ("return", "unsafe_prob")
                ) -> dict[str, float] | None:
     """The mean over all runs of each metric's last iteration (``metrics[name]`` is ``[..., iterations]``),
-    NaN runs (no episode ended in that iteration) skipped; ``None`` when no run ended an episode there."""
+    NaN runs skipped; ``None`` when no run ended an episode there (no finite ``return``). A metric NaN in
+    every run though episodes ended (``safe_return`` when every episode ended unsafe) is NaN."""
     last = {k: np.asarray(metrics[k])[..., -1] for k in names}
-    if not all(np.isfinite(v).any() for v in last.values()):
+    if "return" in last and not np.isfinite(last["return"]).any():
         return None
-    return {k: float(np.mean(v[np.isfinite(v)])) for k, v in last.items()}
+    return {k: float(np.mean(v[np.isfinite(v)])) if np.isfinite(v).any() else math.nan for k, v in last.items()}
 
 
 class Progress:

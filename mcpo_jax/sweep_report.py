@@ -31,11 +31,18 @@ def summary_rows(results: Mapping[str, dict[str, Any]]) -> list[dict[str, Any]]:
                 row.update({name: res["grid"][name][i] for name, i in zip(axes, idx, strict=True)})
                 row["seed"] = res["spec"]["seed0"] + s
                 for part in ("task", "eval"):
-                    row.update({f"{part}_{f}": float(res[part][f][idx + (s,)]) for f in EVAL_FIELDS})
+                    row.update({f"{part}_{f}": float(_part(res, part)[f][idx + (s,)]) for f in EVAL_FIELDS})
                 for m in ("return", "unsafe_prob", "safe_return", "cost_estimate", "goal_prob"):
                     row[f"final_{m}"] = float(res["metrics"][m][idx + (s, -1)])
                 out.append(row)
     return out
+
+
+def _part(res: Mapping[str, Any], part: str) -> Mapping[str, np.ndarray]:
+    """``res[part]``; an env without a risk-free variant has no ``task`` part: NaN in its place."""
+    if part in res:
+        return res[part]
+    return {f: np.full(np.shape(res["eval"][f]), np.nan) for f in EVAL_FIELDS}
 
 
 def _mean_sem(x: np.ndarray) -> tuple[float, float]:
@@ -57,7 +64,7 @@ def point_summary(results: Mapping[str, dict[str, Any]]) -> list[dict[str, Any]]
             row.update({n: res["grid"][n][i] for n, i in zip(res["axes"], idx, strict=True)})
             for part in ("task", "eval"):
                 for f in EVAL_FIELDS:
-                    row[f"{part}_{f}"], row[f"{part}_{f}_sem"] = _mean_sem(res[part][f][idx])
+                    row[f"{part}_{f}"], row[f"{part}_{f}_sem"] = _mean_sem(_part(res, part)[f][idx])
             for m in ("return", "unsafe_prob", "safe_return"):
                 row[f"final_{m}"], row[f"final_{m}_sem"] = _mean_sem(res["metrics"][m][idx][:, -1])
             out.append(row)
@@ -80,7 +87,7 @@ def invariance(res: Mapping[str, Any], axis: str = "unsafe_reward") -> dict[str,
 
     params_same = all(same(leaf) for leaf in jax.tree_util.tree_leaves(res["params"]))
     parts = {f"metrics/{k}": v for k, v in res["metrics"].items() if k != "return"}
-    parts.update({f"{part}/{f}": v for part in ("task", "eval") for f, v in res[part].items()
+    parts.update({f"{part}/{f}": v for part in ("task", "eval") if part in res for f, v in res[part].items()
                   if not (part == "eval" and f == "return")})
     differing = sorted(name for name, v in parts.items() if not same(v))
     if not params_same:
