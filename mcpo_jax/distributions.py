@@ -111,7 +111,8 @@ def categorical_sample(key: jax.Array, logits: ArrayLike) -> jax.Array:
 
 
 class PolicyDist(NamedTuple):
-    """A policy distribution as functions of its parameter tuple ``d`` (what the policy network returns).
+    """A policy distribution as functions of its parameter tuple ``d`` (what the policy network returns):
+    ``GAUSSIAN`` (``d = (mean, log_std)``, Box actions) or ``CATEGORICAL`` (``d = (logits,)``, Discrete).
 
     ``state_independent_entropy``: the entropy is the same at every state (the Gaussian's log-std is a free
     vector), so one sample gives the policy's entropy exactly."""
