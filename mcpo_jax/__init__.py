@@ -18,7 +18,7 @@ _EXPORTS = {"Config": "mcpo_jax.config", "HyperParams": "mcpo_jax.config", "run"
             "make_train": "mcpo_jax.update", "METRICS": "mcpo_jax.update", "load_run": "mcpo_jax.runs",
             "Run": "mcpo_jax.runs"}
 __all__ = sorted(_EXPORTS)
-__version__ = "0.2.0"
+__version__ = "0.3.0"
 
 
 def __getattr__(name: str) -> Any:
