@@ -8,6 +8,21 @@ from pathlib import Path
 
 import pytest
 
+FAST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """The fast suite compiles every program with XLA's backend (LLVM) optimisation off: about half the
+    compile time, which is most of the suite's time on a CPU. Its tests compare against references with
+    tolerances or against runs compiled the same way, so they do not depend on it. A run of the slow tests
+    (``-m slow``: paper-size training, where run time matters) keeps XLA's defaults. Set here, before any
+    test module imports JAX and so before its backends start."""
+    marks = config.getoption("markexpr", "") or ""
+    if "slow" in marks and "not slow" not in marks:
+        return
+    if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_XLA_FLAGS}".strip()
+
 
 @pytest.fixture(scope="session")
 def jax_cache_dir(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Path:

@@ -115,8 +115,7 @@ class _Chain(Env):
         return obs, t, jnp.float32(0.0), jnp.float32(0.0), done, info
 
 
-@pytest.mark.parametrize("damping", [0.0, 0.1])
-def test_fisher_vector_product_matches_the_dense_hessian_of_the_kl(damping: float) -> None:
+def test_fisher_vector_product_matches_the_dense_hessian_of_the_kl() -> None:
     env = _Chain()
     config = Config(algo="cpo", num_envs=4, num_steps=8, hidden=(6, 5), n_heads=2, value_minibatches=2,
                     fvp_fraction=0.5)
@@ -125,7 +124,7 @@ def test_fisher_vector_product_matches_the_dense_hessian_of_the_kl(damping: floa
     policy, params, obs, action = _policy((6, 5), 3, 2, seed=11)
     d_k = jax.lax.stop_gradient(policy.apply(params, obs))
     pb = update.PolicyBatch(obs, action, d_k, D.categorical_log_prob(d_k[0], action), jnp.zeros(200), jnp.zeros(200))
-    fvp = jax.jit(lambda v: update.fisher_product(static, params, pb, damping)(v))
+    fvp = jax.jit(lambda v, damping: update.fisher_product(static, params, pb, damping)(v))
     theta_k, unravel = trust_region.flatten(params)
     sub = obs[:: static.fvp_stride]
     logits_k = d_k[0][:: static.fvp_stride]
@@ -133,8 +132,10 @@ def test_fisher_vector_product_matches_the_dense_hessian_of_the_kl(damping: floa
     def mean_kl(theta):
         return jnp.mean(D.categorical_kl(logits_k, policy.apply(unravel(theta), sub)[0]))
 
-    hess = np.asarray(jax.hessian(mean_kl)(theta_k), np.float64) + damping * np.eye(theta_k.size)
+    hess = np.asarray(jax.hessian(mean_kl)(theta_k), np.float64)
     rng = np.random.default_rng(1)
-    for _ in range(3):
-        v = rng.normal(size=theta_k.size).astype(np.float32)
-        np.testing.assert_allclose(np.asarray(fvp(jnp.asarray(v))), hess @ v, rtol=2e-3, atol=2e-5)
+    for damping in (0.0, 0.1):
+        for _ in range(3):
+            v = rng.normal(size=theta_k.size).astype(np.float32)
+            want = (hess + damping * np.eye(theta_k.size)) @ v
+            np.testing.assert_allclose(np.asarray(fvp(jnp.asarray(v), damping)), want, rtol=2e-3, atol=2e-5)

@@ -140,6 +140,7 @@ def test_vmapped_seed_matches_single_run(setup):
         _assert_tree_close(s_k.params, _member(setup["state"].params, k), rtol=1e-4, atol=1e-5, what="params")
 
 
+@pytest.mark.slow  # kept out of the fast suite's 5 minutes; run with -m slow
 def test_chunked_run_updates_equals_one_scan(setup):
     """``run_updates`` in chunks of one iteration (vmapped over the seeds) gives the bits of one scan of all
     iterations (``make_train``). ``init`` is compiled as ``train`` is: eager ops may round differently."""

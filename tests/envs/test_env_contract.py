@@ -49,8 +49,9 @@ def test_the_docs_example_meets_the_contract_and_its_training_snippet_runs(doc: 
     assert obs_space.shape == (1,) and act_space.n == 2 and env.length == 4
     assert float(params.slip) == 0.2
     blocks = re.findall(r"```python\n(.*?)```", DOC.read_text(), flags=re.S)
-    # The snippet as documented, two iterations of 8 envs, compiled with XLA's backend optimisation off.
-    snippet = blocks[1].replace("num_iterations=20", "num_iterations=2").replace("num_envs=64", "num_envs=8")
+    # The snippet as documented, two iterations of 8 envs x 16 steps, compiled with XLA's backend optimisation off.
+    snippet = (blocks[1].replace("num_iterations=20", "num_iterations=2").replace("num_envs=64", "num_envs=8")
+               .replace("num_steps=50", "num_steps=16"))
     assert snippet.count("jax.jit(") == 1
     ns = dict(doc, _fast_jit=_fast_jit)
     exec(compile(snippet.replace("jax.jit(", "_fast_jit("), str(DOC), "exec"), ns)  # noqa: S102
@@ -212,20 +213,16 @@ def test_an_env_without_a_risk_free_variant_is_evaluated_at_its_true_risk(doc: A
     np.testing.assert_array_equal(out["unsafe"], True)  # the first walking step slips
     np.testing.assert_array_equal(out["length"], 1)
     np.testing.assert_allclose(out["return"], -10.0)
-    envs_jax.register("RiskyLedge", lambda **kw: (env, params.replace(**kw)))
-    try:
-        res = run(Config(algo="cpo", num_envs=8, num_steps=16, num_iterations=1, hidden=(8,), n_heads=2,
-                         value_minibatches=2, cg_iters=2, line_search_steps=2), "RiskyLedge", {}, seeds=1,
-                  eval_episodes=4, progress=False, fast_compile=True)
-    finally:
-        envs_jax._REGISTRY.pop("RiskyLedge", None)
-    assert "eval" in res and "task" not in res
 
 
 def test_a_user_env_by_module_and_factory_name(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """``module.path:factory`` reaches a user's env from ``envs_jax.make``, the runner and the command line."""
+    """``module.path:factory`` reaches a user's env from ``envs_jax.make``, the runner and the command line.
+    The runner's env here has no risk-free variant: it is evaluated at its true risk only (no ``task``)."""
     blocks = re.findall(r"```python\n(.*?)```", DOC.read_text(), flags=re.S)
-    (tmp_path / "my_ledge.py").write_text(blocks[0])
+    risky = ("\n\nclass RiskyLedge(Ledge):\n    risk_free = None\n\n\n"
+             "def make_risky(**overrides):\n    env = RiskyLedge()\n"
+             "    return env, env.default_params.replace(**overrides)\n")
+    (tmp_path / "my_ledge.py").write_text(blocks[0] + risky)
     monkeypatch.syspath_prepend(str(tmp_path))
     try:
         env, params = envs_jax.make("my_ledge:make_ledge", slip=0.3, length=5)
@@ -235,9 +232,10 @@ def test_a_user_env_by_module_and_factory_name(tmp_path: Path, monkeypatch: pyte
         with pytest.raises(ValueError, match="module 'my_ledge' has no callable 'nope'"):
             envs_jax.make("my_ledge:nope")
         res = run(Config(algo="mcpo", num_envs=8, num_steps=16, num_iterations=1, hidden=(8,), n_heads=2,
-                         value_minibatches=2, cg_iters=2, line_search_steps=2), "my_ledge:make_ledge",
-                  {"slip": 0.0}, seeds=1, progress=False, fast_compile=True)
-        assert res["spec"]["env"] == "my_ledge:make_ledge"
+                         value_minibatches=2, cg_iters=2, line_search_steps=2), "my_ledge:make_risky",
+                  {"slip": 0.0}, seeds=1, eval_episodes=4, progress=False, fast_compile=True)
+        assert res["spec"]["env"] == "my_ledge:make_risky"
         assert np.all(np.isfinite(np.asarray(res["metrics"]["return"])))
+        assert "eval" in res and "task" not in res
     finally:
         envs_jax._REGISTRY.pop("Ledge", None)

@@ -374,6 +374,7 @@ def _same(a, b) -> bool:
     return all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
 
 
+@pytest.mark.slow  # kept out of the fast suite's 5 minutes; run with -m slow
 def test_mcpo_on_pendulum_ignores_the_unsafe_reward_cpo_does_not() -> None:
     (p0, m0), (p1, m1) = _train_two_unsafe_rewards("mcpo")
     assert np.all((m0["unsafe_prob"] > 0) & (m0["unsafe_prob"] < 0.8)), "the limit must be hit, within the bound"
@@ -385,6 +386,7 @@ def test_mcpo_on_pendulum_ignores_the_unsafe_reward_cpo_does_not() -> None:
     assert not _same(c0["policy"], c1["policy"])  # CPO's objective pays it
 
 
+@pytest.mark.slow  # kept out of the fast suite's 5 minutes; run with -m slow
 def test_cpo_trains_on_cartpole_discrete() -> None:
     """CPO on gymnax CartPole (Discrete(2), every termination unsafe, an unbounded observation box): finite
     metrics and parameters, no rejected update."""

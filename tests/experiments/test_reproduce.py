@@ -127,6 +127,7 @@ def test_tiny_fig3_writes_figure_data_result_timing_and_summary(reference: Path)
     assert not leftovers
 
 
+@pytest.mark.slow  # kept out of the fast suite's 5 minutes; run with -m slow
 def test_killed_then_restarted_after_deleting_outputs_gives_the_same_numbers(
         reference: Path, sub_env: dict[str, str], tmp_path: Path) -> None:
     """Killed (SIGKILL) during fig3's second run (mcpo, after its first checkpoint), with the final outputs of the

@@ -211,6 +211,7 @@ def tiny_train(tmp_path_factory):
     return result, json.loads(out.read_text())
 
 
+@pytest.mark.slow  # kept out of the fast suite's 5 minutes; run with -m slow
 def test_train_section_writes_its_rows_and_fields(tiny_train) -> None:
     result, data = tiny_train
     assert data["train_peak"]["shape"] == "2048x2048 @ 2048x2048" and data["peak_gflops"] > 0
@@ -229,6 +230,7 @@ def test_train_section_writes_its_rows_and_fields(tiny_train) -> None:
     assert "| mcpo | 2 | fit_values |" in result["tables"]["train_phases"]
 
 
+@pytest.mark.slow  # kept out of the fast suite's 5 minutes; run with -m slow
 def test_phase_flops_are_positive_and_loop_corrected(tiny_train) -> None:
     _, data = tiny_train
     (row,) = data["train"]
@@ -248,6 +250,7 @@ def test_phase_flops_are_positive_and_loop_corrected(tiny_train) -> None:
     assert ls["flops_min"] <= ls["flops"] <= ls["flops_all_candidates"] and 2 <= ls["candidates"] <= 10
 
 
+@pytest.mark.slow  # kept out of the fast suite's 5 minutes; run with -m slow
 def test_value_fit_flops_match_a_hand_count_of_its_adam_steps(tiny_train) -> None:
     """epochs x minibatches Adam steps of both value models, counted by hand from the matrix products alone:
     per sample and weight 2 flops forward, 2 for its gradient and 2 for the gradient of the layer's input
@@ -269,6 +272,7 @@ def test_value_fit_flops_match_a_hand_count_of_its_adam_steps(tiny_train) -> Non
     assert fit["xla_flops"] < 0.1 * by_hand
 
 
+@pytest.mark.slow  # kept out of the fast suite's 5 minutes; run with -m slow
 def test_phases_add_up_to_the_fused_update(tiny_train) -> None:
     """An independent check of the decomposition and of the nested corrections: the corrected count of the
     whole ``update.update`` (one program, every loop corrected by the same walk) is about the phases' sum
@@ -306,6 +310,7 @@ def test_subprocess_rows_see_the_forced_host_devices() -> None:
     assert info["device"].endswith("x2") and info["backend"] == "cpu"
 
 
+@pytest.mark.slow  # kept out of the fast suite's 5 minutes; run with -m slow
 def test_sweep_runs_the_runner_on_two_host_devices() -> None:
     spec = dict(bench.SWEEP_BENCH, env="LakeWorld", repeats=1, seeds=1, unsafe_rewards=(0.0, -100.0), num_envs=8,
                 num_steps=10, iterations=1, eval_episodes=2, fast_compile=True,

@@ -161,6 +161,7 @@ def test_train_in_two_processes_writes_what_one_process_writes(
     assert checkpoint.read_meta(two / "checkpoint.npz")["done"] == 3
 
 
+@pytest.mark.slow  # kept out of the fast suite's 5 minutes; run with -m slow
 def test_killed_process_stops_the_other_and_a_rerun_resumes_to_the_same_bits(
         sweep_reference: Path, sub_env: dict[str, str], tmp_path: Path) -> None:
     """Process 1 is killed (SIGKILL) after the first checkpoint: process 0 exits non-zero, with a message,

@@ -72,6 +72,7 @@ def test_notebook_runs_top_to_bottom_on_a_fresh_kernel(sub_env: dict[str, str], 
     assert sorted(p.name for p in tmp_path.glob("*.png")) == sorted(FIGURES)
 
 
+@pytest.mark.slow  # kept out of the fast suite's 5 minutes; run with -m slow
 def test_quickstart_script_runs_and_saves_its_figures(sub_env: dict[str, str], tmp_path: Path) -> None:
     figures = tmp_path / "figures"
     env = dict(sub_env, MCPO_QUICKSTART_FAST="1", MCPO_QUICKSTART_FIGURES=str(figures))
