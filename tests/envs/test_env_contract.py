@@ -87,7 +87,8 @@ def _train(env: Any, params_list: list[Any], algo: str, iterations: int, seeds: 
     return {"state": state, **{k: np.asarray(v, np.float64) for k, v in m.items()}}
 
 
-@pytest.mark.parametrize("algo", ["cpo", "mcpo"])
+# MCPO in the fast suite (the categorical policy's plumbing is the same for both); CPO with -m slow.
+@pytest.mark.parametrize("algo", [pytest.param("cpo", marks=pytest.mark.slow), "mcpo"])
 def test_cpo_and_mcpo_learn_the_discrete_example(doc: Any, algo: str) -> None:
     env, base = doc["make_ledge"]()
     m = _train(env, [base.replace(slip=0.0), base.replace(slip=0.1)], algo, iterations=20)

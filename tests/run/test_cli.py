@@ -82,6 +82,7 @@ def _foreign_checkpoint(out: Path) -> None:
     checkpoint.save(out / "checkpoint.npz", {"x": np.zeros(3)}, {"spec": spec, "done": 1})
 
 
+@pytest.mark.slow  # kept out of the fast suite's 5 minutes (kill-resume is also in test_streaming, test_runner)
 def test_force_then_sigkill_then_rerun_is_bit_identical_to_an_uninterrupted_run(
         reference: Path, sub_env: dict[str, str], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """In an --out holding another run's checkpoint: refused; with --force it starts over; killed (SIGKILL)
