@@ -80,6 +80,7 @@ def _numbers(out: Path) -> str:
     return json.dumps(got, sort_keys=True)
 
 
+@pytest.mark.slow  # kept out of the fast suite's 5 minutes; CI also runs `mcpo reproduce --quick`
 def test_tiny_fig3_writes_figure_data_result_timing_and_summary(reference: Path) -> None:
     exp = reference / "fig3"
     png = (exp / "fig3.png").read_bytes()
@@ -167,6 +168,7 @@ def test_killed_then_restarted_after_deleting_outputs_gives_the_same_numbers(
     assert (killed / "fig3" / "fig3.png").exists() and (killed / "summary.md").exists()
 
 
+@pytest.mark.slow  # kept out of the fast suite's 5 minutes; CI also runs `mcpo reproduce --quick`
 def test_a_finished_experiment_is_not_run_again_and_other_settings_are_refused(
         reference: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "copy"
