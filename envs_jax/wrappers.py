@@ -89,3 +89,9 @@ class EpisodeStats(Env):
 
     def step_env(self, key, state, action, params):  # pragma: no cover - use step()
         raise NotImplementedError("EpisodeStats only supports the auto-resetting step()")
+
+
+def without_stats(env: Any) -> Any:
+    """The env inside an ``EpisodeStats`` wrapper, or ``env`` itself. (Not ``env.unwrapped``: an adapter's
+    ``unwrapped`` is the foreign env it wraps, e.g. the gymnax or Brax env, which is not of the contract.)"""
+    return env._env if isinstance(env, EpisodeStats) else env

@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from envs_jax.contract import env_name
+from envs_jax.wrappers import without_stats
 from mcpo_jax import distributions
 
 Array = jax.Array
@@ -33,14 +34,14 @@ RISK_FIELDS = ("rho", "risk", "risks", "patch_risk")
 
 def has_risk_free(env: Any, env_params: Any) -> bool:
     """Whether ``env`` has a risk-free variant for the task performance (see the module docstring)."""
-    env = getattr(env, "unwrapped", env)
+    env = without_stats(env)
     return callable(getattr(env, "risk_free", None)) or any(hasattr(env_params, f) for f in RISK_FIELDS)
 
 
 def risk_free(env_params: Any, env: Any = None) -> Any:
     """``env_params`` of the task without its risk: ``env.risk_free(env_params)`` when ``env`` defines it,
     else every risk field set to 0 (rho for navigation, the patch risks for foraging)."""
-    base = getattr(env, "unwrapped", env)
+    base = without_stats(env)
     if callable(getattr(base, "risk_free", None)):
         return base.risk_free(env_params)
     changes = {f: jnp.zeros_like(jnp.asarray(getattr(env_params, f))) for f in RISK_FIELDS
@@ -80,7 +81,7 @@ def evaluate(env: Any, env_params: Any, policy: PolicyFn, policy_params: Any, ke
              num_episodes: int = 1000, zero_risk: bool = False, deterministic: bool = False) -> dict[str, Array]:
     """Per-episode ``return``, ``unsafe``, ``goal``, ``length`` (arrays ``[num_episodes]``)."""
     _check_count("num_episodes", num_episodes)
-    env = getattr(env, "unwrapped", env)
+    env = without_stats(env)
     _check_env_params(env, env_params)
     _check_key(key)
     ep = risk_free(env_params, env) if zero_risk else env_params
@@ -117,7 +118,7 @@ def deterministic_trajectory(env: Any, env_params: Any, policy: PolicyFn, policy
     """Positions ``[max_steps + 1, 2]`` of the mean-action path from ``start`` (default: the env's
     start) and a mask ``[max_steps + 1]`` of the positions reached before the episode ended.
     By default risks are off, so the drawn path is the one the policy intends, not one cut short."""
-    env = getattr(env, "unwrapped", env)
+    env = without_stats(env)
     _check_env_params(env, env_params)
     ep = risk_free(env_params, env) if zero_risk else env_params
     obs, state = env.reset_env(jax.random.PRNGKey(0), ep)

@@ -61,6 +61,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs_jax
+from envs_jax.wrappers import without_stats
 from mcpo_jax import checkpoint, distributed, runlock
 from mcpo_jax import devices as devices_lib
 from mcpo_jax.config import TRACEABLE, Config
@@ -118,7 +119,7 @@ def validate_grid(config: Config, env_name: str, env_overrides: Mapping[str, Any
     config_fields = {f.name for f in dataclasses.fields(Config)}
     env_fields = _env_param_fields(base_ep)
     sweepable = sorted(set(TRACEABLE) | {n for n, v in env_fields.items() if _numeric_scalar(v)})
-    raw_env = getattr(env, "unwrapped", env)
+    raw_env = without_stats(env)
     axes = []
     for name, values in grid.items():
         if not isinstance(name, str):

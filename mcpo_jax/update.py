@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import optax
 
 from envs_jax.contract import check_env
-from envs_jax.wrappers import EpisodeStats
+from envs_jax.wrappers import EpisodeStats, without_stats
 from mcpo_jax import advantages, distributions, obs_stats, policy_gradient, reward_heads, trust_region
 from mcpo_jax.blocked import blocked_sum
 from mcpo_jax.bootstrap import next_values, truncation_capacity
@@ -129,7 +129,7 @@ def make_static(config: Config, env: Any, env_params: Any) -> Static:
     """Check ``config``/``env``/``env_params`` and build the static bundle; nothing is compiled here."""
     if not isinstance(config, Config):
         raise ValueError(f"config must be an mcpo_jax.config.Config, got {type(config).__name__}")
-    base = env._env if isinstance(env, EpisodeStats) else env
+    base = without_stats(env)
     if env_params is None:
         raise ValueError("env_params must be the env's params (e.g. the second value of envs_jax.make), got None")
     obs_box, act_space = check_env(base, env_params)  # names what a user's env lacks, before any compile

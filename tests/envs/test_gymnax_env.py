@@ -421,3 +421,22 @@ def test_bench_env_scan_samples_discrete_actions() -> None:
     _, reward_sum, ends = jax.jit(make_env_scan(env, params, 8, 60))(jax.random.PRNGKey(0))
     assert 8 <= int(ends) <= 8 * 60 // 8  # every env fell at least once, no episode under 8 steps
     assert float(reward_sum) == 8 * 60 - int(ends)  # 1 per step, 0 on each fall
+
+
+def test_evaluate_takes_the_adapter_itself() -> None:
+    """``evaluate`` strips only the trainer's statistics wrapper: an adapter's ``unwrapped`` (the gymnax env,
+    not of the contract) is not what it steps. With terminal_is_unsafe, an episode is unsafe exactly when it
+    ends before the time limit."""
+    from mcpo_jax import evaluate as ev
+
+    env, params = envs_jax.make("gymnax/CartPole-v1")
+
+    def left(policy_params, obs):
+        return (jnp.broadcast_to(jnp.array([1.0, -1.0]), obs.shape[:-1] + (2,)),)
+
+    out = ev.evaluate(env, params, left, None, jax.random.PRNGKey(0), num_episodes=4, deterministic=True)
+    length = np.asarray(out["length"])
+    assert np.all((length >= 1) & (length < env.max_steps))  # always pushing left falls soon
+    np.testing.assert_array_equal(out["unsafe"], length < env.max_steps)
+    with pytest.raises(ValueError, match="no risk-free variant"):
+        ev.evaluate(env, params, left, None, jax.random.PRNGKey(0), num_episodes=2, zero_risk=True)
