@@ -23,7 +23,6 @@ class Batch(NamedTuple):
     action: Array  # [T, N, act_dim], the sampled (unclipped) action; [T, N] int32 for Discrete actions
     log_prob: Array  # [T, N]
     reward: Array
-    cost: Array
     terminated: Array  # bool
     truncated: Array  # bool
     unsafe: Array  # bool
@@ -52,8 +51,8 @@ def rollout(env: Any, env_params: Any, policy_fn: Callable[[Array], tuple[Array,
     """Run ``num_steps`` steps of ``env`` (an ``EpisodeStats``-wrapped env) for all envs in ``carry``.
 
     ``policy_fn(obs [N, obs_dim])`` gives ``dist``'s parameters (``(mean, log_std)`` or ``(logits,)``).
-    The cost the update reads is the unsafe indicator (the paper's constraint is on the probability of
-    ending unsafe); the env's own per-step ``cost`` output is not used by it.
+    The update's cost is the unsafe indicator ``unsafe`` (the paper's constraint is on the probability of
+    ending unsafe); the env's own per-step ``cost`` output is not used by it, so it is not kept.
     """
     num_envs = carry.obs.shape[0]
     step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
@@ -64,8 +63,7 @@ def rollout(env: Any, env_params: Any, policy_fn: Callable[[Array], tuple[Array,
         action = dist.sample(k_act, d)
         log_prob = dist.log_prob(d, action)
         obs, state, reward, _, done, info = step(jax.random.split(k_env, num_envs), c.state, action, env_params)
-        cost = info["unsafe"].astype(jnp.float32)
-        tr = Batch(c.obs, action, log_prob, reward, cost, info["terminated"], info["truncated"],
+        tr = Batch(c.obs, action, log_prob, reward, info["terminated"], info["truncated"],
                    info["unsafe"], done, info["final_obs"])
         st = EpisodeStatsBatch(info["episode_done"], info["episode_return"], info["episode_unsafe"],
                                info["episode_goal"], info["episode_length"])

@@ -272,7 +272,8 @@ def estimate(static: Static, hp: HyperParams, state: TrainState, batch: Batch, s
             adv_w = ones
         targets, weights = reward_heads.head_targets(batch.reward, batch.terminated, batch.truncated,
                                                      batch.unsafe, v, config.n_heads)
-    cost_adv = advantages.gae(batch.cost, vc, vc_next, batch.terminated, batch.done, gamma=hp.gamma,
+    cost_adv = advantages.gae(batch.unsafe.astype(jnp.float32), vc, vc_next, batch.terminated, batch.done,
+                              gamma=hp.gamma,
                               lam=hp.gae_lambda)
     c, cost_est, length_est = constraint_value(stats, state.cost_estimate, state.length_estimate, hp.delta)
     return Estimates(_flat(x), _flat(batch.action), _flat(adv), _flat(adv_w).astype(jnp.float32),

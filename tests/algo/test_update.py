@@ -222,7 +222,8 @@ def _ref_estimate(static, hp, state, batch, stats):
             adv_w = ones
         targets, weights = head_targets(batch.reward, batch.terminated, batch.truncated, batch.unsafe, v,
                                         config.n_heads)
-    cost_adv = advantages.gae(batch.cost, vc, vc_next, batch.terminated, batch.done, gamma=hp.gamma,
+    cost_adv = advantages.gae(batch.unsafe.astype(jnp.float32), vc, vc_next, batch.terminated, batch.done,
+                              gamma=hp.gamma,
                               lam=hp.gae_lambda)
     m = episode_metrics(stats)
     ended = m["num_episodes"] > 0
