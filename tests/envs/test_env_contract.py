@@ -43,6 +43,7 @@ def doc() -> Any:
     envs_jax._REGISTRY.pop("Ledge", None)
 
 
+@pytest.mark.slow  # kept out of the fast suite's 5 minutes; run with -m slow
 def test_the_docs_example_meets_the_contract_and_its_training_snippet_runs(doc: Any) -> None:
     env, params = doc["make_ledge"](slip=0.2, length=4)
     obs_space, act_space = check_env(env, params)

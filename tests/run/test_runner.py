@@ -221,6 +221,7 @@ def test_a_seed_run_equals_the_grid_runs_row_of_the_same_point_bit_for_bit(mcpo,
     assert np.array_equal(runner.seed_keys(3, seed0=5)[0], jax.random.PRNGKey(5))
 
 
+@pytest.mark.slow  # kept out of the fast suite's 5 minutes; run with -m slow
 def test_resume_after_a_partial_run_is_bit_identical_and_counts_only_its_own_steps(mcpo, tmp_path, monkeypatch):
     out = tmp_path / "run"
     real_save = checkpoint.save
