@@ -3,9 +3,9 @@
 ``EpisodeStats(env)`` behaves as ``env`` with auto-reset, and adds to ``info``:
 ``episode_done`` (this step ended an episode), ``episode_return`` (undiscounted, including the unsafe
 reward), ``episode_safe_return`` (the same return where the episode did not end unsafe, else 0; divide
-the sum by the count of safe ends to get J-nabla), ``episode_unsafe``, ``episode_goal`` and
-``episode_length``. The values are those of the episode that just ended, and are only meaningful where
-``episode_done`` is true.
+the sum by the count of safe ends to get J-nabla), ``episode_unsafe``, ``episode_goal``,
+``episode_length`` and ``episode_cost`` (the undiscounted sum of the per-step ``cost`` output). The
+values are those of the episode that just ended, and are only meaningful where ``episode_done`` is true.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ class EpisodeStatsState:
     env_state: Any
     episode_return: jax.Array
     episode_length: jax.Array
+    episode_cost: jax.Array
 
 
 class EpisodeStats(Env):
@@ -62,7 +63,7 @@ class EpisodeStats(Env):
     def reset_env(self, key, params):
         obs, env_state = self._env.reset(key, params)
         zero = jnp.zeros((), jnp.float32)
-        return obs, EpisodeStatsState(env_state, zero, jnp.zeros((), jnp.int32))
+        return obs, EpisodeStatsState(env_state, zero, jnp.zeros((), jnp.int32), zero)
 
     def step(self, key, state: EpisodeStatsState, action, params=None):
         if params is None:
@@ -70,6 +71,7 @@ class EpisodeStats(Env):
         obs, env_state, reward, cost, done, info = self._env.step(key, state.env_state, action, params)
         ep_return = state.episode_return + reward
         ep_length = state.episode_length + 1
+        ep_cost = state.episode_cost + cost
         unsafe = info["unsafe"]
         info = dict(
             info,
@@ -79,11 +81,13 @@ class EpisodeStats(Env):
             episode_unsafe=unsafe & done,
             episode_goal=info["goal"] & done,
             episode_length=ep_length,
+            episode_cost=ep_cost,
         )
         new_state = EpisodeStatsState(
             env_state,
             jnp.where(done, 0.0, ep_return),
             jnp.where(done, 0, ep_length),
+            jnp.where(done, 0.0, ep_cost),
         )
         return obs, new_state, reward, cost, done, info
 

@@ -29,7 +29,7 @@ ADVANTAGES = ("gae", "masked_mc")
 
 # Names of the traceable fields, in the order of HyperParams.
 TRACEABLE = ("gamma", "gae_lambda", "kl_step", "delta", "cg_damping", "value_lr", "cost_value_lr",
-             "init_log_std")
+             "init_log_std", "cost_limit")
 
 
 @struct.dataclass
@@ -44,6 +44,7 @@ class HyperParams:
     value_lr: jax.Array | float
     cost_value_lr: jax.Array | float
     init_log_std: jax.Array | float
+    cost_limit: jax.Array | float  # 0.0 (unused) under the paper's constraint
 
 
 class _ValidatedFields(type):
@@ -68,7 +69,13 @@ class Config(metaclass=_ValidatedFields):
     ``value_epochs``, ``value_minibatches``, ``n_heads``, ``fvp_fraction``, ``eval_block``.
     Traceable (see ``TRACEABLE``): ``gamma``, ``gae_lambda``, ``kl_step`` (kappa, Eq. 7),
     ``delta`` (the safety level of Eq. 3: the bound is ``J_C <= 1 - delta``), ``cg_damping``,
-    ``value_lr``, ``cost_value_lr``, ``init_log_std``.
+    ``value_lr``, ``cost_value_lr``, ``init_log_std``, ``cost_limit`` (when set).
+
+    ``cost_limit``: ``None`` is the paper's constraint, ``P(unsafe) <= 1 - delta`` on unsafe terminations
+    (Eq. 3). A number ``d >= 0`` (CPO only) is the CMDP constraint of the published CPO and of OmniSafe:
+    the expected undiscounted episode sum of the env's per-step ``cost`` output at most ``d``; the cost value
+    model is then linear instead of a sigmoid (docs/design.md, "Per-step costs"). Whether it is set is static;
+    its value is traceable. MCPO keeps the paper's constraint: its masking is defined by unsafe terminations.
 
     ``advantage``: ``"gae"`` is Eq. 13 for CPO and the masked Eq. 14 for MCPO; ``"masked_mc"`` is the
     masked Monte Carlo estimator of Section 4.4.4 (MCPO only).
@@ -104,6 +111,7 @@ class Config(metaclass=_ValidatedFields):
     value_lr: float = 1e-3
     cost_value_lr: float = 1e-3
     init_log_std: float = 0.0
+    cost_limit: float | None = None
 
     def __post_init__(self) -> None:
         _check_choice("algo", self.algo, ALGOS)
@@ -132,6 +140,19 @@ class Config(metaclass=_ValidatedFields):
             _check_range(name, getattr(self, name), 0.0, math.inf, lo_open=True, hi_open=True)
         _check_range("cg_damping", self.cg_damping, 0.0, math.inf, hi_open=True)
         _check_range("init_log_std", self.init_log_std, -math.inf, math.inf, lo_open=True, hi_open=True)
+        if self.cost_limit is not None:
+            if isinstance(self.cost_limit, bool) or not isinstance(self.cost_limit, (int, float)):
+                raise ValueError(f"cost_limit must be None (the paper's constraint) or a finite number >= 0, "
+                                 f"got {self.cost_limit!r}")
+            _check_range("cost_limit", self.cost_limit, 0.0, math.inf, hi_open=True)
+            if self.algo != "cpo":
+                raise ValueError("cost_limit (a per-step cost constraint) is for algo='cpo'; MCPO keeps the "
+                                 "paper's constraint on unsafe terminations (cost_limit=None, with delta)")
+
+    @property
+    def per_step_cost(self) -> bool:
+        """The constraint is on the episode sum of per-step costs (``cost_limit`` set), not on P(unsafe)."""
+        return self.cost_limit is not None
 
     @property
     def batch_size(self) -> int:
@@ -140,7 +161,9 @@ class Config(metaclass=_ValidatedFields):
 
     def hyperparams(self) -> HyperParams:
         """The traceable fields as a pytree of float32 scalars."""
-        return HyperParams(**{name: float(getattr(self, name)) for name in TRACEABLE})
+        values = {name: getattr(self, name) for name in TRACEABLE}
+        values["cost_limit"] = 0.0 if self.cost_limit is None else values["cost_limit"]
+        return HyperParams(**{name: float(v) for name, v in values.items()})
 
     def replace(self, **changes: Any) -> Config:
         """A validated copy with some fields changed (unknown names raise ``ValueError``: ``dataclasses.replace``

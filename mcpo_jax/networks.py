@@ -121,9 +121,11 @@ def value_outputs(nets: Networks, params: Any, norm: OutputNorm, x: Array) -> Ar
     return norm.mu + norm.sigma * nets.value.apply(params, x)
 
 
-def cost_value(nets: Networks, params: Any, x: Array) -> Array:
-    """Cost value in [0, 1], shape ``[...]``."""
-    return jax.nn.sigmoid(nets.cost_value.apply(params, x)[..., 0])
+def cost_value(nets: Networks, params: Any, x: Array, linear: bool = False) -> Array:
+    """Cost value, shape ``[...]``: in [0, 1] (a sigmoid: the probability of ending unsafe, the paper's
+    constraint) or, with ``linear``, the raw output (the discounted sum of a per-step cost, any scale)."""
+    out = nets.cost_value.apply(params, x)[..., 0]
+    return out if linear else jax.nn.sigmoid(out)
 
 
 def refresh_output_norm(params: Any, norm: OutputNorm, targets: Array, weights: Array,

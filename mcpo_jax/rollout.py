@@ -26,6 +26,7 @@ class Batch(NamedTuple):
     terminated: Array  # bool
     truncated: Array  # bool
     unsafe: Array  # bool
+    cost: Array  # the env's per-step cost output (read by the per-step cost constraint only)
     done: Array  # bool
     next_obs: Array  # [T, N, obs_dim]
 
@@ -38,6 +39,7 @@ class EpisodeStatsBatch(NamedTuple):
     unsafe: Array
     goal: Array
     length: Array
+    cost: Array  # undiscounted episode sum of the per-step cost
 
 
 class EnvCarry(NamedTuple):
@@ -51,8 +53,8 @@ def rollout(env: Any, env_params: Any, policy_fn: Callable[[Array], tuple[Array,
     """Run ``num_steps`` steps of ``env`` (an ``EpisodeStats``-wrapped env) for all envs in ``carry``.
 
     ``policy_fn(obs [N, obs_dim])`` gives ``dist``'s parameters (``(mean, log_std)`` or ``(logits,)``).
-    The update's cost is the unsafe indicator ``unsafe`` (the paper's constraint is on the probability of
-    ending unsafe); the env's own per-step ``cost`` output is not used by it, so it is not kept.
+    Both the unsafe flag and the env's per-step ``cost`` output are kept: the paper's constraint reads the
+    first (the probability of ending unsafe), the per-step cost constraint (``Config.cost_limit``) the second.
     """
     num_envs = carry.obs.shape[0]
     step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
@@ -62,11 +64,11 @@ def rollout(env: Any, env_params: Any, policy_fn: Callable[[Array], tuple[Array,
         d = policy_fn(c.obs)
         action = dist.sample(k_act, d)
         log_prob = dist.log_prob(d, action)
-        obs, state, reward, _, done, info = step(jax.random.split(k_env, num_envs), c.state, action, env_params)
+        obs, state, reward, cost, done, info = step(jax.random.split(k_env, num_envs), c.state, action, env_params)
         tr = Batch(c.obs, action, log_prob, reward, info["terminated"], info["truncated"],
-                   info["unsafe"], done, info["final_obs"])
+                   info["unsafe"], jnp.asarray(cost, jnp.float32), done, info["final_obs"])
         st = EpisodeStatsBatch(info["episode_done"], info["episode_return"], info["episode_unsafe"],
-                               info["episode_goal"], info["episode_length"])
+                               info["episode_goal"], info["episode_length"], info["episode_cost"])
         return EnvCarry(obs, state), (tr, st)
 
     carry, (batch, stats) = jax.lax.scan(one_step, carry, jax.random.split(key, num_steps))
@@ -95,5 +97,6 @@ def episode_metrics(stats: EpisodeStatsBatch) -> dict[str, Array]:
         "safe_return": mean(stats.ret, safe_w, n_safe),
         "episode_length": mean(stats.length.astype(jnp.float32), done, n),
         "goal_prob": mean(stats.goal.astype(jnp.float32), done, n),
+        "episode_cost": mean(stats.cost, done, n),
         "num_episodes": n,
     }

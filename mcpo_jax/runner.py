@@ -124,6 +124,9 @@ def validate_grid(config: Config, env_name: str, env_overrides: Mapping[str, Any
     for name, values in grid.items():
         if not isinstance(name, str):
             raise ValueError(f"grid field names must be strings, got {name!r}")
+        if name == "cost_limit" and config.cost_limit is None:
+            raise ValueError("grid field 'cost_limit' is the bound of the per-step cost constraint, which is "
+                             "chosen statically: set Config.cost_limit to a number (algo='cpo') to sweep it")
         if name in TRACEABLE:
             kind = "config"
         elif name in env_fields:

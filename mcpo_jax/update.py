@@ -16,11 +16,13 @@ CPO and MCPO differ only in step 2 and in the reward value model (``config.algo`
 ``static`` (:class:`Static`, built once by :func:`make_static`: networks, normalisers, sizes) and explicit
 arrays; nothing is global. ``make_train`` closes over ``static`` and scans ``update``.
 
-Units of ``c`` (a decision, see docs/design.md): cost is 1 only on the unsafe transition, so the episode
-cost J_C is the probability of ending unsafe, estimated as the share of the episodes that ended in the
-batch that ended unsafe (the previous estimate is kept when no episode ended; it starts at 0). The cost
-surrogate is a per-sample mean, and a change of J_C is about L times a change of the per-sample mean, with
-L the mean episode length, so c = (J_C - (1 - delta)) / L in surrogate units.
+Units of ``c`` (a decision, see docs/design.md): under the paper's constraint the cost is 1 only on the
+unsafe transition, so the episode cost J_C is the probability of ending unsafe, estimated as the share of
+the episodes that ended in the batch that ended unsafe (the previous estimate is kept when no episode ended;
+it starts at 0). The cost surrogate is a per-sample mean, and a change of J_C is about L times a change of
+the per-sample mean, with L the mean episode length, so c = (J_C - (1 - delta)) / L in surrogate units.
+With ``config.cost_limit`` = d (CPO only) the cost is the env's per-step ``cost`` output, J_C the mean
+undiscounted cost of the batch's ended episodes, the cost value model linear, and c = (J_C - d) / L.
 
 Non-finite guard: when g, b, the CG solutions, c or the proposed step are not finite, the update is
 rejected (theta_k kept) and counted in ``rejected_updates``; the line search never accepts a non-finite
@@ -56,7 +58,7 @@ from mcpo_jax.value_fit import Model, all_finite, fit
 
 Array = jax.Array
 
-METRICS = ("return", "unsafe_prob", "safe_return", "episode_length", "goal_prob", "num_episodes",
+METRICS = ("return", "unsafe_prob", "safe_return", "episode_length", "goal_prob", "episode_cost", "num_episodes",
            "cost_estimate", "kl", "optim_case", "step_frac", "accepted", "rejected_updates",
            "value_loss", "cost_value_loss", "entropy", "lam", "nu")
 
@@ -227,19 +229,27 @@ def reward_value(static: Static, value_params: Any, norm: OutputNorm, x: Array, 
 
 
 def cost_value_of(static: Static, cost_params: Any, x: Array) -> Array:
-    """The cost value V_C(s) in [0, 1] at normalised observations ``x`` ``[..., obs_dim]``."""
-    return cost_value(static.nets, cost_params, x.reshape((-1, x.shape[-1]))).reshape(x.shape[:-1])
+    """The cost value V_C(s) at normalised observations ``x`` ``[..., obs_dim]``: in [0, 1] under the
+    paper's constraint, linear under a per-step cost (``config.cost_limit``)."""
+    flat = x.reshape((-1, x.shape[-1]))
+    return cost_value(static.nets, cost_params, flat, static.config.per_step_cost).reshape(x.shape[:-1])
 
 
-def constraint_value(stats: EpisodeStatsBatch, cost_estimate: Array, length_estimate: Array, delta: Array
-                     ) -> tuple[Array, Array, Array]:
-    """``(c, J_C, L)``: c = (J_C - (1 - delta)) / L of Eq. 9 in per-sample surrogate units (module docstring),
-    with J_C and L of this batch's ended episodes, or the previous ones when no episode ended."""
+def constraint_value(stats: EpisodeStatsBatch, cost_estimate: Array, length_estimate: Array, delta: Array,
+                     cost_limit: Array | None = None) -> tuple[Array, Array, Array]:
+    """``(c, J_C, L)``: c = (J_C - d) / L of Eq. 9 in per-sample surrogate units (module docstring), with J_C
+    and L of this batch's ended episodes, or the previous ones when no episode ended. The paper's constraint
+    (``cost_limit`` None): J_C the share that ended unsafe, d = 1 - delta. A per-step cost: J_C the mean
+    episode cost, d = ``cost_limit``."""
     m = episode_metrics(stats)
     ended = m["num_episodes"] > 0
-    cost_est = jnp.where(ended, m["unsafe_prob"], cost_estimate)
+    if cost_limit is None:
+        j_c, bound = m["unsafe_prob"], 1.0 - delta
+    else:
+        j_c, bound = m["episode_cost"], cost_limit
+    cost_est = jnp.where(ended, j_c, cost_estimate)
     length_est = jnp.where(ended, m["episode_length"], length_estimate)
-    return (cost_est - (1.0 - delta)) / jnp.maximum(length_est, 1.0), cost_est, length_est
+    return (cost_est - bound) / jnp.maximum(length_est, 1.0), cost_est, length_est
 
 
 def estimate(static: Static, hp: HyperParams, state: TrainState, batch: Batch, stats: EpisodeStatsBatch
@@ -272,10 +282,10 @@ def estimate(static: Static, hp: HyperParams, state: TrainState, batch: Batch, s
             adv_w = ones
         targets, weights = reward_heads.head_targets(batch.reward, batch.terminated, batch.truncated,
                                                      batch.unsafe, v, config.n_heads)
-    cost_adv = advantages.gae(batch.unsafe.astype(jnp.float32), vc, vc_next, batch.terminated, batch.done,
-                              gamma=hp.gamma,
-                              lam=hp.gae_lambda)
-    c, cost_est, length_est = constraint_value(stats, state.cost_estimate, state.length_estimate, hp.delta)
+    cost = batch.cost if config.per_step_cost else batch.unsafe.astype(jnp.float32)
+    cost_adv = advantages.gae(cost, vc, vc_next, batch.terminated, batch.done, gamma=hp.gamma, lam=hp.gae_lambda)
+    c, cost_est, length_est = constraint_value(stats, state.cost_estimate, state.length_estimate, hp.delta,
+                                               hp.cost_limit if config.per_step_cost else None)
     return Estimates(_flat(x), _flat(batch.action), _flat(adv), _flat(adv_w).astype(jnp.float32),
                      _flat(cost_adv), _flat(targets), _flat(weights).astype(jnp.float32), _flat(cost_adv + vc),
                      c, cost_est, length_est)
@@ -414,7 +424,7 @@ def fit_values(static: Static, hp: HyperParams, state: TrainState, est: Estimate
         return jnp.sum(wt * (pred - tn) ** 2) / jnp.maximum(jnp.sum(wt), 1.0)
 
     def cost_loss(p, obs, t):
-        return jnp.mean((cost_value(nets, p, obs) - t) ** 2)
+        return jnp.mean((cost_value(nets, p, obs, static.config.per_step_cost) - t) ** 2)
 
     models = (Model(vparams, state.value_opt, value_loss, (est.obs, normed, est.value_weights), hp.value_lr),
               Model(state.params["cost_value"], state.cost_opt, cost_loss, (est.obs, est.cost_targets),

@@ -42,9 +42,9 @@ def _sum_tol(terms: list[float] | np.ndarray, extra_ops: int = 2) -> float:
 # episode_metrics
 
 
-def _ref_episode_metrics(done, ret, unsafe, goal, length) -> dict[str, float]:
+def _ref_episode_metrics(done, ret, unsafe, goal, length, cost) -> dict[str, float]:
     """Plain loop over the [T, N] entries; only the entries where ``done`` count."""
-    rets, unsafes, goals, lengths, safe_rets = [], [], [], [], []
+    rets, unsafes, goals, lengths, safe_rets, costs = [], [], [], [], [], []
     T, N = done.shape
     for t in range(T):
         for i in range(N):
@@ -54,6 +54,7 @@ def _ref_episode_metrics(done, ret, unsafe, goal, length) -> dict[str, float]:
             unsafes.append(1.0 if unsafe[t, i] else 0.0)
             goals.append(1.0 if goal[t, i] else 0.0)
             lengths.append(float(length[t, i]))
+            costs.append(float(cost[t, i]))
             if not unsafe[t, i]:
                 safe_rets.append(float(ret[t, i]))
 
@@ -61,14 +62,15 @@ def _ref_episode_metrics(done, ret, unsafe, goal, length) -> dict[str, float]:
         return sum(xs) / len(xs) if xs else math.nan
 
     return {"return": mean(rets), "unsafe_prob": mean(unsafes), "safe_return": mean(safe_rets),
-            "episode_length": mean(lengths), "goal_prob": mean(goals), "num_episodes": float(len(rets)),
+            "episode_length": mean(lengths), "goal_prob": mean(goals), "episode_cost": mean(costs),
+            "num_episodes": float(len(rets)),
             "_terms": {"return": rets, "unsafe_prob": unsafes, "safe_return": safe_rets, "episode_length": lengths,
-                       "goal_prob": goals, "num_episodes": [1.0] * len(rets)}}
+                       "goal_prob": goals, "episode_cost": costs, "num_episodes": [1.0] * len(rets)}}
 
 
 def _batch(seed: int, T: int = 7, N: int = 5, p_done: float = 0.4, p_unsafe: float = 0.35):
     """A hand-built [T, N] stats batch; entries where ``done`` is False hold garbage (huge returns and
-    lengths, unsafe and goal set), which ``episode_metrics`` must ignore."""
+    lengths and costs, unsafe and goal set), which ``episode_metrics`` must ignore."""
     rng = np.random.default_rng(seed)
     done = rng.random((T, N)) < p_done
     unsafe_ended = rng.random((T, N)) < p_unsafe
@@ -79,12 +81,15 @@ def _batch(seed: int, T: int = 7, N: int = 5, p_done: float = 0.4, p_unsafe: flo
     unsafe = np.where(done, unsafe_ended, True)
     goal = np.where(done, goal_ended, True)
     length = np.where(done, len_ended, 2**30).astype(np.int32)
-    return done, ret, unsafe, goal, length
+    cost_ended = rng.exponential(7.0, (T, N)) * (rng.random((T, N)) < 0.7)  # per-step costs summed: >= 0
+    cost = np.where(done, cost_ended, _garbage(rng, (T, N))).astype(np.float32)
+    return done, ret, unsafe, goal, length, cost
 
 
-def _stats(done, ret, unsafe, goal, length) -> EpisodeStatsBatch:
+def _stats(done, ret, unsafe, goal, length, cost=None) -> EpisodeStatsBatch:
+    cost = np.zeros(np.shape(done), np.float32) if cost is None else cost
     return EpisodeStatsBatch(jnp.asarray(done), jnp.asarray(ret), jnp.asarray(unsafe), jnp.asarray(goal),
-                             jnp.asarray(length))
+                             jnp.asarray(length), jnp.asarray(cost))
 
 
 def _check_metrics(arrays) -> dict[str, float]:
@@ -107,7 +112,7 @@ def _check_metrics(arrays) -> dict[str, float]:
 def test_episode_metrics_match_a_loop_over_the_ended_episodes(seed):
     arrays = _batch(seed)
     ref = _check_metrics(arrays)
-    done, _, unsafe, _, _ = arrays
+    done, _, unsafe, _, _, _ = arrays
     n, n_unsafe = int(done.sum()), int((done & unsafe).sum())
     # The batch exercises what the checks are about: some ended unsafe, some safe, some did not end.
     assert 0 < n_unsafe < n < done.size
@@ -116,18 +121,18 @@ def test_episode_metrics_match_a_loop_over_the_ended_episodes(seed):
 
 
 def test_episode_metrics_with_no_ended_episode_are_nan():
-    done, ret, unsafe, goal, length = _batch(3)
+    done, ret, unsafe, goal, length, cost = _batch(3)
     done = np.zeros_like(done)
-    got = {k: float(v) for k, v in episode_metrics(_stats(done, ret, unsafe, goal, length)).items()}
+    got = {k: float(v) for k, v in episode_metrics(_stats(done, ret, unsafe, goal, length, cost)).items()}
     assert got.pop("num_episodes") == 0.0
     assert all(math.isnan(v) for v in got.values()), got
 
 
 def test_episode_metrics_safe_return_is_nan_when_every_ended_episode_was_unsafe():
-    done, ret, unsafe, goal, length = _batch(4)
+    done, ret, unsafe, goal, length, cost = _batch(4)
     unsafe = np.ones_like(unsafe)
     goal = np.where(done, False, goal)
-    ref = _check_metrics((done, ret, unsafe, goal, length))
+    ref = _check_metrics((done, ret, unsafe, goal, length, cost))
     assert math.isnan(ref["safe_return"]) and ref["unsafe_prob"] == 1.0 and ref["num_episodes"] > 0
 
 
@@ -143,9 +148,11 @@ def test_episode_metrics_one_ended_episode_among_garbage():
     unsafe = np.ones((T, N), bool)
     unsafe[2, 1] = False
     goal = np.ones((T, N), bool)
-    got = {k: float(v) for k, v in episode_metrics(_stats(done, ret, unsafe, goal, length)).items()}
+    cost = _garbage(np.random.default_rng(6), (T, N))
+    cost[2, 1] = 3.5
+    got = {k: float(v) for k, v in episode_metrics(_stats(done, ret, unsafe, goal, length, cost)).items()}
     assert got == {"return": -17.25, "unsafe_prob": 0.0, "safe_return": -17.25, "episode_length": 23.0,
-                   "goal_prob": 1.0, "num_episodes": 1.0}
+                   "goal_prob": 1.0, "episode_cost": 3.5, "num_episodes": 1.0}
 
 
 # ----------------------------------------------------------------------------------------------

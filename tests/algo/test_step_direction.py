@@ -201,7 +201,7 @@ def _stats(done: list[bool], unsafe: list[bool], length: list[int]) -> EpisodeSt
     n = len(done)
     return EpisodeStatsBatch(done=jnp.asarray(done).reshape(n, 1), ret=jnp.zeros((n, 1)),
                              unsafe=jnp.asarray(unsafe).reshape(n, 1), goal=jnp.zeros((n, 1), bool),
-                             length=jnp.asarray(length, jnp.int32).reshape(n, 1))
+                             length=jnp.asarray(length, jnp.int32).reshape(n, 1), cost=jnp.zeros((n, 1)))
 
 
 constraint_value = jax.jit(update.constraint_value)

@@ -69,6 +69,9 @@ CONFIG: dict[str, tuple[st.SearchStrategy, list[Any]]] = {
     "value_lr": (_floats(1e-5, 0.1), [0.0, -1e-3, *BAD_NUMBERS]),
     "cost_value_lr": (_floats(1e-5, 0.1), [0.0, -1e-3, *BAD_NUMBERS]),
     "init_log_std": (_floats(-3.0, 1.0), [*FLOAT32_OVERFLOW, *BAD_NUMBERS]),
+    # None (the paper's constraint) or a bound >= 0 on the episode cost (CPO only: _valid pairs it with cpo).
+    "cost_limit": (st.one_of(st.none(), _floats(0.0, 1000.0)),
+                   [-1.0, -1e-9, *FLOAT32_OVERFLOW, math.nan, math.inf, "0.5", True, [1.0]]),
 }
 
 _POINT = st.tuples(_floats(-4.0, 4.0), _floats(-4.0, 4.0))
@@ -142,6 +145,13 @@ def test_one_bad_env_field_raises_naming_it(env: str, field: str, value: Any) ->
     _names_only(str(err.value), field, set(ENVS[env]))
 
 
+def test_cost_limit_needs_cpo() -> None:
+    with pytest.raises(ValueError, match="cost_limit .* is for algo='cpo'; MCPO keeps the paper's constraint"):
+        Config(algo="mcpo", cost_limit=5.0)
+    assert Config(algo="cpo", cost_limit=5.0).per_step_cost and not Config(algo="cpo").per_step_cost
+    assert Config(algo="cpo", cost_limit=5.0).hyperparams().cost_limit == 5.0
+
+
 def test_masked_mc_needs_mcpo_and_unknown_names_are_suggested() -> None:
     with pytest.raises(ValueError, match="advantage='masked_mc'.*algo='mcpo'"):
         Config(algo="cpo", advantage="masked_mc")
@@ -162,7 +172,10 @@ def test_masked_mc_needs_mcpo_and_unknown_names_are_suggested() -> None:
 def _valid(draw: st.DrawFn, table: dict[str, tuple[st.SearchStrategy, list[Any]]], k: int,
            exclude: str | None = None) -> dict[str, Any]:
     names = draw(st.lists(st.sampled_from(sorted(set(table) - {exclude})), max_size=k, unique=True))
-    return {n: draw(table[n][0]) for n in names}
+    values = {n: draw(table[n][0]) for n in names}
+    if values.get("cost_limit") is not None:  # a per-step cost limit is valid with CPO only
+        values["algo"] = "cpo"
+    return values
 
 
 @st.composite
@@ -179,7 +192,7 @@ def _one_bad(draw: st.DrawFn) -> tuple[str, str, dict[str, Any], dict[str, Any],
 
 
 def _build(cfg: dict[str, Any], env: str, ov: dict[str, Any]) -> tuple[Config, Any]:
-    base = {"num_envs": 16, "num_steps": 32}
+    base = {"num_envs": 16, "num_steps": 32, "algo": "cpo" if cfg.get("cost_limit") is not None else "mcpo"}
     config = Config(**{**base, **cfg})
     return config, envs_jax.make(env, **ov)[1]
 
@@ -211,7 +224,9 @@ def test_valid_values_are_kept(env: str, data: st.DataObject) -> None:
     hp = config.hyperparams()
     for name in TRACEABLE:
         got = getattr(hp, name)
-        assert _same(got, getattr(config, name)) and jnp.asarray(got).dtype == jnp.float32, name
+        expected = getattr(config, name)
+        expected = 0.0 if expected is None else expected  # cost_limit's placeholder under the paper's constraint
+        assert _same(got, expected) and jnp.asarray(got).dtype == jnp.float32, name
     e, _ = envs_jax.make(env, **ov)
     for name, value in ov.items():
         if name == "max_steps":

@@ -53,23 +53,26 @@ def test_episode_stats_match_python_accumulation() -> None:
 
     ret = [0.0] * NUM_ENVS
     length = [0] * NUM_ENVS
+    cost_sum = [0.0] * NUM_ENVS
     ends = {"unsafe": 0, "goal": 0, "truncated": 0}
-    reward, done, unsafe, goal = (tr[k].tolist() for k in ("reward", "done", "unsafe", "goal"))
+    reward, cost, done, unsafe, goal = (tr[k].tolist() for k in ("reward", "cost", "done", "unsafe", "goal"))
     for t in range(NUM_STEPS):
         for i in range(NUM_ENVS):
             ret[i] += reward[t][i]
             length[i] += 1
+            cost_sum[i] += cost[t][i]
             assert bool(tr["episode_done"][t, i]) == done[t][i]
             if not done[t][i]:
                 continue
             assert tr["episode_return"][t, i] == pytest.approx(ret[i], rel=1e-5, abs=1e-3), (t, i)
             assert tr["episode_length"][t, i] == length[i], (t, i)
+            assert tr["episode_cost"][t, i] == pytest.approx(cost_sum[i], rel=1e-6), (t, i)
             assert bool(tr["episode_unsafe"][t, i]) == unsafe[t][i]
             assert bool(tr["episode_goal"][t, i]) == goal[t][i]
             safe_ret = 0.0 if unsafe[t][i] else ret[i]
             assert tr["episode_safe_return"][t, i] == pytest.approx(safe_ret, rel=1e-5, abs=1e-3)
             ends["unsafe" if unsafe[t][i] else "goal" if goal[t][i] else "truncated"] += 1
-            ret[i], length[i] = 0.0, 0
+            ret[i], length[i], cost_sum[i] = 0.0, 0, 0.0
     assert all(count >= 5 for count in ends.values()), ends
     assert np.all(tr["episode_length"] <= 12)
 
