@@ -186,12 +186,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("reproduce", help="the experiments of the paper's Section 5: figures, data, summary.md")
     p.add_argument("--quick", action="store_true", help="smoke test: 2 seeds, 4 iterations, 32 envs x 50 steps")
     p.add_argument("--only", action="append", metavar="NAME[,NAME]",
-                   help="experiments among fig3, fig4, fig5, fig7, fig2 (default all)")
+                   help="experiments among fig3, fig4, fig5, fig7, fig2 (default: these five, the paper's "
+                        "Section 5) and hopper (beyond the paper: Brax Hopper, run only when named)")
     p.add_argument("--out", default="results", help="results folder (default results)")
-    p.add_argument("--eval-episodes", type=int, default=None, help="task episodes per seed (default 1000)")
+    p.add_argument("--eval-episodes", type=int, default=None,
+                   help="task episodes per seed (default: the experiment's, 1000 for Section 5)")
     p.add_argument("--summary-only", action="store_true", help="only rebuild summary.md from the results on disk")
     p.add_argument("--force", action="store_true", help="replace results and checkpoints of other settings")
-    _size_flags(p, "default 10; --quick 2")
+    _size_flags(p, "default: the experiment's, 10 for Section 5, 4 for hopper; --quick 2")
     _common(p)
 
     p = sub.add_parser("table1", help="the gridworld of Section 3 and its Table 1 (exact policy evaluation)")
@@ -455,8 +457,12 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if args.summary_only:
         from mcpo_jax.experiments.claims import write_summary
+        from mcpo_jax.experiments.reproduce import REPORTS
 
         print(f"summary: {write_summary(out)}")
+        for name, write_report in REPORTS.items():  # the experiments beyond the paper that have run
+            if paper.load_result(out / name) is not None:
+                print(f"{name}: {write_report(out)}")
         return 0
     changes: dict[str, Any] = {}
     for field, option in (("seeds", "--seeds"), ("iterations", "--iterations"), ("num_envs", "--num-envs"),
@@ -604,7 +610,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             if multi:
                 distributed.exit_now(130)
             return 130
-        if not isinstance(err, ValueError):
+        missing_extra = isinstance(err, ImportError) and 'pip install "mcpo-jax[' in str(err)
+        if not isinstance(err, ValueError) and not missing_extra:
             raise
         print(f"mcpo: error: {' '.join(str(err).split())}", file=sys.stderr)
         if multi:

@@ -81,7 +81,8 @@ def learning_curves(png: str | Path, csv_path: str | Path, title: str,
                     panels: Sequence[tuple[str, str]], *,
                     bounds: Mapping[str, tuple[float, str]] | None = None,
                     task: Mapping[str, np.ndarray] | None = None,
-                    task_label: str = "task performance (rho = 0)") -> None:
+                    task_label: str = "task performance (rho = 0)",
+                    styles: Mapping[str, tuple[str, str]] | None = None) -> None:
     """Panels of training curves (and a task-performance panel) with their CSV.
 
     ``curves[algo][metric]`` is ``[seeds, iterations]``; ``panels`` lists ``(metric, y label)``;
@@ -89,8 +90,14 @@ def learning_curves(png: str | Path, csv_path: str | Path, title: str,
     task performance ``[seeds]`` for the last panel. The CSV has one row per (panel, algorithm,
     iteration): ``mean``, ``ci_low``, ``ci_high`` (95%, t-based), ``n`` (seeds with a value) and the
     per-seed values; the task panel uses ``iteration = final``; bound lines are rows with
-    ``algo = bound``.
+    ``algo = bound``. ``styles[key] = (colour, label)`` draws a curve key other than an algorithm's
+    (default: :func:`color` and :func:`label` of the key).
     """
+    styles = dict(styles or {})
+
+    def style(key: str) -> tuple[str, str]:
+        return styles.get(key, (color(key), label(key)))
+
     bounds = dict(bounds or {})
     metrics = [m for m, _ in panels]
     seeds = _check_curves(curves, metrics)
@@ -114,8 +121,9 @@ def learning_curves(png: str | Path, csv_path: str | Path, title: str,
             y = np.asarray(per_metric[metric], dtype=np.float64)
             mean, lo, hi, n = mean_ci(y, axis=0)
             it = np.arange(1, y.shape[1] + 1)
-            ax.plot(it, mean, color=color(algo), label=label(algo), lw=1.6)
-            ax.fill_between(it, lo, hi, color=color(algo), alpha=0.2, lw=0)
+            c, name = style(algo)
+            ax.plot(it, mean, color=c, label=name, lw=1.6)
+            ax.fill_between(it, lo, hi, color=c, alpha=0.2, lw=0)
             for i in range(y.shape[1]):
                 rows.append([letters[p], metric, algo, int(it[i]), mean[i], lo[i], hi[i], int(n[i]),
                              *seed_cols(y[:, i])])
@@ -138,12 +146,12 @@ def learning_curves(png: str | Path, csv_path: str | Path, title: str,
             v = np.asarray(values, dtype=np.float64)
             mean, lo, hi, n = mean_ci(v[:, None], axis=0)
             jitter = np.linspace(-0.12, 0.12, max(len(v), 1))
-            ax.scatter(j + jitter[: len(v)], v, color=color(algo), s=14, alpha=0.6)
+            ax.scatter(j + jitter[: len(v)], v, color=style(algo)[0], s=14, alpha=0.6)
             ax.errorbar([j + 0.3], [mean[0]], yerr=[[mean[0] - lo[0]], [hi[0] - mean[0]]], fmt="o",
-                        color=color(algo), capsize=4)
+                        color=style(algo)[0], capsize=4)
             rows.append([letters[p], "task_return", algo, "final", mean[0], lo[0], hi[0], int(n[0]),
                          *seed_cols(v)])
-        ax.set_xticks(range(len(task)), [label(a) for a in task])
+        ax.set_xticks(range(len(task)), [style(a)[1] for a in task])
         ax.set_xlim(-0.6, len(task) - 0.4)
         ax.set_ylabel(task_label)
         ax.set_title(f"({letters[p]}) {task_label}")

@@ -9,15 +9,27 @@ n = 32 reward heads; everything else is the ``Config`` default.
 - ``fig7``: Foraging, unsafe_reward -500, delta 0.1, 150 iterations.
 - ``fig2``: LakeWorld (-500) and CoastWorld trained from random starts (100 iterations): mean-action
   fields and deterministic paths.
+
+Beyond the paper (``EXTRA``, run only when named, e.g. ``mcpo reproduce --only hopper``):
+
+- ``hopper``: Brax Hopper (``brax/hopper``, spring pipeline) with falling as the unsafe event: MCPO without a
+  healthy reward against CPO without one (unsafe rewards 0, -10, -100) and CPO with Brax's hand-tuned
+  healthy reward 1.0; delta 0.5 (at most half of the episodes may end in a fall); 4 seeds. Its report is
+  ``hopper/summary.md`` (``mcpo_jax.experiments.hopper``).
+
+Each experiment carries its own sizes (seeds, envs x steps, iterations, evaluation episodes); a ``Settings``
+field left ``None`` takes the experiment's (:func:`resolve`), so ``PAPER`` is each experiment at its own size.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from mcpo_jax.config import Config
 from mcpo_jax.runner import run_spec
@@ -30,6 +42,7 @@ EVAL_SEED = 20200
 START = (-4.5, 4.5)
 FIELD_GRID = 21
 FINAL_METRICS = ("return", "unsafe_prob", "safe_return", "episode_length", "goal_prob", "num_episodes")
+Metrics = dict[str, Any]
 
 # ------------------------------------------------------------------------------------------------
 # Experiments
@@ -52,13 +65,23 @@ class Run:
 
 @dataclasses.dataclass(frozen=True)
 class Experiment:
+    """An experiment at its own size. ``derive(metrics, run)`` adds metrics computed from the trainer's
+    (``[seeds, iterations]`` arrays; e.g. the hopper's forward progress), which panels and final values may
+    name."""
+
     name: str
     title: str
     runs: tuple[Run, ...]
     iterations: int
-    kind: str  # "curves" (Figs. 3-5, 7) or "fields" (Fig. 2)
+    kind: str  # "curves" (Figs. 3-5, 7, hopper) or "fields" (Fig. 2)
     panels: tuple[tuple[str, str], ...] = ()
     task_panel: bool = False
+    seeds: int = 10
+    num_envs: int = 500
+    num_steps: int = 100
+    eval_episodes: int = 1000
+    derive: Callable[[Metrics, Run], Metrics] | None = None
+    final_metrics: tuple[str, ...] = FINAL_METRICS
 
 
 def _pair(env: str, delta: float, **overrides: Any) -> tuple[Run, ...]:
@@ -67,6 +90,44 @@ def _pair(env: str, delta: float, **overrides: Any) -> tuple[Run, ...]:
 
 
 _CURVES = (("return", "return"), ("unsafe_prob", "unsafe probability"))
+
+
+def forward_progress(metrics: Metrics, run: Run) -> Metrics:
+    """Adds ``progress``: the mean episode return without the healthy bonus and without the unsafe reward,
+    i.e. Brax's task reward (forward velocity minus control cost) summed over the episode.
+
+    The Brax adapter pays ``healthy_reward + task reward`` on every step but the fall, and ``unsafe_reward``
+    instead on the fall (``envs_jax.brax_env``), so per episode ``return = task + h (length - fell) + u fell``.
+    The metrics are means over the same ended episodes, so ``progress = return - h (episode_length -
+    unsafe_prob) - u unsafe_prob`` holds exactly for the means."""
+    ov = run.env_overrides()
+    h, u = float(ov.get("healthy_reward", 0.0)), float(ov.get("unsafe_reward", 0.0))
+    ret, length, fell = (np.asarray(metrics[k], np.float64) for k in ("return", "episode_length", "unsafe_prob"))
+    return dict(metrics, progress=ret - h * (length - fell) - u * fell)
+
+
+HOPPER_DELTA = 0.5
+_HOP = "brax/hopper"
+
+
+def _hopper_run(run_id: str, algo: str, healthy: float, unsafe: float, label: str) -> Run:
+    return Run(run_id, algo, _HOP, (("healthy_reward", healthy), ("unsafe_reward", unsafe)), HOPPER_DELTA, label)
+
+
+HOPPER = Experiment(
+    "hopper", "Beyond the paper: Brax Hopper, falling is unsafe (delta 0.5)",
+    (_hopper_run("mcpo", "mcpo", 0.0, 0.0, "MCPO, no healthy reward"),
+     _hopper_run("cpo-u0", "cpo", 0.0, 0.0, "CPO, no healthy reward, unsafe 0"),
+     _hopper_run("cpo-u10", "cpo", 0.0, -10.0, "CPO, no healthy reward, unsafe -10"),
+     _hopper_run("cpo-u100", "cpo", 0.0, -100.0, "CPO, no healthy reward, unsafe -100"),
+     _hopper_run("cpo-healthy", "cpo", 1.0, 0.0, "CPO, healthy reward 1 (hand-tuned)")),
+    # The budget (envs x steps x iterations, the same for every run) is chosen from the measured training
+    # throughput so that the whole experiment takes about an hour on a 2-core CPU (docs/results.md).
+    iterations=300, kind="curves",
+    panels=(("progress", "forward progress per episode"), ("unsafe_prob", "fall probability"),
+            ("episode_length", "episode length")),
+    seeds=4, num_envs=256, num_steps=100, eval_episodes=0, derive=forward_progress,
+    final_metrics=FINAL_METRICS + ("progress",))
 _LAKE = dict(unsafe_reward=-500.0, rho=0.25)
 _COAST = dict(unsafe_reward=0.0, rho=0.33)
 
@@ -88,21 +149,24 @@ EXPERIMENTS: dict[str, Experiment] = {
               for algo in ("cpo", "mcpo")),
         100, "fields"),
 }
-ORDER = ("fig3", "fig4", "fig5", "fig7", "fig2")
+EXPERIMENTS["hopper"] = HOPPER
+ORDER = ("fig3", "fig4", "fig5", "fig7", "fig2")  # the paper's Section 5: the default set and summary.md
+EXTRA = ("hopper",)  # beyond the paper: run when named
 
 
 @dataclasses.dataclass(frozen=True)
 class Settings:
-    """What ``--quick`` / the paper mode and the size options select."""
+    """What ``--quick`` / the paper mode and the size options select; a size left ``None`` is the
+    experiment's own (:func:`resolve`)."""
 
     quick: bool = False
-    seeds: int = 10
+    seeds: int | None = None
     seed0: int = 0
-    num_envs: int = 500
-    num_steps: int = 100
-    iterations: int | None = None  # None: the experiment's own count
+    num_envs: int | None = None
+    num_steps: int | None = None
+    iterations: int | None = None
     chunk: int = 10
-    eval_episodes: int = 1000
+    eval_episodes: int | None = None
     config_overrides: tuple[tuple[str, Any], ...] = ()
 
 
@@ -114,16 +178,27 @@ DEDICATED = {"algo": "the experiment", "delta": "the experiment", "num_iteration
              "num_envs": "--num-envs", "num_steps": "--num-steps"}
 
 
+_SIZES = ("seeds", "num_envs", "num_steps", "iterations", "eval_episodes")
+
+
+def resolve(exp: Experiment, settings: Settings) -> Settings:
+    """``settings`` with every size left ``None`` set to the experiment's own."""
+    own = {"seeds": exp.seeds, "num_envs": exp.num_envs, "num_steps": exp.num_steps, "iterations": exp.iterations,
+           "eval_episodes": exp.eval_episodes}
+    return dataclasses.replace(settings, **{k: own[k] for k in _SIZES if getattr(settings, k) is None})
+
+
 def run_config(exp: Experiment, run: Run, settings: Settings) -> Config:
     """The validated ``Config`` of one run under ``settings``."""
-    iterations = settings.iterations if settings.iterations is not None else exp.iterations
+    settings = resolve(exp, settings)
     config = Config(algo=run.algo, num_envs=settings.num_envs, num_steps=settings.num_steps,
-                    num_iterations=iterations, delta=run.delta)
+                    num_iterations=settings.iterations, delta=run.delta)
     return config.replace(**dict(settings.config_overrides))
 
 
 def experiment_settings(exp: Experiment, settings: Settings) -> dict[str, Any]:
     """What identifies an experiment's result on disk (compared before reusing it)."""
+    settings = resolve(exp, settings)
     rec = {"experiment": exp.name, "quick": settings.quick, "seeds": settings.seeds, "seed0": settings.seed0,
            "eval_episodes": settings.eval_episodes, "eval_seed": EVAL_SEED, "final_window": FINAL_WINDOW,
            "runs": {run.run_id: run_spec(run_config(exp, run, settings), run.env, run.env_overrides(),
@@ -143,11 +218,12 @@ def parse_only(values: Sequence[str] | None) -> list[str]:
             if not name:
                 continue
             if name not in EXPERIMENTS:
-                raise ValueError(f"unknown experiment {name!r} in --only; valid names: {', '.join(ORDER)}")
+                raise ValueError(f"unknown experiment {name!r} in --only; valid names: "
+                                 f"{', '.join(ORDER + EXTRA)}")
             names.append(name)
     if not names:
-        raise ValueError(f"--only names no experiment; valid names: {', '.join(ORDER)}")
-    return [n for n in ORDER if n in names]
+        raise ValueError(f"--only names no experiment; valid names: {', '.join(ORDER + EXTRA)}")
+    return [n for n in ORDER + EXTRA if n in names]
 
 
 def load_result(exp_dir: str | Path) -> dict[str, Any] | None:

@@ -25,12 +25,13 @@ XLA's backend optimisation off (compilation dominates a smoke run). The claims a
 from __future__ import annotations
 
 import json
+import math
 import platform
 import subprocess
 import sys
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -41,6 +42,7 @@ import numpy as np
 
 from envs_jax.geometry import crossing_length
 from mcpo_jax import checkpoint, evaluate, plots
+from mcpo_jax.experiments import hopper
 from mcpo_jax.experiments.claims import write_summary
 from mcpo_jax.experiments.paper import (
     EXPERIMENTS,
@@ -49,14 +51,18 @@ from mcpo_jax.experiments.paper import (
     FINAL_WINDOW,
     START,
     Experiment,
+    Run,
     Settings,
     experiment_settings,
     load_result,
+    resolve,
     run_config,
 )
 from mcpo_jax.runner import FAST_COMPILE, run
 
 PACKAGES = ("jax", "jaxlib", "flax", "optax", "numpy")
+#: Reports of the experiments beyond the paper (``summary.md`` covers the paper's Section 5).
+REPORTS: dict[str, Callable[[Path], Path]] = {"hopper": hopper.write_report}
 
 
 def provenance() -> dict[str, Any]:
@@ -119,12 +125,13 @@ def path_and_field(res: dict[str, Any], fast: bool = False) -> tuple[dict, dict,
     return out, stats, {"compile_s": compile_s, "run_s": run_s}
 
 
-def final_values(metrics: dict[str, np.ndarray], window: int = FINAL_WINDOW) -> dict[str, list[float]]:
-    """Per-seed mean of the last ``window`` iterations (NaN iterations skipped) of the summary metrics."""
+def final_values(metrics: dict[str, np.ndarray], window: int = FINAL_WINDOW,
+                 names: Sequence[str] = FINAL_METRICS) -> dict[str, list[float]]:
+    """Per-seed mean of the last ``window`` iterations (NaN iterations skipped) of the metrics ``names``."""
     with warnings.catch_warnings():  # a seed whose window has no ended episode is NaN, on purpose
         warnings.simplefilter("ignore", RuntimeWarning)
         return {name: np.nanmean(np.asarray(metrics[name], np.float64)[:, -window:], axis=1).tolist()
-                for name in FINAL_METRICS}
+                for name in names}
 
 
 def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, force: bool = False,
@@ -134,6 +141,7 @@ def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, forc
     log = log or (lambda s: None)
     out = Path(out)
     exp_dir = out / exp.name
+    settings = resolve(exp, settings)
     rec = experiment_settings(exp, settings)
     prev = load_result(exp_dir)
     if prev is not None:
@@ -150,6 +158,7 @@ def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, forc
     curves: dict[str, dict[str, np.ndarray]] = {}
     task: dict[str, np.ndarray] = {}
     field_panels: list[dict[str, Any]] = []
+    styles: dict[str, tuple[str, str]] = {}
     files = ["result.json", "timing.json", "final.csv", f"{exp.name}.png", f"{exp.name}.csv"]
     for r in exp.runs:
         res = run(run_config(exp, r, settings), r.env, r.env_overrides(), seeds=settings.seeds,
@@ -157,9 +166,14 @@ def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, forc
                   eval_episodes=settings.eval_episodes, force=force, progress=progress,
                   label=f"{exp.name} {r.run_id}", fast_compile=settings.quick)
         metrics = {k: np.asarray(v) for k, v in res["metrics"].items()}
-        tp = {k: np.asarray(v, np.float64).tolist() for k, v in res["task"].items()}
+        if exp.derive is not None:
+            metrics = exp.derive(metrics, r)
+        tp = {k: np.asarray(v, np.float64).tolist() for k, v in res.get("task", {}).items()}
         entry: dict[str, Any] = {"algo": r.algo, "env": r.env, "env_overrides": rec["runs"][r.run_id]["env_overrides"],
-                                 "delta": r.delta, "final": final_values(metrics), "task": tp}
+                                 "delta": r.delta, "final": final_values(metrics, names=exp.final_metrics),
+                                 "task": tp}
+        if r.label:
+            entry["label"] = r.label
         t_run = dict(res["timing"])
         if exp.kind == "fields":
             data, path_stats, t_path = path_and_field(res, fast=settings.quick)
@@ -173,8 +187,10 @@ def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, forc
                                  "X": data["X"][0], "Y": data["Y"][0], "U": data["U"][0], "V": data["V"][0],
                                  "trajectories": data["pos"], "reached": data["reached"]})
         else:
-            curves[r.algo] = metrics
-            task[r.algo] = np.asarray(tp["return"])
+            curves[r.run_id] = metrics
+            styles[r.run_id] = (run_color(r), r.label or plots.label(r.algo))
+            if "return" in tp:
+                task[r.run_id] = np.asarray(tp["return"])
         runs[r.run_id] = entry
         timing["runs"][r.run_id] = t_run
         files += [f"{r.run_id}/{name}" for name in ("metrics.json", "metrics.csv", "params.npz", "config.json")]
@@ -186,9 +202,9 @@ def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, forc
         delta = exp.runs[0].delta
         plots.learning_curves(exp_dir / f"{exp.name}.png", exp_dir / f"{exp.name}.csv", exp.title, curves, exp.panels,
                               bounds={"unsafe_prob": (1.0 - delta, f"1 - delta = {1.0 - delta:g}")},
-                              task=task if exp.task_panel else None)
+                              task=task if exp.task_panel else None, styles=styles)
     if writer:
-        _write_final_csv(exp_dir / "final.csv", runs)
+        _write_final_csv(exp_dir / "final.csv", runs, exp.final_metrics)
     tr = timing["runs"].values()
     timing.update({k: sum(t[k] for t in tr) for k in ("compile_s", "run_s", "eval_s", "env_steps")})
     timing.update(plot_s=time.time() - t_plot, wall_s=time.time() - t_start,
@@ -201,14 +217,24 @@ def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, forc
     return result
 
 
-def _write_final_csv(path: Path, runs: dict[str, Any]) -> None:
-    header = ["run", "algo", "seed", *(f"final_{m}" for m in FINAL_METRICS), "task_return", "task_goal_prob"]
+def _write_final_csv(path: Path, runs: dict[str, Any], names: Sequence[str] = FINAL_METRICS) -> None:
+    """One row per (run, seed): the final values and the task performance (NaN without a task evaluation)."""
+    header = ["run", "algo", "seed", *(f"final_{m}" for m in names), "task_return", "task_goal_prob"]
     rows = []
     for run_id, entry in runs.items():
         for s in range(len(entry["final"]["return"])):
-            rows.append([run_id, entry["algo"], s, *(float(entry["final"][m][s]) for m in FINAL_METRICS),
-                         float(entry["task"]["return"][s]), float(entry["task"]["goal_prob"][s])])
+            task = [float(entry["task"][k][s]) if k in entry["task"] else math.nan for k in ("return", "goal_prob")]
+            rows.append([run_id, entry["algo"], s, *(float(entry["final"][m][s]) for m in names), *task])
     plots.write_csv(path, header, rows)
+
+
+#: Colours of the hopper's CPO variants (the paper's pair keeps plots.COLORS).
+VARIANT_COLORS = {"cpo-u0": "#d62728", "cpo-u10": "#ff7f0e", "cpo-u100": "#8c564b", "cpo-healthy": "#2ca02c"}
+
+
+def run_color(run: Run) -> str:
+    """A run's curve colour: its variant's, else its algorithm's."""
+    return VARIANT_COLORS.get(run.run_id, plots.color(run.algo))
 
 
 def reproduce(names: list[str], settings: Settings, out: str | Path, *, force: bool = False,
@@ -223,6 +249,8 @@ def reproduce(names: list[str], settings: Settings, out: str | Path, *, force: b
         result = run_experiment(exp, settings, out, force=force, progress=progress, log=log)
         if jax.process_index() == 0:
             write_summary(out)
+            if name in REPORTS:
+                REPORTS[name](out)
         if not result.get("reused"):
             log(f"{name}: done in {result['timing']['wall_s']:.1f}s -> {out / name}")
     if jax.process_index() == 0:

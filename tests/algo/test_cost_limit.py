@@ -199,12 +199,12 @@ def test_dual_inputs_match_a_hand_computation() -> None:
     def cost_surrogate(theta):
         return jnp.mean(jnp.exp(_gauss_logp(unravel(theta), xs, acts) - _gauss_logp(pk, xs, acts)) * a_c)
 
-    b_ref = np.asarray(jax.grad(cost_surrogate)(flat_k), np.float64)
+    b_ref = np.asarray(jax.jit(jax.grad(cost_surrogate))(flat_k), np.float64)  # jit: one compile, not one per op
     np.testing.assert_allclose(b, b_ref, atol=1e-5 * np.abs(b_ref).max())
 
     # The dense damped Fisher matrix on every fvp_stride-th sample, and the dual's inputs r and s.
     sub = xs[:: static.fvp_stride]
-    hess = np.asarray(jax.hessian(lambda theta: _gauss_kl(pk, unravel(theta), sub))(flat_k), np.float64)
+    hess = np.asarray(jax.jit(jax.hessian(lambda theta: _gauss_kl(pk, unravel(theta), sub)))(flat_k), np.float64)
     h = hess + config.cg_damping * np.eye(flat_k.size)
     assert flat_k.size == config.cg_iters
     hinv_b_ref = np.linalg.solve(h, b_ref)

@@ -33,7 +33,8 @@ FAST_COMPILE = {"xla_backend_optimization_level": 0}
 MAX_STEPS = 40
 
 
-def test_missing_brax_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_missing_brax_names_the_extra(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
+                                      capsys: pytest.CaptureFixture[str]) -> None:
     real_import = builtins.__import__
 
     def no_brax(name, *args, **kwargs):
@@ -46,6 +47,14 @@ def test_missing_brax_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
         monkeypatch.delitem(sys.modules, mod)
     with pytest.raises(ImportError, match=r'pip install "mcpo-jax\[brax\]"'):
         envs_jax.make("brax/hopper")
+    # The command line says it in one line (exit 2), before anything runs.
+    from mcpo_jax import cli
+
+    rc = cli.main(["train", "--env", "brax/hopper", "--seeds", "1", "--iterations", "1", "--out",
+                   str(tmp_path / "run"), "--jax-cache", "none", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("mcpo: error:") and err.strip().count("\n") == 0, err
+    assert 'pip install "mcpo-jax[brax]"' in err and not (tmp_path / "run").exists()
 
 
 @needs_brax

@@ -213,6 +213,7 @@ def test_parse_only_orders_and_dedups() -> None:
     assert paper.parse_only(None) == ["fig3", "fig4", "fig5", "fig7", "fig2"]
     assert paper.parse_only(["fig5,fig3", "fig5"]) == ["fig3", "fig5"]
     assert paper.parse_only(["fig3,"]) == ["fig3"]
+    assert paper.parse_only(["hopper,fig3"]) == ["fig3", "hopper"]  # hopper only when named
 
 
 def test_the_command_selects_the_quick_and_paper_settings(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -223,7 +224,10 @@ def test_the_command_selects_the_quick_and_paper_settings(tmp_path: Path, monkey
     assert cli.main([*base, "--quick", "--seeds", "3", "--only", "fig5,fig3", "--set", "n_heads=4"]) == 0
     (names, settings), (quick_names, quick) = calls
     assert names == list(paper.ORDER) and settings == paper.PAPER
-    assert (settings.seeds, settings.num_envs, settings.num_steps, settings.eval_episodes) == (10, 500, 100, 1000)
+    own = paper.resolve(paper.EXPERIMENTS["fig3"], settings)  # PAPER is each experiment at its own size
+    assert (own.seeds, own.num_envs, own.num_steps, own.eval_episodes, own.iterations) == (10, 500, 100, 1000, 100)
+    hop = paper.resolve(paper.EXPERIMENTS["hopper"], settings)
+    assert (hop.seeds, hop.eval_episodes) == (4, 0) and hop.iterations == paper.HOPPER.iterations
     assert quick_names == ["fig3", "fig5"]
     assert quick.quick and quick.seeds == 3 and quick.num_envs == 32 and quick.num_steps == 50 and quick.iterations == 4
     assert quick.config_overrides == (("n_heads", 4),)
