@@ -121,9 +121,11 @@ HOPPER = Experiment(
      _hopper_run("cpo-u10", "cpo", 0.0, -10.0, "CPO, no healthy reward, unsafe -10"),
      _hopper_run("cpo-u100", "cpo", 0.0, -100.0, "CPO, no healthy reward, unsafe -100"),
      _hopper_run("cpo-healthy", "cpo", 1.0, 0.0, "CPO, healthy reward 1 (hand-tuned)")),
-    # The budget (envs x steps x iterations, the same for every run) is chosen from the measured training
-    # throughput so that the whole experiment takes about an hour on a 2-core CPU (docs/results.md).
-    iterations=300, kind="curves",
+    # The budget, the same for every run, is chosen from the measured training throughput so that the whole
+    # experiment takes about an hour on a 2-core CPU: at this batch, with the 4 seeds over --host-devices 2,
+    # MCPO trained at 67,600 and CPO at 75,700 env steps/s (6 iterations after a 31-33 s compile), so
+    # 450 iterations x 25,600 steps = 11.5M env steps per seed take about 55 min for the five runs.
+    iterations=450, kind="curves",
     panels=(("progress", "forward progress per episode"), ("unsafe_prob", "fall probability"),
             ("episode_length", "episode length")),
     seeds=4, num_envs=256, num_steps=100, eval_episodes=0, derive=forward_progress,
