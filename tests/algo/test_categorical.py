@@ -132,7 +132,7 @@ def test_fisher_vector_product_matches_the_dense_hessian_of_the_kl() -> None:
     def mean_kl(theta):
         return jnp.mean(D.categorical_kl(logits_k, policy.apply(unravel(theta), sub)[0]))
 
-    hess = np.asarray(jax.hessian(mean_kl)(theta_k), np.float64)
+    hess = np.asarray(jax.jit(jax.hessian(mean_kl))(theta_k), np.float64)  # jit: one compile, not one per op
     rng = np.random.default_rng(1)
     for damping in (0.0, 0.1):
         for _ in range(3):
