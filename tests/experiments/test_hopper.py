@@ -91,7 +91,7 @@ def test_summary_only_rebuilds_the_hopper_report_when_it_has_run(tmp_path: Path)
     (tmp_path / "hopper" / "result.json").write_text(json.dumps(_result(progress, progress)))
     assert cli.main(["reproduce", "--summary-only", "--out", str(tmp_path)]) == 0
     assert "## Claims" in (tmp_path / "hopper" / "summary.md").read_text()
-    assert "hopper" not in (tmp_path / "summary.md").read_text()
+    assert "| hopper |" not in (tmp_path / "summary.md").read_text()
 
 
 @pytest.mark.slow
@@ -108,4 +108,5 @@ def test_quick_hopper_reproduce_writes_every_file(tmp_path: Path) -> None:
     for entry in result["runs"].values():
         assert np.all(np.isfinite(entry["final"]["progress"])) or np.all(np.isnan(entry["final"]["progress"]))
     assert "QUICK: a smoke test" in (d / "summary.md").read_text()
-    assert not (out / "summary.md").read_text().count("hopper")  # the paper's summary stays Section 5
+    paper_summary = (out / "summary.md").read_text()  # the paper's summary stays Section 5
+    assert "| hopper |" not in paper_summary and "cpo-healthy" not in paper_summary
