@@ -58,6 +58,7 @@ class Run:
     overrides: tuple[tuple[str, Any], ...]
     delta: float
     label: str = ""
+    color: str = ""  # the curve's colour ("": the algorithm's, plots.color)
 
     def env_overrides(self) -> dict[str, Any]:
         return dict(self.overrides)
@@ -106,21 +107,25 @@ def forward_progress(metrics: Metrics, run: Run) -> Metrics:
     return dict(metrics, progress=ret - h * (length - fell) - u * fell)
 
 
+_LAKE = dict(unsafe_reward=-500.0, rho=0.25)
+_COAST = dict(unsafe_reward=0.0, rho=0.33)
+
 HOPPER_DELTA = 0.5
 _HOP = "brax/hopper"
 
 
-def _hopper_run(run_id: str, algo: str, healthy: float, unsafe: float, label: str) -> Run:
-    return Run(run_id, algo, _HOP, (("healthy_reward", healthy), ("unsafe_reward", unsafe)), HOPPER_DELTA, label)
+def _hopper_run(run_id: str, algo: str, healthy: float, unsafe: float, label: str, color: str) -> Run:
+    return Run(run_id, algo, _HOP, (("healthy_reward", healthy), ("unsafe_reward", unsafe)), HOPPER_DELTA, label,
+               color)
 
 
 HOPPER = Experiment(
     "hopper", "Beyond the paper: Brax Hopper, falling is unsafe (delta 0.5)",
-    (_hopper_run("mcpo", "mcpo", 0.0, 0.0, "MCPO, no healthy reward"),
-     _hopper_run("cpo-u0", "cpo", 0.0, 0.0, "CPO, no healthy reward, unsafe 0"),
-     _hopper_run("cpo-u10", "cpo", 0.0, -10.0, "CPO, no healthy reward, unsafe -10"),
-     _hopper_run("cpo-u100", "cpo", 0.0, -100.0, "CPO, no healthy reward, unsafe -100"),
-     _hopper_run("cpo-healthy", "cpo", 1.0, 0.0, "CPO, healthy reward 1 (hand-tuned)")),
+    (_hopper_run("mcpo", "mcpo", 0.0, 0.0, "MCPO, no healthy reward", "#1f77b4"),
+     _hopper_run("cpo-u0", "cpo", 0.0, 0.0, "CPO, no healthy reward, unsafe 0", "#d62728"),
+     _hopper_run("cpo-u10", "cpo", 0.0, -10.0, "CPO, no healthy reward, unsafe -10", "#ff7f0e"),
+     _hopper_run("cpo-u100", "cpo", 0.0, -100.0, "CPO, no healthy reward, unsafe -100", "#8c564b"),
+     _hopper_run("cpo-healthy", "cpo", 1.0, 0.0, "CPO, healthy reward 1 (hand-tuned)", "#2ca02c")),
     # The budget, the same for every run, is chosen from the measured training throughput so that the whole
     # experiment takes about an hour on a 2-core CPU: at this batch, with the 4 seeds over --host-devices 2,
     # MCPO trained at 67,600 and CPO at 75,700 env steps/s (6 iterations after a 31-33 s compile), so
@@ -130,8 +135,6 @@ HOPPER = Experiment(
             ("episode_length", "episode length")),
     seeds=4, num_envs=256, num_steps=100, eval_episodes=0, derive=forward_progress,
     final_metrics=FINAL_METRICS + ("progress",))
-_LAKE = dict(unsafe_reward=-500.0, rho=0.25)
-_COAST = dict(unsafe_reward=0.0, rho=0.33)
 
 EXPERIMENTS: dict[str, Experiment] = {
     "fig3": Experiment("fig3", "Figure 3: LakeWorld, unsafe reward -500 (delta 0.2, rho 0.25)",
@@ -150,8 +153,8 @@ EXPERIMENTS: dict[str, Experiment] = {
               for short, env, ov, delta in (("lake", "LakeWorld", _LAKE, 0.2), ("coast", "CoastWorld", _COAST, 0.1))
               for algo in ("cpo", "mcpo")),
         100, "fields"),
+    "hopper": HOPPER,
 }
-EXPERIMENTS["hopper"] = HOPPER
 ORDER = ("fig3", "fig4", "fig5", "fig7", "fig2")  # the paper's Section 5: the default set and summary.md
 EXTRA = ("hopper",)  # beyond the paper: run when named
 

@@ -51,7 +51,6 @@ from mcpo_jax.experiments.paper import (
     FINAL_WINDOW,
     START,
     Experiment,
-    Run,
     Settings,
     experiment_settings,
     load_result,
@@ -188,7 +187,7 @@ def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, forc
                                  "trajectories": data["pos"], "reached": data["reached"]})
         else:
             curves[r.run_id] = metrics
-            styles[r.run_id] = (run_color(r), r.label or plots.label(r.algo))
+            styles[r.run_id] = (r.color or plots.color(r.algo), r.label or plots.label(r.algo))
             if "return" in tp:
                 task[r.run_id] = np.asarray(tp["return"])
         runs[r.run_id] = entry
@@ -226,15 +225,6 @@ def _write_final_csv(path: Path, runs: dict[str, Any], names: Sequence[str] = FI
             task = [float(entry["task"][k][s]) if k in entry["task"] else math.nan for k in ("return", "goal_prob")]
             rows.append([run_id, entry["algo"], s, *(float(entry["final"][m][s]) for m in names), *task])
     plots.write_csv(path, header, rows)
-
-
-#: Colours of the hopper's CPO variants (the paper's pair keeps plots.COLORS).
-VARIANT_COLORS = {"cpo-u0": "#d62728", "cpo-u10": "#ff7f0e", "cpo-u100": "#8c564b", "cpo-healthy": "#2ca02c"}
-
-
-def run_color(run: Run) -> str:
-    """A run's curve colour: its variant's, else its algorithm's."""
-    return VARIANT_COLORS.get(run.run_id, plots.color(run.algo))
 
 
 def reproduce(names: list[str], settings: Settings, out: str | Path, *, force: bool = False,
