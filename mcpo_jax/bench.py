@@ -44,17 +44,18 @@ Sections
     Training throughput per algorithm x seed count x host-device count at paper settings (``train_envs`` x
     ``train_steps`` env steps per seed and iteration, everything else the ``Config`` defaults) on
     ``envs[0]``. A chunk of ``iterations`` updates (``update.run_updates`` from a fresh ``update.init``) is
-    compiled with ``devices.jit_per_device`` over the seeds: ``compile_s``; ``iter_s`` is the median over
-    ``repeats`` executions of the chunk (all from the same initial state) divided by ``iterations``;
-    ``steps_per_s = seeds * batch / iter_s``; ``ls_candidates``: the line-search candidates evaluated per
-    iteration (mean over the chunk; each device evaluates what its neediest seed needs, see
-    :func:`line_search_evaluations`). A row with ``n > 1`` host devices runs in a subprocess whose
-    ``XLA_FLAGS`` has ``devices.host_device_flags(..., n)`` and ``JAX_PLATFORMS=cpu`` (XLA reads the flag when
-    it starts); rows whose seed count ``n`` does not divide are skipped.
+    compiled with ``devices.compile_rows`` over the seeds, as the runner does: ``compile_s``; ``iter_s`` is the
+    median over ``repeats`` executions of the chunk (all from the same initial state) divided by
+    ``iterations``; ``steps_per_s = seeds * batch / iter_s``; ``ls_candidates``: the line-search candidates
+    evaluated per iteration and seed (mean over the chunk, :func:`line_search_evaluations`). A row with
+    ``n > 1`` host devices runs in a subprocess whose ``XLA_FLAGS`` has ``devices.host_device_flags(..., n)``
+    and ``JAX_PLATFORMS=cpu`` (XLA reads the flag when it starts); rows whose seed count ``n`` does not divide
+    are skipped.
 
-    With ``phases`` (one device only), each phase of Algorithm 1 is jitted and vmapped over the seeds on its
-    own, as ``mcpo_jax.update``'s functions, on the inputs the previous phase produced (computed once, from
-    the same initial state): ``collect``; ``estimate``; ``surrogate_gradients`` (``policy_batch`` included);
+    With ``phases`` (one device only), each phase of Algorithm 1 is jitted and mapped over the seeds
+    (``devices.map_rows``, as the runner runs them) on its own, as ``mcpo_jax.update``'s functions, on the
+    inputs the previous phase produced (computed once, from the same initial state): ``collect``;
+    ``estimate``; ``surrogate_gradients`` (``policy_batch`` included);
     ``conjugate_gradient`` (H^-1 g and H^-1 b: two ``conjugate_gradient`` solves on one ``fisher_product``);
     ``line_search`` (``trust_region.cpo_direction``, the finiteness guard and ``update.line_search``, as
     ``update.policy_step`` does); ``fit_values``. Each phase reports ``s`` (steady time for all seeds),
@@ -73,7 +74,7 @@ Sections
 
 ``distributed``
     One process with 2 host devices against 2 processes (``jax.distributed`` on 127.0.0.1, gloo) with 1 device
-    each: the same 2 devices in all, the same rows per device, so the same bits. Per algorithm of ``algos``,
+    each: the same 2 devices in all (and a row's bits do not depend on the layout). Per algorithm of ``algos``,
     in the order 1, 2, 2, 1 processes (:data:`DISTRIBUTED_ORDER`, so that a load that drifts weighs on both
     setups alike), at ``train_envs`` x ``train_steps`` env steps per seed and iteration (paper: 500 x 100) and
     the largest seed count of ``seeds`` (default 10), one ``runner.run`` of ``2 + repeats`` iterations with
@@ -104,7 +105,7 @@ hoist out of the loop in context is counted at every trip (a small overcount, if
 counts ``2 m n k L``; nested, unrolled and vmapped loops; the value fit's Adam steps) and the phases'
 sum against the corrected count of the whole ``update.update`` compiled as one program (within 5 %).
 
-Per phase, what the correction multiplies (``S`` seeds, vmapped, everywhere):
+Per phase, what the correction multiplies (``S`` seeds, mapped: the outermost loop, ``S`` trips, everywhere):
 
 * ``collect``: the rollout scan, ``num_steps`` trips of one step of all envs (policy forward pass, sampling,
   env step with auto-reset).
@@ -122,8 +123,8 @@ Per phase, what the correction multiplies (``S`` seeds, vmapped, everywhere):
   The phase is counted twice: with no optional stage taken (``flops_min``, the first stage's candidates)
   and with all taken (``flops_all_candidates``, ``line_search_steps`` candidates); since a stage costs in
   proportion to its candidates, ``flops = flops_min + (flops_all_candidates - flops_min) * (cand - first) /
-  (line_search_steps - first)`` with ``cand`` the candidates this phase evaluated (``candidates``, its
-  neediest seed's) and ``first`` the first stage's size; transcendentals alike.
+  (line_search_steps - first)`` with ``cand`` the candidates this phase evaluated per seed (``candidates``, the
+  mean over the seeds) and ``first`` the first stage's size; transcendentals alike.
 * ``fit_values``: the permutations (sorts) once, then the epoch scan (``value_epochs`` trips) of the
   minibatch scan (``value_minibatches`` trips) of one gather and one Adam step of both value models:
   ``epochs x minibatches`` Adam steps.
@@ -404,24 +405,18 @@ MATMUL_COLUMNS = (
 # Section: train
 
 
-def line_search_evaluations(step_frac: Any, accepted: Any, num_steps: int, groups: int = 1,
+def line_search_evaluations(step_frac: Any, accepted: Any, num_steps: int,
                             first: int = trust_region.FIRST_STAGE, decay: float = 0.8) -> float:
-    """Candidates the staged line search evaluated per iteration (mean), from the metrics ``[seeds, iters]``
-    (or ``[seeds]``).
-
-    A seed needs the stages up to the one holding its accepted candidate (all of them when none passed);
-    the seeds on one device are one batch, which evaluates what its neediest seed needs (the seeds are
-    split over ``groups`` devices in contiguous blocks, as ``devices.row_sharding`` does).
-    """
+    """Candidates the staged line search evaluated per iteration and seed (mean), from the metrics
+    ``[seeds, iters]`` (or ``[seeds]``): a seed evaluates the stages up to the one holding its accepted candidate
+    (all of them when none passed). Each seed runs its own line search (the runner maps over the seeds), so
+    every seed evaluates only what it needs."""
     frac = np.asarray(step_frac, np.float64)
     ok = np.asarray(accepted) > 0
-    if frac.ndim == 1:
-        frac, ok = frac[:, None], ok[:, None]
     j = np.where(ok, np.rint(np.log(np.where(ok, frac, 1.0)) / np.log(decay)), num_steps - 1).astype(int)
     bounds = np.asarray(trust_region.line_search_stages(num_steps, first))
     evaluated = bounds[np.searchsorted(bounds, np.clip(j, 0, num_steps - 1), side="right")]
-    neediest = evaluated.reshape(groups, -1, evaluated.shape[-1]).max(axis=1)
-    return float(neediest.mean())
+    return float(evaluated.mean())
 
 
 def phase_functions(static: upd.Static, hp: Any, env_params: Any) -> dict[str, Callable[..., Any]]:
@@ -458,7 +453,7 @@ def phase_functions(static: upd.Static, hp: Any, env_params: Any) -> dict[str, C
 
 def bench_phases(static: upd.Static, hp: Any, env_params: Any, state: upd.TrainState, repeats: int,
                  peak_gflops: float | None, cache: dict[str, flops.Cost] | None = None) -> list[dict[str, Any]]:
-    """Time and count each phase of one update (module docstring), vmapped over the seeds of ``state``, one
+    """Time and count each phase of one update (module docstring), mapped over the seeds of ``state``, one
     row per phase (:data:`PHASES`). ``cache``: loop-body counts shared with other calls
     (:func:`jaxpr_xla_cost`)."""
     config = static.config
@@ -467,7 +462,7 @@ def bench_phases(static: upd.Static, hp: Any, env_params: Any, state: upd.TrainS
     programs: dict[str, Any] = {}
 
     def phase(name: str, *args: Any, conds: str = "max") -> Any:
-        fn = jax.vmap(fns[name])
+        fn = devices_lib.map_rows(fns[name])  # one seed after another, as the runner runs them
         t0 = time.perf_counter()
         traced = jax.jit(fn).trace(*args)
         compiled = traced.lower().compile(COMPILER_OPTIONS)
@@ -480,7 +475,7 @@ def bench_phases(static: upd.Static, hp: Any, env_params: Any, state: upd.TrainS
         rows.append({"phase": name, "compile_s": compile_s, "s": s, **cost})
         return out
 
-    keys = jax.vmap(lambda k: jax.random.split(k, 3))(state.key)
+    keys = jax.vmap(lambda k: jax.random.split(k, 3))(state.key)  # the keys update.update draws
     k_roll, k_fit = keys[:, 1], keys[:, 2]
     policy_params = state.params["policy"]
     _, batch, stats = phase("collect", policy_params, state.env, k_roll)
@@ -520,15 +515,15 @@ def bench_train(algo: str, env_name: str, seeds: int, *, num_envs: int = 500, nu
     static = upd.make_static(config, env, env_params)
     hp = config.hyperparams()
     devs = devices_lib.select_devices(devices, seeds)
-    sharding = devices_lib.row_sharding(devs)
-    keys = devices_lib.shard_rows(np.asarray(seed_keys(seeds)), sharding, seeds)
-    state = devices_lib.jit_per_device(lambda k: upd.init(static, k, hp, env_params), sharding)(keys)
-    chunk = devices_lib.jit_per_device(lambda s: upd.run_updates(static, hp, env_params, s, iterations), sharding)
+    lay = devices_lib.layout(devs, seeds)
+    keys = devices_lib.put(lay, np.asarray(seed_keys(seeds)))
+    state = devices_lib.compile_rows(lay, lambda k: upd.init(static, k, hp, env_params), keys)(keys)
     t0 = time.perf_counter()
-    compiled = chunk.lower(state).compile(COMPILER_OPTIONS)
+    compiled = devices_lib.compile_rows(lay, lambda s: upd.run_updates(static, hp, env_params, s, iterations), state,
+                                        options=COMPILER_OPTIONS)
     compile_s = time.perf_counter() - t0
-    _, metrics = jax.block_until_ready(compiled(state))
-    metrics = devices_lib.to_host(metrics, seeds)
+    _, metrics = zip(*jax.block_until_ready(compiled(state)), strict=True)
+    metrics = devices_lib.to_host(lay, metrics)
     _, chunk_s = _steady(lambda: compiled(state), repeats)
     iter_s = chunk_s / iterations
     row: dict[str, Any] = {
@@ -538,13 +533,13 @@ def bench_train(algo: str, env_name: str, seeds: int, *, num_envs: int = 500, nu
         "line_search_steps": config.line_search_steps, "eval_block": config.eval_block, "compile_s": compile_s,
         "iter_s": iter_s, "steps_per_s": seeds * config.batch_size / iter_s,
         "ls_candidates": line_search_evaluations(metrics["step_frac"], metrics["accepted"],
-                                                 config.line_search_steps, len(devs)),
+                                                 config.line_search_steps),
         "peak_rss_mib": peak_rss_mib(), "peak_device_mib": peak_device_mib(), "device": device_description(),
         "peak_gflops": peak_gflops, "phases": None, "phases_s": None, "update_flops": None,
         "update_transcendentals": None, "update_gflops": None, "update_peak_share": None,
     }
     if phases and len(devs) == 1:
-        rows = bench_phases(static, hp, env_params, state, repeats, peak_gflops)
+        rows = bench_phases(static, hp, env_params, state[0], repeats, peak_gflops)
         total = sum((flops.Cost(r["flops"], r["transcendentals"]) for r in rows), flops.ZERO)
         row.update(phases=rows, phases_s=sum(r["s"] for r in rows), update_flops=total.flops,
                    update_transcendentals=total.transcendentals, update_gflops=total.flops / iter_s / 1e9,

@@ -1,8 +1,9 @@
 """The ``mcpo`` command: ``train``, ``sweep``, ``reproduce``, ``table1``, ``bench``, ``eval``, ``plot``.
 
 This is the only argument parser of the package. Bad input is reported as one line ``mcpo: error: ...`` with
-exit code 2, before anything compiles; Ctrl-C ends a run with one line (where it stopped, how to resume) and
-exit code 130. Every command uses JAX's persistent compilation cache
+exit code 2, before anything compiles. Ctrl-C ends a run with one line (where it stopped, what was saved, how to
+resume) and exit code 130; SIGTERM (a scheduler's preemption) ends it at the end of the current chunk, after
+its checkpoint, with such a line and exit code 143. Every command uses JAX's persistent compilation cache
 (``mcpo_jax.compile_cache``: ``--jax-cache DIR``, ``MCPO_JAX_CACHE`` or ``~/.cache/mcpo-jax/jax``).
 The modules that start JAX are imported inside the commands, after ``--host-devices`` is applied: XLA reads
 the host device count when its backends start.
@@ -30,7 +31,7 @@ ENV_HELP = (f"environment: one of {', '.join(ENV_NAMES)}; gymnax/<id> (e.g. gymn
             f"(e.g. brax/hopper) with the gymnax or brax extra; or your own, module.path:factory (docs/envs.md)")
 #: The fields of a run's ``config.json`` that ``mcpo train --config`` reads.
 CONFIG_FILE_FIELDS = ("format", "config", "env", "env_overrides", "grid", "seeds", "seed0", "eval_episodes",
-                      "devices", "fast_compile")
+                      "vmap_rows", "fast_compile")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -133,6 +134,13 @@ def _size_flags(p: argparse.ArgumentParser, defaults: str) -> None:
                    help="any other Config field, e.g. --set n_heads=16")
 
 
+def _vmap_rows_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--vmap-rows", type=int, default=None, metavar="W",
+                   help="a speed option for GPUs: each device vmaps blocks of W runs (seeds x grid points) instead of "
+                        "running them one after another (default 1). With W > 1 the results depend on W: a run's "
+                        "bits are then those of runs with the same W")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``mcpo`` parser with one subcommand per entry of :data:`COMMANDS`."""
     parser = argparse.ArgumentParser(prog="mcpo", description="CPO and MCPO for safe RL in JAX.")
@@ -154,7 +162,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fast-compile", action="store_true", default=None,
                    help="compile with XLA's backend optimisation off: faster compiles, slower runs (smoke runs)")
     p.add_argument("--devices", type=int, default=None,
-                   help="split the seeds over this many of jax.devices() (default: as many as divide --seeds)")
+                   help="split the seeds over this many of jax.devices() (default: as many as divide --seeds); "
+                        "the results do not depend on it")
+    _vmap_rows_flag(p)
     p.add_argument("--out", default="runs/train", help="run folder (checkpoint, metrics, params; default runs/train)")
     p.add_argument("--force", action="store_true", help="replace a run folder of another run")
     p.add_argument("--log", default=None, metavar="tensorboard,wandb",
@@ -176,7 +186,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-episodes", type=int, default=None, help="evaluation episodes per run (default 1000)")
     p.add_argument("--quick", action="store_true", help="tiny sizes (a minute or two on a CPU)")
     _size_flags(p, "default 10; --quick 2")
-    p.add_argument("--devices", type=int, default=None, help="use the first N of jax.devices() (default all)")
+    p.add_argument("--devices", type=int, default=None, help="use the first N of jax.devices() (default all); "
+                                                               "the results do not depend on it")
+    _vmap_rows_flag(p)
     p.add_argument("--out", default=None, help="output folder (default results/sweeps/<env>)")
     p.add_argument("--force", action="store_true", help="replace run folders of another sweep")
     p.add_argument("--log", default=None, metavar="tensorboard,wandb",
@@ -316,14 +328,15 @@ def cmd_train(args: argparse.Namespace) -> int:
         from mcpo_jax import loggers as loggers_lib
 
         loggers_lib.check_names(_names(args.log))
-    from mcpo_jax.runner import FORMAT, Interrupted, run
+    from mcpo_jax.runner import FORMAT, run
 
     if file.get("format", FORMAT) != FORMAT:
         raise ValueError(f"--config {args.config} is a run of format {file['format']}; this mcpo-jax reads format "
                          f"{FORMAT}")
     out = Path(args.out)
     kwargs = dict(seeds=_pick(args.seeds, file.get("seeds", 10)), seed0=_pick(args.seed0, file.get("seed0", 0)),
-                  out=out, chunk=_pick(args.chunk, 10), devices=_pick(args.devices, file.get("devices")),
+                  out=out, chunk=_pick(args.chunk, 10), devices=args.devices,
+                  vmap_rows=_pick(args.vmap_rows, file.get("vmap_rows", 1)),
                   eval_episodes=_pick(args.eval_episodes, file.get("eval_episodes", 0)),
                   fast_compile=bool(_pick(args.fast_compile, file.get("fast_compile", False))), force=args.force,
                   progress=not args.quiet, label=f"{config.algo} {env_name}")
@@ -332,8 +345,6 @@ def cmd_train(args: argparse.Namespace) -> int:
         kwargs["callback"] = loggers
     try:
         res = run(config, env_name, overrides, **kwargs)
-    except Interrupted as err:
-        raise Interrupted(err.done, err.total, None) from None  # one folder: the message needs no name
     finally:
         if loggers is not None:
             loggers.close()
@@ -427,6 +438,7 @@ def _sweep(args: argparse.Namespace, configs: dict[str, Config], grid: dict[str,
         try:
             res = run(config, args.env, env_overrides, grid=grid, seeds=_pick(args.seeds, sizes["seeds"]),
                       seed0=_pick(args.seed0, 0), out=out / algo, chunk=_pick(args.chunk, 10), devices=args.devices,
+                      vmap_rows=_pick(args.vmap_rows, 1),
                       eval_episodes=_pick(args.eval_episodes, sizes["eval_episodes"]), force=args.force,
                       progress=not args.quiet, label=f"{algo} {args.env}", callback=loggers)
         finally:
@@ -555,13 +567,23 @@ HANDLERS = {"train": cmd_train, "sweep": cmd_sweep, "reproduce": cmd_reproduce, 
             "bench": cmd_bench, "eval": cmd_eval, "plot": cmd_plot}
 
 
-def _interrupted(err: KeyboardInterrupt) -> str:
-    """The one line of a Ctrl-C: where the run stopped and how to resume."""
+def _interrupted(err: KeyboardInterrupt) -> tuple[str, int]:
+    """The one line of a run stopped by a signal (where it stopped, what was saved, how to resume) and the
+    exit code, 128 + the signal's number: 130 for Ctrl-C (SIGINT), 143 for SIGTERM."""
+    import signal
+
     done, total, out = (getattr(err, k, None) for k in ("done", "total", "out"))
-    where = f"interrupted at {done}/{total} iterations" if done is not None else "interrupted"
-    if out is not None:
-        where += f" of {out}"
-    return f"{where}; run the same command to resume"
+    signum = int(getattr(err, "signum", signal.SIGINT))
+    what = "interrupted" if signum == signal.SIGINT else f"stopped by {signal.Signals(signum).name}"
+    if done is None:
+        return f"{what}", 128 + signum
+    if out is None:
+        saved = "nothing saved (no run folder)"
+    elif done == 0:
+        saved = "no chunk had finished, nothing saved"
+    else:
+        saved = f"checkpoint of iteration {done} saved in {Path(out) / 'checkpoint.npz'}"
+    return f"{what} at {done}/{total} iterations; {saved}; run the same command to resume", 128 + signum
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -606,10 +628,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"mcpo: error: {distributed.stopped(err)}", file=sys.stderr)
             distributed.exit_now(1)
         if isinstance(err, KeyboardInterrupt):
-            print(_interrupted(err), file=sys.stderr)
+            message, code = _interrupted(err)
+            print(message, file=sys.stderr)
             if multi:
-                distributed.exit_now(130)
-            return 130
+                distributed.exit_now(code)
+            return code
         missing_extra = isinstance(err, ImportError) and 'pip install "mcpo-jax[' in str(err)
         if not isinstance(err, ValueError) and not missing_extra:
             raise

@@ -157,6 +157,22 @@ def agree_on_start(spec: Any, done: int) -> None:
                                                "iteration)")
 
 
+def any_signal(signum: int | None) -> int | None:
+    """The stop signal some process of the run received (``signum`` here, or another process's), so that
+    every process stops at the same chunk; ``signum`` itself in a single-process run. A collective: every
+    process calls it at the same point (the end of every chunk)."""
+    import jax
+
+    if jax.process_count() == 1:
+        return signum
+    import numpy as np
+    from jax.experimental import multihost_utils
+
+    every = np.asarray(multihost_utils.process_allgather(np.asarray([signum or 0], np.int32)))
+    got = [int(s) for s in every.ravel() if s]
+    return got[0] if got else None
+
+
 def finish() -> None:
     """Wait until every process is done, then leave the multi-process runtime. Does nothing outside one."""
     if not is_initialized():

@@ -5,27 +5,28 @@
 seed run is a run with an empty grid. A grid field is a traceable Config field
 (``mcpo_jax.config.TRACEABLE``: ``delta``, ``gamma``, ...) or a numeric scalar field of the env's params
 pytree (``unsafe_reward``, ``rho``, ...). Both are pytree leaves, so a point is data: grid x seeds is one
-leading axis of ``P * S`` rows (point-major, seed fastest) and training is one ``jit(vmap(...))`` over it,
-split over devices (:mod:`mcpo_jax.devices`): one compiled program per chunk length, whatever the grid.
+leading axis of ``P * S`` rows (point-major, seed fastest), split over devices in blocks, each device mapping
+the one-row program over its rows (:mod:`mcpo_jax.devices`): one compiled program per chunk length, whatever
+the grid.
 
 Decisions.
 
 * Common random numbers: seed ``k`` uses ``PRNGKey(seed0 + k)`` at every point, so points differ only by
   their swept values. This makes MCPO's invariance to the unsafe reward exact (every metric but
-  ``return`` and every parameter bit-identical across unsafe rewards) and each row equal to a separate
-  ``make_train(...)(key, hp, env_params)`` of that point up to float rounding (bit for bit when the vmapped
-  batch per device has the same number of rows: XLA's code for another batch size may round differently).
+  ``return`` and every parameter bit-identical across unsafe rewards).
+* A row's bits depend only on its config, env and seed: every row gets all of its hyperparameters and env
+  params as data (a swept field is a column of other values, not another program) and runs the one-row
+  program (:mod:`mcpo_jax.devices`), so a seed trained alone, beside other seeds, as the point of a grid, on
+  any number of devices or processes gives the same parameters and metrics to the bit.
 * A swept Config field is set to its first grid value in the stored config and a swept env field is dropped
   from the stored env overrides (the grid sets it per point), so equal runs have equal specs.
 * Static env options (``max_steps``, ``random_start``) and static Config fields (``num_envs``, ``algo``)
   fix the compiled program and cannot be swept: a grid naming them raises ``ValueError``. Every value is
   validated by building its Config / env before anything is compiled.
 * With ``out``, the run saves ``out/checkpoint.npz`` after every ``chunk`` iterations (host arrays of the
-  unpadded rows) and resumes from it when started again; a chunk of K updates is the same scan as K steps of
-  one scan, so a resumed run equals an uninterrupted one bit for bit on the same devices. The device count
-  is part of the run's identity: each device trains a vmapped batch of its rows, and another batch size
-  changes the last bits. A folder of another run, or of another format version, is refused unless
-  ``force``. Only process 0 writes.
+  unpadded rows) and resumes from it when started again, on any number of devices or processes; a chunk of K
+  updates is the same scan as K steps of one scan, so a resumed run equals an uninterrupted one bit for bit.
+  A folder of another run, or of another format version, is refused unless ``force``. Only process 0 writes.
 * ``eval_episodes > 0``: after training, the final stochastic policy of every row is evaluated on
   ``eval_episodes`` episodes twice, with every risk set to 0 (``task``: the paper's task performance) and
   with the true risk (``eval``), keys ``fold_in(PRNGKey(seed0 + k), EVAL_SALT)`` at every point.
@@ -64,14 +65,14 @@ import envs_jax
 from envs_jax.wrappers import without_stats
 from mcpo_jax import checkpoint, distributed, runlock
 from mcpo_jax import devices as devices_lib
-from mcpo_jax.config import TRACEABLE, Config
+from mcpo_jax.config import TRACEABLE, Config, HyperParams
 from mcpo_jax.evaluate import evaluate, has_risk_free
 from mcpo_jax.update import METRICS, init, make_static, policy, run_updates
 
 Array = jax.Array
 
 #: Version of the run folder layout; folders of another version are refused, not converted.
-FORMAT = 2
+FORMAT = 3
 #: Folded into each seed's key for the final evaluations (so they do not reuse training randomness).
 EVAL_SALT = 0x5EED
 #: Per-row evaluation results, under ``task`` (risks 0) and ``eval`` (true risk).
@@ -209,6 +210,10 @@ def _resolved(spec: Any) -> Any:
     so that two override dicts giving the same env (e.g. one naming a default value) are the same run."""
     if not isinstance(spec, dict) or "env" not in spec or "env_overrides" not in spec:
         return spec
+    if isinstance(spec.get("config"), dict):
+        # A Config field added in a later version has a default that leaves the computation unchanged, so a
+        # saved config without it means that default.
+        spec = dict(spec, config={**Config().to_dict(), **spec["config"]})
     try:
         env, params = envs_jax.make(spec["env"], **spec["env_overrides"])
     except (ValueError, TypeError):
@@ -355,20 +360,25 @@ class Progress:
 
 
 class Interrupted(KeyboardInterrupt):
-    """A run stopped by Ctrl-C (SIGINT) after ``done`` of ``total`` iterations; with ``out``, the checkpoint
-    of iteration ``done`` is on disk and the same call resumes from it."""
+    """A run stopped by a signal after ``done`` of ``total`` iterations: Ctrl-C (SIGINT, ``signum`` 2) at once,
+    SIGTERM (``signum`` 15, what schedulers send to preempt) at the end of the chunk it arrived in. With
+    ``out``, the checkpoint of iteration ``done`` is on disk and the same call resumes from it."""
 
-    def __init__(self, done: int, total: int, out: Path | None):
+    def __init__(self, done: int, total: int, out: Path | None, signum: int = signal.SIGINT):
         super().__init__(f"interrupted at {done}/{total} iterations")
-        self.done, self.total, self.out = done, total, out
+        self.done, self.total, self.out, self.signum = done, total, out, int(signum)
+
+
+def _main_thread() -> bool:
+    return threading.current_thread() is threading.main_thread()  # elsewhere Python delivers no signals
 
 
 @contextlib.contextmanager
 def _sigint_deferred() -> Iterator[None]:
     """Hold back SIGINT for the block (it is raised when the block ends), so that a Ctrl-C never lands
-    between the checkpoint and ``metrics.csv`` of one chunk. Only in the main thread (elsewhere Python
-    delivers no signals)."""
-    if threading.current_thread() is not threading.main_thread():
+    between the checkpoint and ``metrics.csv`` of one chunk. A process that started with SIGINT ignored (the
+    POSIX convention for background jobs) keeps ignoring it: no handler is installed."""
+    if not _main_thread() or signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
         yield
         return
     caught: list[int] = []
@@ -381,6 +391,22 @@ def _sigint_deferred() -> Iterator[None]:
         raise KeyboardInterrupt
 
 
+@contextlib.contextmanager
+def _sigterm_at_chunk_end() -> Iterator[Callable[[], int | None]]:
+    """Within the block SIGTERM only records that it came; the yielded function tells (its signal number, or
+    ``None``), and the run stops at the end of the chunk, after its checkpoint. The previous handler is back
+    afterwards. A process that started with SIGTERM ignored keeps ignoring it."""
+    got: list[int] = []
+    if not _main_thread() or signal.getsignal(signal.SIGTERM) is signal.SIG_IGN:
+        yield lambda: None
+        return
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: got.append(signum))
+    try:
+        yield lambda: got[0] if got else None
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 # ------------------------------------------------------------------------------------------------
 # The run
 
@@ -388,8 +414,9 @@ def _sigint_deferred() -> Iterator[None]:
 def run(config: Config, env_name: str, env_overrides: Mapping[str, Any] | None = None, *,
         grid: Mapping[str, Sequence[float]] | None = None, seeds: int = 10, seed0: int = 0,
         out: str | Path | None = None, chunk: int = 10, devices: int | Sequence[jax.Device] | None = None,
-        eval_episodes: int = 0, force: bool = False, progress: bool = True, label: str | None = None,
-        fast_compile: bool = False, callback: Callable[[Chunk], None] | None = None) -> dict[str, Any]:
+        vmap_rows: int = 1, eval_episodes: int = 0, force: bool = False, progress: bool = True,
+        label: str | None = None, fast_compile: bool = False, callback: Callable[[Chunk], None] | None = None
+        ) -> dict[str, Any]:
     """Train every point of ``grid`` x ``seeds`` seeds; see the module docstring.
 
     Returns a dict with ``axes`` (grid field names), ``grid`` (name -> values), ``shape`` (the grid's shape,
@@ -400,14 +427,19 @@ def run(config: Config, env_name: str, env_overrides: Mapping[str, Any] | None =
     (``policy(policy_params, obs) -> (mean, log_std)``), ``num_devices`` and ``rows``.
 
     ``devices``: ``None`` splits the rows over as many of ``jax.devices()`` as divide them, an integer over the
-    first that many (rows padded to a multiple), or a list of devices. ``fast_compile`` compiles with XLA's
-    backend optimisation off (:data:`FAST_COMPILE`): about half the compile time and several times the run
-    time, for smoke runs; its results differ in the last bits, so it is part of the run's identity.
+    first that many (rows padded to a multiple), or a list of devices. The layout does not change the results.
+    ``vmap_rows`` (a speed option for accelerators): each device vmaps blocks of that many rows instead of
+    running them one by one; the results then depend on it, so it is part of the run's identity.
+    ``fast_compile`` compiles with XLA's backend optimisation off (:data:`FAST_COMPILE`): about half the compile
+    time and several times the run time, for smoke runs; its results differ in the last bits, so it is part of
+    the run's identity.
 
     ``callback(chunk)`` is called after every chunk with a :class:`Chunk` (the same data the progress display,
     ``metrics.csv`` and the ``--log`` writers get). With ``out``, process 0 holds ``out/.lock``
     (:mod:`mcpo_jax.runlock`) while it runs: a second run on the folder raises ``runlock.FolderLocked`` naming
-    the process. Ctrl-C raises :class:`Interrupted` (a ``KeyboardInterrupt``) with the iterations done.
+    the process. Ctrl-C raises :class:`Interrupted` (a ``KeyboardInterrupt``) with the iterations done;
+    SIGTERM stops the run at the end of the current chunk, after its checkpoint, with :class:`Interrupted`
+    (``signum`` 15).
     """
     env_overrides = dict(env_overrides or {})
     axes = validate_grid(config, env_name, env_overrides, grid)
@@ -415,17 +447,18 @@ def run(config: Config, env_name: str, env_overrides: Mapping[str, Any] | None =
     seed0 = _check_int("seed0", seed0, 0)
     chunk = _check_int("chunk", chunk, 1)
     eval_episodes = _check_int("eval_episodes", eval_episodes, 0)
+    vmap_rows = _check_int("vmap_rows", vmap_rows, 1)
     shape = tuple(len(a.values) for a in axes)
     num_points = int(np.prod(shape, dtype=np.int64))
     rows = num_points * seeds
-    devs = devices_lib.select_devices(devices, rows)
+    lay = devices_lib.layout(devices_lib.select_devices(devices, rows), rows, vmap_rows)
     hp_axes = [a for a in axes if a.kind == "config"]
     env_axes = [a for a in axes if a.kind == "env"]
     config = config.replace(**{a.name: float(a.values[0]) for a in hp_axes})
     overrides = {k: v for k, v in env_overrides.items() if k not in {a.name for a in env_axes}}
     spec = run_spec(config, env_name, overrides, seeds, seed0, {a.name: a.values for a in axes}, eval_episodes)
-    if len(devs) > 1:
-        spec["devices"] = len(devs)
+    if vmap_rows > 1:
+        spec["vmap_rows"] = vmap_rows
     if fast_compile:
         spec["fast_compile"] = True
     out = Path(out) if out is not None else None
@@ -439,67 +472,45 @@ def run(config: Config, env_name: str, env_overrides: Mapping[str, Any] | None =
 
         env, base_ep = envs_jax.make(env_name, **overrides)
         static = make_static(config, env, base_ep)
-        base_hp = config.hyperparams()
-
-        def point(values: dict[str, Array]) -> tuple[Any, Any]:
-            hp = base_hp.replace(**{a.name: values[a.name] for a in hp_axes})
-            ep = base_ep.replace(**{a.name: values[a.name] for a in env_axes})
-            return hp, ep
-
-        def init_row(key: Array, values: dict[str, Array]) -> Any:
-            hp, ep = point(values)
-            return init(static, key, hp, ep)
-
-        def run_row(state: Any, values: dict[str, Array], k: int) -> Any:
-            return run_updates(static, *point(values), state, k)
-
-        # The task performance needs a risk-free variant of the env; without one only "eval" is reported.
-        task = has_risk_free(static.env, base_ep)
-
-        def eval_row(policy_params: Any, key: Array, values: dict[str, Array]) -> dict[str, Array]:
-            _, ep = point(values)
-            k_task, k_risk = jax.random.split(jax.random.fold_in(key, EVAL_SALT))
-            res = {}
-            for part, k, zero in (("task", k_task, True), ("eval", k_risk, False))[0 if task else 1:]:
-                ev = evaluate(static.env, ep, partial(policy, static), policy_params, k, num_episodes=eval_episodes,
-                              zero_risk=zero)
-                res[part] = {"return": jnp.mean(ev["return"]),
-                             "unsafe_prob": jnp.mean(ev["unsafe"].astype(jnp.float32)),
-                             "goal_prob": jnp.mean(ev["goal"].astype(jnp.float32)),
-                             "length": jnp.mean(ev["length"].astype(jnp.float32))}
-            return res
-
-        sharding = devices_lib.row_sharding(devs)
-        padded = devices_lib.padded_rows(rows, sharding)
-        put = partial(devices_lib.shard_rows, sharding=sharding, padded=padded)
+        # Every row gets all of its hyperparameters and env params as data (a swept field is only a column of
+        # other values), so a seed run and each point of a grid run the same program.
         points = grid_points(axes)
-        row_values = {a.name: put(np.repeat(points[a.name], seeds).astype(a.dtype)) for a in axes}
-        keys = put(np.tile(np.asarray(seed_keys(seeds, seed0)), (num_points, 1)))
+        columns = {a.name: np.repeat(points[a.name], seeds).astype(a.dtype) for a in axes}
+        hp_rows, ep_rows = row_inputs(config.hyperparams(), base_ep, rows, columns)
+        put = partial(devices_lib.put, lay)
+        keys_host = np.tile(np.asarray(seed_keys(seeds, seed0)), (num_points, 1))
+        keys, hps, eps = put(keys_host), put(hp_rows), put(ep_rows)
         options = FAST_COMPILE if fast_compile else None
         timing = {"compile_s": 0.0, "run_s": 0.0, "eval_s": 0.0}
 
-        def compiled(fn: Any, *args: Any) -> Any:
+        def compiled(fn: Any, *parts: Any) -> Any:
             t = time.perf_counter()
-            exe = devices_lib.jit_per_device(fn, sharding).lower(*args).compile(options)
+            exe = devices_lib.compile_rows(lay, fn, *parts, options=options)
             timing["compile_s"] += time.perf_counter() - t
             return exe
+
+        def init_row(key: Array, hp: Any, ep: Any) -> Any:
+            return init(static, key, hp, ep)
+
+        def run_row(state: Any, hp: Any, ep: Any, k: int) -> Any:
+            return run_updates(static, hp, ep, state, k)
 
         t_start = time.perf_counter()
         metrics = {k: np.zeros((rows, 0), np.float32) for k in METRICS}
         done = 0
         if resume:  # the state's shapes come from a trace of init; nothing is computed to be thrown away
             meta = checkpoint.read_meta(out / "checkpoint.npz")
-            shapes = jax.eval_shape(jax.vmap(init_row), keys, row_values)
-            template = {"state": jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct((rows,) + a.shape[1:], a.dtype),
-                                                        shapes),
+            one = jax.eval_shape(init_row, keys_host[0], *(jax.tree_util.tree_map(lambda x: x[0], t)
+                                                           for t in (hp_rows, ep_rows)))
+            template = {"state": jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct((rows,) + a.shape, a.dtype),
+                                                        one),
                         "metrics": {k: np.zeros((rows, int(meta["done"])), np.float32) for k in METRICS}}
             restored, meta = checkpoint.load(out / "checkpoint.npz", template)
-            host_state, metrics = restored["state"], restored["metrics"]
-            metrics = {k: np.asarray(v) for k, v in metrics.items()}
-            state = jax.tree_util.tree_map(put, host_state)
+            state = put(restored["state"])
+            metrics = {k: np.asarray(v) for k, v in restored["metrics"].items()}
             done = int(meta["done"])
         else:
-            state = compiled(init_row, keys, row_values)(keys, row_values)
+            state = compiled(init_row, keys, hps, eps)(keys, hps, eps)
         resumed_from = done
         distributed.agree_on_start(spec, done)  # several processes: the same run, resumed from the same iteration
         total = config.num_iterations
@@ -512,21 +523,22 @@ def run(config: Config, env_name: str, env_overrides: Mapping[str, Any] | None =
         bar = Progress(total, label or f"{config.algo} {env_name} ({rows} runs)", progress and done < total,
                        initial=done)
         programs: dict[int, Any] = {}
+        stop_requested = stack.enter_context(_sigterm_at_chunk_end())
         try:
             while done < total:
                 k = min(chunk, total - done)
                 if k not in programs:
-                    programs[k] = compiled(partial(run_row, k=k), state, row_values)
+                    programs[k] = compiled(partial(run_row, k=k), state, hps, eps)
                 t = time.perf_counter()
-                state, m = programs[k](state, row_values)
-                m = devices_lib.to_host(m, rows)
+                state, m = zip(*programs[k](state, hps, eps), strict=True)
+                m = devices_lib.to_host(lay, m)
                 chunk_s = time.perf_counter() - t
                 timing["run_s"] += chunk_s
                 with _sigint_deferred():  # the checkpoint and metrics.csv of a chunk are written together
                     metrics = {name: np.concatenate([metrics[name], m[name]], axis=1) for name in METRICS}
                     done += k
                     if out is not None:
-                        host_state = devices_lib.to_host(state, rows)
+                        host_state = devices_lib.to_host(lay, state)
                         if writer:
                             checkpoint.save(out / "checkpoint.npz", {"state": host_state, "metrics": metrics},
                                             {"spec": spec, "done": done, "axes": result["axes"]})
@@ -538,27 +550,67 @@ def run(config: Config, env_name: str, env_overrides: Mapping[str, Any] | None =
                 bar.update(info)
                 if callback is not None:
                     callback(info)
+                signum = distributed.any_signal(stop_requested())  # several processes stop at the same chunk
+                if signum is not None and done < total:
+                    bar.close(done)
+                    raise Interrupted(done, total, out, signum)
+        except Interrupted:
+            raise
         except KeyboardInterrupt:
             bar.close(done)
             raise Interrupted(done, total, out) from None
         bar.close()
         if eval_episodes:
-            args = (state.params["policy"], keys, row_values)
-            exe = compiled(eval_row, *args)
+            policies = [s.params["policy"] for s in state]
+            exe = compiled(partial(eval_row, static, episodes=eval_episodes), policies, keys, eps)
             t = time.perf_counter()
-            ev = devices_lib.to_host(exe(*args), rows)
+            ev = devices_lib.to_host(lay, exe(policies, keys, eps))
             timing["eval_s"] = time.perf_counter() - t
             result.update({part: {f: grid_shape(ev[part][f]) for f in EVAL_FIELDS} for part in ev})
         timing.update(wall_s=time.perf_counter() - t_start,
                       env_steps=rows * config.batch_size * (total - resumed_from), resumed_from=resumed_from)
         result.update(
             metrics={k: grid_shape(v) for k, v in metrics.items()},
-            params=jax.tree_util.tree_map(grid_shape, devices_lib.to_host(state.params, rows)),
+            params=jax.tree_util.tree_map(grid_shape, devices_lib.to_host(lay, [s.params for s in state])),
             timing=timing, spec=spec, config=config, env=static.env, env_params=base_ep,
-            policy=partial(policy, static), num_devices=len(devs), rows=rows)
+            policy=partial(policy, static), num_devices=len(lay.devices), rows=rows)
         if out is not None and writer:
             write_outputs(out, result)
         return result
+
+
+def row_inputs(hp: HyperParams, env_params: Any, rows: int, columns: Mapping[str, np.ndarray]
+               ) -> tuple[HyperParams, Any]:
+    """Host arrays ``[rows, ...]`` of every hyperparameter and env param: ``hp`` and ``env_params`` repeated,
+    with the fields named in ``columns`` (name -> ``[rows]``) taken from there."""
+    def rep(x: Any) -> np.ndarray:
+        x = np.asarray(x)
+        return np.broadcast_to(x, (rows,) + x.shape).copy()
+
+    hp_rows = jax.tree_util.tree_map(lambda x: rep(np.float32(x)), hp)
+    ep_rows = jax.tree_util.tree_map(rep, env_params)
+    hp_cols = {k: v for k, v in columns.items() if k in TRACEABLE}
+    ep_cols = {k: v for k, v in columns.items() if k not in TRACEABLE}
+    return hp_rows.replace(**hp_cols), ep_rows.replace(**ep_cols)
+
+
+def eval_row(static: Any, policy_params: Any, key: Array, env_params: Any, episodes: int,
+             parts: Sequence[str] = ("task", "eval")) -> dict[str, Any]:
+    """One row's evaluation: ``episodes`` episodes of the stochastic policy with every risk set to 0 (``task``,
+    when the env has a risk-free variant) and with the true risk (``eval``), keys
+    ``split(fold_in(key, EVAL_SALT))`` whichever ``parts`` are asked; the means of :data:`EVAL_FIELDS`."""
+    keys = dict(zip(("task", "eval"), jax.random.split(jax.random.fold_in(key, EVAL_SALT)), strict=True))
+    task = has_risk_free(static.env, env_params)
+    res = {}
+    for part in parts:
+        if part == "task" and not task:
+            continue
+        ev = evaluate(static.env, env_params, partial(policy, static), policy_params, keys[part],
+                      num_episodes=episodes, zero_risk=part == "task")
+        res[part] = {"return": jnp.mean(ev["return"]), "unsafe_prob": jnp.mean(ev["unsafe"].astype(jnp.float32)),
+                     "goal_prob": jnp.mean(ev["goal"].astype(jnp.float32)),
+                     "length": jnp.mean(ev["length"].astype(jnp.float32))}
+    return res
 
 
 def write_metrics_csv(out: Path, result: Mapping[str, Any], metrics: Mapping[str, np.ndarray], seed0: int) -> None:

@@ -24,10 +24,10 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs_jax
-from mcpo_jax import checkpoint, plots
+from mcpo_jax import checkpoint, devices, plots
 from mcpo_jax.config import TRACEABLE, Config
-from mcpo_jax.evaluate import deterministic_trajectory, evaluate
-from mcpo_jax.runner import EVAL_FIELDS, EVAL_SALT, FORMAT, seed_keys
+from mcpo_jax.evaluate import deterministic_trajectory
+from mcpo_jax.runner import EVAL_FIELDS, FORMAT, eval_row, row_inputs, seed_keys
 from mcpo_jax.update import METRICS, init, make_static, policy
 
 #: The learning-curve panels of :func:`plot_runs`: (metric, y label).
@@ -189,24 +189,13 @@ def evaluate_run(run: Run, episodes: int = 1000, zero_risk: bool = False) -> dic
     values = {a: np.repeat(np.asarray([run.grid[a][idx[run.axes.index(a)]] for idx in points]), run.seeds)
               .astype(np.asarray(getattr(run.env_params, a)).dtype) for a in env_axes}
     static = make_static(run.config, run.env, run.env_params)
-
-    def one(policy_params: Any, key: jax.Array, values: dict[str, jax.Array]) -> dict[str, Any]:
-        ep = run.env_params.replace(**values)
-        k_task, k_risk = jax.random.split(jax.random.fold_in(key, EVAL_SALT))
-        res = {}
-        for part, k in (("task", k_task), ("eval", k_risk))[: len(parts)]:
-            e = evaluate(static.env, ep, partial(policy, static), policy_params, k, num_episodes=episodes,
-                         zero_risk=part == "task")
-            res[part] = {"return": jnp.mean(e["return"]), "unsafe_prob": jnp.mean(e["unsafe"].astype(jnp.float32)),
-                         "goal_prob": jnp.mean(e["goal"].astype(jnp.float32)),
-                         "length": jnp.mean(e["length"].astype(jnp.float32))}
-        return res
-
+    _, ep_rows = row_inputs(run.config.hyperparams(), run.env_params, rows, values)
     flat = jax.tree_util.tree_map(lambda x: np.asarray(x).reshape((rows,) + np.shape(x)[len(run.shape) + 1:]),
                                   run.params["policy"])
-    res = jax.device_get(jax.jit(jax.vmap(one))(flat, keys, values))
+    one = partial(eval_row, static, episodes=episodes, parts=parts)
+    res = jax.device_get(jax.jit(devices.map_rows(one))(flat, keys, ep_rows))  # each row as the runner's own
     out: dict[str, Any] = {"episodes": episodes}
-    for part in parts:
+    for part in (p for p in parts if p in res):  # no "task" for an env without a risk-free variant
         out[part] = {f: np.asarray(res[part][f], np.float64).reshape(run.shape + (run.seeds,)).tolist()
                      for f in EVAL_FIELDS}
     return out

@@ -293,16 +293,15 @@ def test_phases_add_up_to_the_fused_update(tiny_train) -> None:
     assert fused["xla_flops"] < 0.5 * fused["flops"]
 
 
-def test_line_search_evaluations_counts_the_stages_the_neediest_seed_of_each_device_needs() -> None:
+def test_line_search_evaluations_counts_the_stages_each_seed_needs() -> None:
     # Two seeds, three iterations. Seed 0 takes j = 0, 1, 6; seed 1 takes j = 0, 0 and then nothing passes.
     # Stages for 10 candidates, first 2: [0, 2), [2, 4), [4, 8), [8, 10): j = 0, 1 need 2 candidates,
-    # j = 6 needs 8, "none" needs all 10.
+    # j = 6 needs 8, "none" needs all 10. Each seed runs its own line search.
     step_frac = np.array([[1.0, 0.8, 0.8**6], [1.0, 1.0, 0.0]])
     accepted = np.array([[1, 1, 1], [1, 1, 0]])
-    assert bench.line_search_evaluations(step_frac, accepted, 10, 1, first=2) == pytest.approx((2 + 2 + 10) / 3)
-    assert bench.line_search_evaluations(step_frac, accepted, 10, 2, first=2) == pytest.approx(
+    assert bench.line_search_evaluations(step_frac, accepted, 10, first=2) == pytest.approx(
         ((2 + 2 + 8) / 3 + (2 + 2 + 10) / 3) / 2)
-    assert bench.line_search_evaluations(step_frac[:, 2], accepted[:, 2], 10, 1, first=2) == 10.0
+    assert bench.line_search_evaluations(step_frac[:, 2], accepted[:, 2], 10, first=2) == 9.0
 
 
 def test_subprocess_rows_see_the_forced_host_devices() -> None:

@@ -48,6 +48,7 @@ BAD: dict[str, list[tuple[list[str], str]]] = {
               (["--set", "n_head=4"], "n_head"), (["--set", "n_heads"], "set")],
     "--eval-episodes": [([f"--eval-episodes={v}"], "eval_episodes") for v in ("-1", "x")],
     "--devices": [([f"--devices={v}"], "devices") for v in ("0", "-1", "99")],
+    "--vmap-rows": [([f"--vmap-rows={v}"], "vmap_rows") for v in ("0", "-2", "x")],
     "--out": [(["--out", "{a_file}"], "out")],
     "--log": [(["--log", "csv"], "log")],
     "--host-devices": [([f"--host-devices={v}"], "host_devices") for v in ("0", "x")],

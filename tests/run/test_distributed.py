@@ -1,6 +1,5 @@
 """Multi-process runs (``--distributed``): two processes on 127.0.0.1, one CPU device each, against one process
-with two host devices, the same total device count and so the same rows per device, which is what makes the
-bits comparable (a batch of another size may round differently).
+with two host devices (a row's bits do not depend on the layout: tests/run/test_bits.py).
 
 * killing one process of ``mcpo sweep`` (two unsafe rewards x 2 seeds, MCPO) after its first checkpoint makes
   the other exit non-zero within the heartbeat timeout, and starting both again resumes from that checkpoint
@@ -137,7 +136,7 @@ def test_sweep_in_two_processes_writes_what_one_process_writes(
     assert "wrote " in logs[0] and "wrote " not in logs[1]
     _assert_same_files(sweep_reference, out, SWEEP_FILES)
     spec = json.loads((out / "mcpo" / "config.json").read_text())
-    assert spec["devices"] == 2 and spec["grid"] == {"unsafe_reward": [0.0, -500.0]}
+    assert "devices" not in spec and spec["grid"] == {"unsafe_reward": [0.0, -500.0]}
     # the comparison can fail: the 4 rows (2 rewards x 2 seeds) are not copies of each other ... except that
     # MCPO's parameters do not depend on the unsafe reward, so compare the seeds of one reward
     with np.load(out / "mcpo" / "params.npz") as z:

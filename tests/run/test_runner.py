@@ -1,13 +1,13 @@
 """``mcpo_jax.runner.run``, the one runner of seed runs and grids, and the device helpers it shards with.
 
-* A grid (3 unsafe rewards x 2 deltas, 1 seed) sharded over 4 forced host devices (6 rows padded to 8)
-  equals the run on one device and separate ``make_train`` runs of every point, and nothing crosses devices.
+* A grid (3 unsafe rewards x 2 deltas, 1 seed) over 4 forced host devices (6 rows padded to 8) equals the run
+  on one device and separate ``make_train`` runs of every point, bit for bit.
 * MCPO is flat in the unsafe reward to the bit; CPO is not.
 * Common random numbers: a seed run equals the grid run's row of the same point bit for bit.
 * Resume: after a partial run it is bit-identical to an uninterrupted run; a finished run is not trained
   again; ``timing["env_steps"]`` counts only the iterations run in that call.
 * Run folders: the files, an old-format folder refused naming the format, a folder of another run refused
-  naming the differing fields, another device count refused.
+  naming the differing fields, a finished run on another device count not trained again.
 * ``mcpo sweep``'s files and figures; bad grids, counts and devices rejected before anything compiles.
 
 Several devices on a CPU need ``--xla_force_host_platform_device_count`` before JAX starts, so the 4-device
@@ -49,7 +49,7 @@ CHUNK = 1
 STEPS_PER_ITERATION = ROWS * TINY["num_envs"] * TINY["num_steps"]
 
 CHILD = r"""
-import json, re, sys
+import json, sys
 import jax, numpy as np
 import envs_jax
 from mcpo_jax import devices, runner
@@ -57,38 +57,13 @@ from mcpo_jax.config import Config
 from mcpo_jax.update import make_train
 
 spec = json.loads(sys.argv[1])
-texts = []
-real_jit_per_device = devices.jit_per_device
-
-
-class Recorded:
-    # jit_per_device's result, recording the optimised HLO of every program the runner compiles.
-    def __init__(self, jitted):
-        self.jitted = jitted
-
-    def lower(self, *args):
-        lowered = self.jitted.lower(*args)
-
-        class Compiling:
-            def compile(self, options=None):
-                exe = lowered.compile(options)
-                texts.append(exe.as_text())
-                return exe
-
-        return Compiling()
-
-
-devices.jit_per_device = lambda fn, sharding: Recorded(real_jit_per_device(fn, sharding))
-
 cfg = Config(algo="cpo", **spec["tiny"])
 kw = dict(grid=spec["grid"], seeds=spec["seeds"], eval_episodes=spec["eval"], chunk=spec["chunk"], progress=False)
 res = {"sharded": runner.run(cfg, spec["env"], spec["overrides"], devices=4, out=spec["out"], **kw)}
-text, programs = "".join(texts), len(texts)
-# Started again on the same devices: finished, nothing is trained again.
-res["again"] = runner.run(cfg, spec["env"], spec["overrides"], devices=4, out=spec["out"], **kw)
+# Started again on other devices: finished, nothing is trained again.
+res["again"] = runner.run(cfg, spec["env"], spec["overrides"], devices=2, out=spec["out"], **kw)
 res["single"] = runner.run(cfg, spec["env"], spec["overrides"], devices=[jax.devices()[0]], **kw)
-out = {"collectives": len(re.findall(r"all-gather|all-reduce|collective-permute|all-to-all|reduce-scatter", text)),
-       "programs": programs, "padded": devices.padded_rows(6, devices.row_sharding(jax.devices()[:4]))}
+out = {"padded": devices.layout(jax.devices()[:4], 6).padded}
 for name, r in res.items():
     for key in ("num_devices", "rows"):
         out[f"{name}/{key}"] = r[key]
@@ -475,12 +450,25 @@ def test_device_helpers_validate_and_lay_out_rows():
     assert devices_lib.select_devices([available[0]], 5) == (available[0],)
     with pytest.raises(ValueError, match="distinct"):
         devices_lib.select_devices([available[0], available[0]], 5)
-    sharding = devices_lib.row_sharding(available[:1])
-    assert devices_lib.padded_rows(6, sharding) == 6
+    lay = devices_lib.layout(available[:1], 3, vmap_rows=2)  # 3 rows in one block of 4 (vmapped pairs)
+    assert (lay.per_device, lay.padded, lay.local) == (4, 4, (0,))
+    assert devices_lib.layout(available[:1] * 4, 6).per_device == 2  # arithmetic only: 6 rows over 4 devices
+    assert devices_lib.layout(available[:1] * 4, 6, vmap_rows=3).padded == 12
+    with pytest.raises(ValueError, match="vmap_rows must be an integer >= 1"):
+        devices_lib.layout(available[:1], 3, vmap_rows=0)
     x = np.arange(6.0).reshape(3, 2)
-    global_x = devices_lib.shard_rows(x, sharding, padded=5)  # padded with copies of the last row
-    assert global_x.shape == (5, 2) and np.array_equal(np.asarray(global_x)[3:], np.stack([x[-1], x[-1]]))
-    assert np.array_equal(devices_lib.to_host({"x": global_x}, 3)["x"], x)
+    (part,) = devices_lib.put(lay, {"x": x})  # padded with copies of the last row
+    assert part["x"].shape == (4, 2) and np.array_equal(np.asarray(part["x"])[3], x[-1])
+    assert np.array_equal(devices_lib.to_host(lay, [part])["x"], x)
+    # one row at a time, or vmapped blocks of rows: each row gets fn of its own arguments
+    fn = lambda a, b: {"y": a * b[0] + jax.numpy.sum(a)}
+    b = np.asarray([[2.0], [3.0], [4.0], [5.0]])
+    for width in (1, 2, 4):
+        y = jax.jit(devices_lib.map_rows(fn, width))(np.asarray(part["x"]), b)["y"]
+        assert np.allclose(y, [fn(r, s)["y"] for r, s in zip(np.asarray(part["x"]), b, strict=True)]), width
+    run_rows = devices_lib.compile_rows(lay, fn, [part["x"]], [b])
+    assert np.allclose(devices_lib.to_host(lay, run_rows([part["x"]], [b]))["y"], [r * s[0] + r.sum()
+                                                                                for r, s in zip(x, b, strict=False)])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -518,45 +506,29 @@ def test_sharded_equals_single_device_and_separate_runs(child):
     assert int(child["sharded/num_devices"]) == 4 and int(child["padded"]) == 8
     assert int(child["single/num_devices"]) == 1
     assert int(child["sharded/rows"]) == int(child["single/rows"]) == ROWS  # the padding copies are dropped
-    assert int(child["programs"]) == 3  # init, one chunk length, evaluation
-    assert int(child["collectives"]) == 0  # the rows are independent: nothing crosses devices
     sharded, single = _child_run(child, "sharded"), _child_run(child, "single")
-    tol = dict(rtol=1e-4, atol=1e-4)
     for name in METRICS:
         assert sharded["metrics"][name].shape == (3, 2, SEEDS, TINY["num_iterations"])
-        np.testing.assert_allclose(sharded["metrics"][name], single["metrics"][name], err_msg=name, **tol)
-    for part in ("task", "eval"):
-        for f in EVAL_FIELDS:
-            np.testing.assert_allclose(sharded[part][f], single[part][f], **tol)
-    for a, b in zip(sharded["params"], single["params"], strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
-    # Each row equals a separate run of its point (so the grid order and the padding are right) ...
+    assert _results_equal(sharded, single)
+    # Each row equals a separate make_train run of its point (so the grid order and the padding are right) ...
     for i in range(3):
         for j in range(2):
             for s in range(SEEDS):
                 for name in METRICS:
-                    np.testing.assert_allclose(sharded["metrics"][name][i, j, s],
-                                               child[f"separate/{i}/{j}/{s}/metrics/{name}"],
-                                               err_msg=f"{i} {j} {name}", **tol)
+                    assert np.array_equal(sharded["metrics"][name][i, j, s],
+                                          child[f"separate/{i}/{j}/{s}/metrics/{name}"], equal_nan=True), (i, j, name)
                 for k, leaf in enumerate(sharded["params"]):
-                    np.testing.assert_allclose(leaf[i, j, s], child[f"separate/{i}/{j}/{s}/params/{k}"],
-                                               rtol=1e-4, atol=1e-5)
+                    assert np.array_equal(leaf[i, j, s], child[f"separate/{i}/{j}/{s}/params/{k}"]), (i, j, k)
     # ... and the points really differ (the comparison above is not between copies of one run).
     ret = sharded["metrics"]["return"]
     assert not np.allclose(ret[0], ret[2])
 
 
-def test_resume_on_the_same_device_count_and_refused_on_another(child, monkeypatch):
-    """Started again on the same 4 devices, a finished run trains nothing (``env_steps`` 0) and returns the same
-    result; on another device count it is refused."""
+def test_a_finished_run_started_again_on_another_device_count_trains_nothing(child):
+    """Started again on 2 of the 4 devices, a finished run trains nothing (``env_steps`` 0) and returns the same
+    result: the device count is not part of a run's identity."""
     sharded, again = _child_run(child, "sharded"), _child_run(child, "again")
     assert _results_equal(again, sharded)
     assert int(child["sharded/timing/env_steps"]) == 3 * STEPS_PER_ITERATION
     assert int(child["again/timing/resumed_from"]) == 3 and int(child["again/timing/env_steps"]) == 0
-    folder = child["folder"]
-    assert json.loads((folder / "config.json").read_text())["devices"] == 4
-    # The same run on this process's one device: another batch per device, another run.
-    monkeypatch.setattr(jax, "jit", _no_compile)
-    with pytest.raises(ValueError, match=r"belongs to a different run \(devices differ\)"):
-        run(Config(algo="cpo", **TINY), ENV, OVERRIDES, grid=GRID, seeds=SEEDS, eval_episodes=EVAL, chunk=CHUNK,
-            out=folder, progress=False)
+    assert "devices" not in json.loads((child["folder"] / "config.json").read_text())

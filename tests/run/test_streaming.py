@@ -1,9 +1,10 @@
 """What a user sees while a run goes: Ctrl-C, metrics.csv after every chunk, the progress display, one writer
 per run folder, and the TensorBoard / W&B logs.
 
-* SIGINT after the second chunk: exit code 130, no traceback, one line after the progress display,
+* SIGINT after the second chunk (exit code 130), and SIGTERM, which lets the chunk under way finish and save
+  (exit code 143): no traceback, one line after the progress display naming the saved checkpoint,
   ``metrics.csv`` with exactly the finished iterations, ``load_run`` of the unfinished folder, and a rerun that
-  resumes to the same bits as an uninterrupted run.
+  resumes to the same bits as an uninterrupted run. A run started with SIGINT ignored installs no handler for it.
 * Two runs started at once on one folder: one is refused naming the other's pid, the other ends bit-identical
   to a lone run.
 * ``--log tensorboard`` event files and a ``--log wandb`` offline run, read back with readers written here
@@ -77,9 +78,11 @@ def _assert_same_outputs(a: Path, b: Path) -> None:
     assert (a / "metrics.csv").read_text() == (b / "metrics.csv").read_text()
 
 
-def test_ctrl_c_after_the_second_chunk_is_one_line_and_the_rerun_resumes_to_the_same_bits(
-        reference: Path, sub_env: dict[str, str], tmp_path: Path) -> None:
-    for attempt in range(3):  # SIGINT must land between the second chunk and the end of the run
+def _signal_after_the_second_chunk(sub_env: dict[str, str], tmp_path: Path, signum: int,
+                                   code: int) -> tuple[Path, str, str]:
+    """Start a run, send ``signum`` once its metrics.csv holds two chunks; returns its folder and output once it
+    ended with ``code`` (three tries: the signal must land between the second chunk and the end of the run)."""
+    for attempt in range(3):
         out = tmp_path / f"run{attempt}"
         # bytes, not text: text mode would turn the progress display's \r into newlines
         proc = subprocess.Popen(_command(out), env=sub_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
@@ -91,25 +94,32 @@ def test_ctrl_c_after_the_second_chunk_is_one_line_and_the_rerun_resumes_to_the_
             except FileNotFoundError:
                 pass
             time.sleep(0.001)
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(signum)
         stdout, stderr = (b.decode() for b in proc.communicate(timeout=120))
-        if proc.returncode == 130:
+        if proc.returncode == code:
             break
-    assert proc.returncode == 130, (proc.returncode, stderr[-3000:])
+    assert proc.returncode == code, (proc.returncode, stderr[-3000:])
     assert "Traceback" not in stderr and "RuntimeWarning" not in stderr, stderr[-3000:]
     assert stdout == ""
-    # stderr is the progress display (one line, redrawn with \r) and one message line
-    lines = stderr.rstrip("\n").split("\n")
+    return out, stdout, stderr
+
+
+def _assert_stopped_and_resumed(reference: Path, sub_env: dict[str, str], out: Path, stderr: str,
+                                first_words: str) -> None:
+    """One line after the progress display names where the run stopped and the checkpoint it saved; the
+    checkpoint and metrics.csv hold exactly the finished iterations; the rerun resumes to the same bits."""
+    lines = stderr.rstrip("\n").split("\n")  # the progress display (one line, redrawn with \r) and the message
     assert len(lines) == 2, stderr[-3000:]
     bar, message = lines
-    found = re.fullmatch(rf"interrupted at (\d+)/{ITERATIONS} iterations; run the same command to resume", message)
-    assert found, message
+    found = re.fullmatch(rf"{first_words} at (\d+)/{ITERATIONS} iterations; checkpoint of iteration (\d+) saved "
+                         rf"in {re.escape(str(out / 'checkpoint.npz'))}; run the same command to resume", message)
+    assert found and found.group(1) == found.group(2), message
     done = int(found.group(1))
     assert 2 <= done < ITERATIONS
     frames = [f for f in bar.split("\r") if f]
     assert all(f.startswith("mcpo LakeWorld [") for f in frames), frames[:3]
-    assert re.search(r"ETA \d\d:\d\d, [\d,]+ env steps/s, (return -?\d+\.\d\d, unsafe_prob \d\.\d{3}|no episode ended)",
-                     frames[-1]), frames[-1]
+    assert re.search(r"ETA \d\d:\d\d, [\d,]+ env steps/s, (return -?\d+\.\d\d, unsafe_prob \d\.\d{3}|no episode "
+                     r"ended)", frames[-1]), frames[-1]
     assert re.search(rf"\] {done}/{ITERATIONS} ", frames[-1]) and "env steps/s" in frames[-1], frames[-1]
     # metrics.csv and the checkpoint hold exactly the finished iterations, equal to the reference's
     assert _csv_iterations(out) == list(range(done))
@@ -132,10 +142,51 @@ def test_ctrl_c_after_the_second_chunk_is_one_line_and_the_rerun_resumes_to_the_
     assert f"resumed at {done}" in resumed.stdout
     _assert_same_outputs(reference, out)
 
+
+def test_ctrl_c_after_the_second_chunk_is_one_line_and_the_rerun_resumes_to_the_same_bits(
+        reference: Path, sub_env: dict[str, str], tmp_path: Path) -> None:
+    out, _, stderr = _signal_after_the_second_chunk(sub_env, tmp_path, signal.SIGINT, 130)
+    _assert_stopped_and_resumed(reference, sub_env, out, stderr, "interrupted")
     again = _run(sub_env, out)  # a finished run: says so and prints its summary
     complete = f"{out} is complete ({ITERATIONS} iterations, {SEEDS} seeds); nothing to train"
     assert again.stdout.splitlines()[0] == complete
     assert again.stdout.splitlines()[1].startswith("final return ")
+
+
+def test_sigterm_stops_at_the_end_of_the_chunk_with_its_checkpoint_and_exit_code_143(
+        reference: Path, sub_env: dict[str, str], tmp_path: Path) -> None:
+    """What a scheduler's preemption gets: the chunk under way finishes and is saved, then one line and 143."""
+    out, _, stderr = _signal_after_the_second_chunk(sub_env, tmp_path, signal.SIGTERM, 143)
+    _assert_stopped_and_resumed(reference, sub_env, out, stderr, "stopped by SIGTERM")
+
+
+def test_a_run_started_with_sigint_ignored_never_installs_a_sigint_handler(persistent_cache, tmp_path, monkeypatch):
+    """The POSIX convention for background jobs (``cmd &`` in a script): SIGINT inherited as ignored stays
+    ignored for the whole run, checkpoint writes included; SIGTERM's handler is installed for the run and the
+    previous one is back afterwards."""
+    from mcpo_jax import Config, run
+
+    installed = []
+    real_signal = signal.signal
+
+    def recording(signum, handler):
+        installed.append(signum)
+        return real_signal(signum, handler)
+
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    real_signal(signal.SIGINT, signal.SIG_IGN)
+    monkeypatch.setattr(signal, "signal", recording)
+    try:
+        config = Config(num_envs=8, num_steps=20, num_iterations=2, n_heads=4, hidden=(16,))
+        run(config, "LakeWorld", seeds=1, out=tmp_path / "run", chunk=1, progress=False, fast_compile=True)
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+        assert signal.getsignal(signal.SIGTERM) is before[signal.SIGTERM]
+    finally:
+        for s, h in before.items():
+            real_signal(s, h)
+    assert signal.SIGINT not in installed
+    assert installed.count(signal.SIGTERM) == 2  # installed for the run, the previous handler restored
+    assert checkpoint.read_meta(tmp_path / "run" / "checkpoint.npz")["done"] == 2  # two checkpoint writes
 
 
 def test_two_runs_on_one_folder_one_is_refused_naming_the_other(reference: Path, sub_env: dict[str, str],
