@@ -412,7 +412,6 @@ def fit_values(static: Static, hp: HyperParams, state: TrainState, est: Estimate
                ) -> tuple[Any, OutputNorm, Any, Any, Any, dict[str, Array]]:
     """Refresh the value model's output statistics, then fit it (MCPO: the masked head errors of Eq. 16 as
     a weighted MSE) and the cost value model, Adam on the same shuffled minibatches (``value_fit.fit``)."""
-    k_v, _ = jax.random.split(key)
     nets = static.nets
     vparams, norm = refresh_output_norm(state.params["value"], state.value_norm, est.value_targets,
                                         est.value_weights)
@@ -429,7 +428,7 @@ def fit_values(static: Static, hp: HyperParams, state: TrainState, est: Estimate
     models = (Model(vparams, state.value_opt, value_loss, (est.obs, normed, est.value_weights), hp.value_lr),
               Model(state.params["cost_value"], state.cost_opt, cost_loss, (est.obs, est.cost_targets),
                     hp.cost_value_lr))
-    (vparams, vopt, vloss), (cparams, copt, closs) = fit(models, k_v, static.opt, static.config.value_epochs,
+    (vparams, vopt, vloss), (cparams, copt, closs) = fit(models, key, static.opt, static.config.value_epochs,
                                                          static.config.value_minibatches)
     return vparams, norm, vopt, cparams, copt, {"value_loss": vloss, "cost_value_loss": closs}
 

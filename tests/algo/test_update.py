@@ -322,7 +322,6 @@ def _ref_fit_values(static, hp, state, est, key):
     """Output statistics refreshed, then Adam on the minibatches of ``jax.random.permutation`` (one per
     epoch, the same for both models), rows by plain indexing, steps written out, non-finite ones skipped."""
     config, nets = static.config, static.nets
-    k_v, _ = jax.random.split(key)
     vparams, norm = refresh_output_norm(state.params["value"], state.value_norm, est.value_targets,
                                         est.value_weights)
     normed = jnp.where(est.value_weights > 0, (est.value_targets - norm.mu) / norm.sigma, 0.0)
@@ -340,7 +339,7 @@ def _ref_fit_values(static, hp, state, est, key):
     size = est.obs.shape[0]
     mb = size // config.value_minibatches
     first_epoch = [[], []]
-    for e, k in enumerate(jax.random.split(k_v, config.value_epochs)):
+    for e, k in enumerate(jax.random.split(key, config.value_epochs)):
         perm = jax.random.permutation(k, size)
         for j in range(config.value_minibatches):
             idx = perm[j * mb:(j + 1) * mb]
