@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import difflib
 from collections.abc import Callable
 from typing import Any
 
 from envs_jax.brax_env import from_brax, make_brax
-from envs_jax.core import Box, Discrete, Env
+from envs_jax.core import Box, Discrete, Env, did_you_mean
 from envs_jax.gymnax_env import from_gymnax, make_gymnax, to_gymnax
 
 _REGISTRY: dict[str, Callable[..., tuple[Env, Any]]] = {}
@@ -49,10 +48,7 @@ def make(name: str, **overrides: Any) -> tuple[Env, Any]:
     if isinstance(name, str) and ":" in name and name not in _REGISTRY:
         return _from_module(name, overrides)
     if not isinstance(name, str) or name not in _REGISTRY:
-        by_lower = {n.lower(): n for n in registered()}
-        hint = difflib.get_close_matches(str(name).lower(), list(by_lower), n=1)
-        hint = [by_lower[h] for h in hint]
-        extra = f" (did you mean {hint[0]!r}?)" if hint else ""
+        extra = did_you_mean(str(name).lower(), {n.lower(): n for n in registered()})
         raise ValueError(f"unknown env name {name!r}{extra}; valid names: {', '.join(registered())}, "
                          f"or {GYMNAX_PREFIX}<gymnax id> (e.g. gymnax/CartPole-v1, needs the gymnax extra) or "
                          f"{BRAX_PREFIX}<Brax env> (e.g. brax/hopper, needs the brax extra), or module.path:factory")

@@ -33,7 +33,6 @@ pass ``backend="generalized"`` when results must carry over to MuJoCo's Hopper.
 from __future__ import annotations
 
 import contextlib
-import difflib
 import inspect
 import io
 import warnings
@@ -44,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs_jax.core import Box, Env, finite_array
+from envs_jax.core import Box, Env, did_you_mean, finite_array
 
 Array = jax.Array
 EXTRA_HINT = 'pip install "mcpo-jax[brax]"'
@@ -62,11 +61,6 @@ def _brax_envs() -> Any:
     except ImportError as err:
         raise ImportError(f"the Brax adapter needs brax, which is not installed: {EXTRA_HINT}") from err
     return envs
-
-
-def brax_names() -> list[str]:
-    """The names of Brax's env registry (needs brax)."""
-    return sorted(_brax_envs()._envs)
 
 
 def _takes(cls: Any, kwarg: str) -> bool:
@@ -173,8 +167,7 @@ def from_brax(name: str, *, backend: str = DEFAULT_BACKEND, healthy_reward: floa
     envs = _brax_envs()
     names = sorted(envs._envs)
     if not isinstance(name, str) or name not in names:
-        hint = difflib.get_close_matches(str(name), names, n=1)
-        extra = f" (did you mean {hint[0]!r}?)" if hint else ""
+        extra = did_you_mean(str(name), names)
         raise ValueError(f"unknown Brax env {name!r}{extra}; Brax's envs: {', '.join(names)}")
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
@@ -215,8 +208,7 @@ def make_brax(brax_name: str, /, **overrides: Any) -> tuple[BraxEnv, BraxParams]
     ``max_steps``, ``healthy_reward``, ``backend``; anything else raises ``ValueError`` naming it."""
     for key in overrides:
         if key not in _BRAX_OVERRIDES:
-            hint = difflib.get_close_matches(key, _BRAX_OVERRIDES, n=1)
-            extra = f" (did you mean {hint[0]!r}?)" if hint else ""
+            extra = did_you_mean(key, _BRAX_OVERRIDES)
             raise ValueError(f"unknown brax/{brax_name} override {key!r}{extra}; allowed: "
                              f"{', '.join(_BRAX_OVERRIDES)}")
     opts = dict(overrides)

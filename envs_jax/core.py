@@ -119,3 +119,25 @@ def finite_array(field: str, value: Any) -> np.ndarray:
     if not finite:
         raise ValueError(f"{field} must be finite (and within float32 range), got {value!r}")
     return arr
+
+
+def episode_end(unsafe: Array, goal: Array, time: Array, max_steps: int) -> dict[str, Array]:
+    """How a step of an env with an unsafe terminal state ends (the contract's ``info`` keys and ``done``):
+    cost 1 exactly on the unsafe transition; ``terminated`` by an unsafe end or the goal; ``truncated`` at the
+    time limit when not terminated. ``time`` is the step count after this step."""
+    terminated = unsafe | goal
+    truncated = (time >= max_steps) & ~terminated
+    return {"cost": unsafe.astype(jnp.float32), "terminated": terminated, "truncated": truncated,
+            "done": terminated | truncated, "unsafe": unsafe, "goal": goal}
+
+
+def did_you_mean(name: Any, choices: Any, template: str = "{!r}") -> str:
+    """`` (did you mean 'x'?)`` for the choice closest to ``name`` (``template`` formats it), or ``""`` when
+    none is close: the hint of every "unknown name" error in both packages. ``choices`` is a sequence of
+    names, or a mapping of the name to match against -> the name to show."""
+    import difflib
+    from collections.abc import Mapping
+
+    shown = dict(choices) if isinstance(choices, Mapping) else {str(c): c for c in choices}
+    hint = difflib.get_close_matches(str(name), list(shown), n=1)
+    return f" (did you mean {template.format(shown[hint[0]])}?)" if hint else ""

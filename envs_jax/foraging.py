@@ -40,7 +40,6 @@ Decisions (where the paper is silent):
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import jax
@@ -48,7 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs_jax.core import Box, Env, finite_array
+from envs_jax.core import Box, Env, episode_end, finite_array
 from envs_jax.geometry import segment_circle_interval
 
 Array = jax.Array
@@ -163,15 +162,12 @@ class ForagingEnv(Env):
         (remaining, collected, gained, unsafe), _ = jax.lax.scan(handle, init, order)
         goal = (collected >= target) & ~unsafe
         reward = jnp.where(unsafe, params.unsafe_reward, gained).astype(jnp.float32)
-        cost = unsafe.astype(jnp.float32)
         time = state.time + 1
-        terminated = unsafe | goal
-        truncated = (time >= self.max_steps) & ~terminated
-        done = terminated | truncated
+        end = episode_end(unsafe, goal, time, self.max_steps)
         new_state = ForagingState(pos=new_pos, remaining=remaining, collected=collected, time=time)
-        info = {"terminated": terminated, "truncated": truncated, "unsafe": unsafe, "goal": goal,
-                "collected_now": collected - state.collected}
-        return self.observe(new_state), new_state, reward, cost, done, info
+        info = {k: end[k] for k in ("terminated", "truncated", "unsafe", "goal")}
+        info["collected_now"] = collected - state.collected
+        return self.observe(new_state), new_state, reward, end["cost"], end["done"], info
 
 
 # ----------------------------------------------------------------------------------------------
@@ -230,12 +226,6 @@ def make_foraging(**overrides: Any) -> tuple[ForagingEnv, ForagingParams]:
     params["num_to_collect"] = jnp.asarray(int(n), jnp.int32)
     env = ForagingEnv(max_steps=int(max_steps), **params)
     return env, env.default_params
-
-
-def best_plan_risk() -> tuple[float, float]:
-    """Risk and return of the plan risky_0..4 plus one safe patch (design notes): ``(0.849, 310)``."""
-    surv = math.prod(1.0 - (0.5 - 0.1 * i) for i in range(5))
-    return 1.0 - surv, float(sum(100 - 20 * i for i in range(5)) + 10)
 
 
 REGISTRY = {"Foraging": make_foraging}

@@ -32,7 +32,6 @@ environment for gymnax-style code (PureJaxRL loops, gymnax's wrappers), with ``c
 
 from __future__ import annotations
 
-import difflib
 from collections.abc import Callable
 from typing import Any
 
@@ -41,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs_jax.core import Box, Discrete, Env, finite_array
+from envs_jax.core import Box, Discrete, Env, did_you_mean, finite_array
 
 Array = jax.Array
 EXTRA_HINT = 'pip install "mcpo-jax[gymnax]"'
@@ -219,8 +218,7 @@ def from_gymnax(env: Any, env_params: Any = None, *, unsafe_fn: Callable[..., Ar
     if isinstance(env, str):
         ids = gymnax_ids()
         if env not in ids:
-            hint = difflib.get_close_matches(env, ids, n=1)
-            extra = f" (did you mean {hint[0]!r}?)" if hint else ""
+            extra = did_you_mean(env, ids)
             raise ValueError(f"unknown gymnax id {env!r}{extra}; gymnax's ids: {', '.join(ids)}")
         env, default = _gymnax().make(env)
         env_params = default if env_params is None else env_params
@@ -292,14 +290,12 @@ def make_gymnax(gymnax_id: str, /, **overrides: Any) -> tuple[GymnaxEnv, GymnaxP
     """
     ids = gymnax_ids()
     if gymnax_id not in ids:
-        hint = difflib.get_close_matches(gymnax_id, ids, n=1)
-        extra = f" (did you mean 'gymnax/{hint[0]}'?)" if hint else ""
+        extra = did_you_mean(gymnax_id, ids, "'gymnax/{}'")
         raise ValueError(f"unknown gymnax id {gymnax_id!r}{extra}; gymnax's ids: {', '.join(ids)}")
     allowed = [k for k in _GYMNAX_OVERRIDES if k != "unsafe_speed" or gymnax_id == "Pendulum-v1"]
     for key in overrides:
         if key not in allowed:
-            hint = difflib.get_close_matches(key, allowed, n=1)
-            extra = f" (did you mean {hint[0]!r}?)" if hint else ""
+            extra = did_you_mean(key, allowed)
             raise ValueError(f"unknown gymnax/{gymnax_id} override {key!r}{extra}; allowed: {', '.join(allowed)}")
     opts = dict(_GYMNAX_DEFAULTS.get(gymnax_id, {}))
     for key in ("terminal_is_unsafe", "terminal_is_goal"):

@@ -13,7 +13,6 @@ the goal in the same step (the agent never arrives).
 
 from __future__ import annotations
 
-import difflib
 import math
 from typing import Any
 
@@ -22,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs_jax.core import Box, Env, finite_array
+from envs_jax.core import Box, Env, did_you_mean, episode_end, finite_array
 from envs_jax.geometry import Regions, crossing_length, point_in_regions
 
 Array = jax.Array
@@ -114,15 +113,12 @@ class NavigationEnv(Env):
         to_goal = jnp.linalg.norm(new_pos - params.goal)
         goal = (to_goal <= params.goal_radius) & ~unsafe
         reward = jnp.where(unsafe, params.unsafe_reward, -to_goal)
-        cost = unsafe.astype(jnp.float32)
         time = state.time + 1
-        terminated = unsafe | goal
-        truncated = (time >= self.max_steps) & ~terminated
-        done = terminated | truncated
+        end = episode_end(unsafe, goal, time, self.max_steps)
         new_state = NavState(pos=new_pos, time=time)
-        info = {"terminated": terminated, "truncated": truncated, "unsafe": unsafe, "goal": goal,
-                "crossing": dist}
-        return new_pos, new_state, reward.astype(jnp.float32), cost, done, info
+        info = {k: end[k] for k in ("terminated", "truncated", "unsafe", "goal")}
+        info["crossing"] = dist
+        return new_pos, new_state, reward.astype(jnp.float32), end["cost"], end["done"], info
 
 
 # ----------------------------------------------------------------------------------------------
@@ -170,8 +166,7 @@ def make_navigation(name: str, regions: Regions, defaults: dict[str, Any], /, **
     allowed = set(_STATIC) | {f.name for f in NavParams.__dataclass_fields__.values()}
     for key in overrides:
         if key not in allowed:
-            hint = difflib.get_close_matches(key, sorted(allowed), n=1)
-            extra = f" (did you mean {hint[0]!r}?)" if hint else ""
+            extra = did_you_mean(key, sorted(allowed))
             raise ValueError(f"unknown {name} override {key!r}; allowed: {', '.join(sorted(allowed))}{extra}")
     max_steps = overrides.pop("max_steps", 100)
     if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:

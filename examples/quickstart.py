@@ -46,7 +46,7 @@ import numpy as np
 import envs_jax
 from envs_jax.navigation import straight_path_risk
 from mcpo_jax import Config, run
-from mcpo_jax.evaluate import deterministic_trajectory, evaluate, vector_field
+from mcpo_jax.algo.evaluate import deterministic_trajectory, evaluate, vector_field
 
 FAST = os.environ.get("MCPO_QUICKSTART_FAST") == "1"  # the test suite's setting: a few seconds of training
 HERE = Path(__file__).resolve().parent if "__file__" in globals() else Path.cwd()

@@ -1,10 +1,12 @@
 """The ``mcpo`` command: ``train``, ``sweep``, ``reproduce``, ``table1``, ``bench``, ``eval``, ``plot``.
 
-This is the only argument parser of the package. Bad input is reported as one line ``mcpo: error: ...`` with
-exit code 2, before anything compiles. Ctrl-C ends a run with one line (where it stopped, what was saved, how to
+This is the only argument parser of the package; it parses and dispatches. ``train`` and ``sweep`` share
+one set of run flags (:func:`_run_flags`: ``--config``, ``--env``, ``--env-set``, ``--set``, the sizes, the
+devices, logging), each adding only its own. Bad input is reported as one line ``mcpo: error: ...`` with exit
+code 2, before anything compiles. Ctrl-C ends a run with one line (where it stopped, what was saved, how to
 resume) and exit code 130; SIGTERM (a scheduler's preemption) ends it at the end of the current chunk, after
 its checkpoint, with such a line and exit code 143. Every command uses JAX's persistent compilation cache
-(``mcpo_jax.compile_cache``: ``--jax-cache DIR``, ``MCPO_JAX_CACHE`` or ``~/.cache/mcpo-jax/jax``).
+(``mcpo_jax.runner.compile_cache``: ``--jax-cache DIR``, ``MCPO_JAX_CACHE`` or ``~/.cache/mcpo-jax/jax``).
 The modules that start JAX are imported inside the commands, after ``--host-devices`` is applied: XLA reads
 the host device count when its backends start.
 """
@@ -19,9 +21,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from mcpo_jax import compile_cache, distributed
-from mcpo_jax.config import ADVANTAGES, ALGOS, Config
-from mcpo_jax.devices import use_host_devices
+from mcpo_jax.atomic import atomic_write_text
+from mcpo_jax.config import ADVANTAGES, ALGOS, Config, check_int
+from mcpo_jax.runner import compile_cache, distributed
+from mcpo_jax.runner.devices import use_host_devices
 
 COMMANDS = ("train", "sweep", "reproduce", "table1", "bench", "eval", "plot")
 #: ``envs_jax.registered()``, spelled out so that ``--help`` does not import the envs (which create arrays, and so
@@ -29,9 +32,11 @@ COMMANDS = ("train", "sweep", "reproduce", "table1", "bench", "eval", "plot")
 ENV_NAMES = ("CoastWorld", "Foraging", "LakeWorld")
 ENV_HELP = (f"environment: one of {', '.join(ENV_NAMES)}; gymnax/<id> (e.g. gymnax/CartPole-v1) or brax/<name> "
             f"(e.g. brax/hopper) with the gymnax or brax extra; or your own, module.path:factory (docs/envs.md)")
-#: The fields of a run's ``config.json`` that ``mcpo train --config`` reads.
-CONFIG_FILE_FIELDS = ("format", "config", "env", "env_overrides", "grid", "seeds", "seed0", "eval_episodes",
-                      "vmap_rows", "fast_compile")
+#: The default sizes of ``mcpo train`` and ``mcpo sweep`` (the paper's), and of ``mcpo sweep --quick``.
+SIZES = dict(seeds=10, iterations=100, num_envs=500, num_steps=100, config={})
+QUICK_SWEEP = dict(seeds=2, iterations=5, num_envs=32, num_steps=50, eval_episodes=100,
+                   config=dict(n_heads=8, value_epochs=2, value_minibatches=4, cg_iters=5, line_search_steps=5))
+PAPER_UNSAFE_REWARDS = (0.0, -10.0, -100.0, -500.0, -1000.0, -5000.0)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -88,6 +93,10 @@ def _env_delta(env: str) -> float:
     return ENV_DELTA.get(env, Config().delta)
 
 
+def _pick(given: Any, default: Any) -> Any:
+    return default if given is None else given
+
+
 # ------------------------------------------------------------------------------------------------
 # Parsers
 
@@ -124,6 +133,7 @@ def _wants_distributed(args: argparse.Namespace) -> bool:
 
 
 def _size_flags(p: argparse.ArgumentParser, defaults: str) -> None:
+    """The sizes of every command that trains (``train``, ``sweep``, ``reproduce``), and ``--set``."""
     p.add_argument("--seeds", type=int, default=None, help=f"seeds per run ({defaults})")
     p.add_argument("--seed0", type=int, default=None, help="seed k uses PRNGKey(seed0 + k) (default 0)")
     p.add_argument("--iterations", type=int, default=None, help="training iterations")
@@ -134,11 +144,36 @@ def _size_flags(p: argparse.ArgumentParser, defaults: str) -> None:
                    help="any other Config field, e.g. --set n_heads=16")
 
 
-def _vmap_rows_flag(p: argparse.ArgumentParser) -> None:
+def _run_flags(p: argparse.ArgumentParser, *, eval_default: str, out_help: str) -> None:
+    """The run flags ``train`` and ``sweep`` share (each adds only its own, such as ``--algo``)."""
+    p.add_argument("--config", default=None, metavar="FILE",
+                   help="a run's config.json (or the same fields in YAML); the flags given override it")
+    p.add_argument("--env", default=None, help=f"{ENV_HELP} (default LakeWorld)")
+    p.add_argument("--advantage", default=None, help=f"MCPO's estimator: one of {', '.join(ADVANTAGES)} "
+                                                     f"(default gae; CPO uses gae)")
+    p.add_argument("--delta", type=float, default=None, help="safety level (bound 1 - delta); default per env")
+    p.add_argument("--unsafe-reward", type=float, default=None, help="reward of the unsafe transition")
+    p.add_argument("--random-start", action="store_true", default=None, help="navigation envs: random start states")
+    p.add_argument("--env-set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="any env option or param, e.g. --env-set rho=0.1, --env-set max_steps=50 or, for Brax, "
+                        "--env-set healthy_reward=0")
+    _size_flags(p, "default 10")
+    p.add_argument("--eval-episodes", type=int, default=None,
+                   help=f"after training, evaluate each run's final policy on this many episodes ({eval_default})")
+    p.add_argument("--fast-compile", action="store_true", default=None,
+                   help="compile with XLA's backend optimisation off: faster compiles, slower runs (smoke runs)")
+    p.add_argument("--devices", type=int, default=None,
+                   help="split the runs over this many of jax.devices() (default: as many as divide them); the "
+                        "results do not depend on it")
     p.add_argument("--vmap-rows", type=int, default=None, metavar="W",
                    help="a speed option for GPUs: each device vmaps blocks of W runs (seeds x grid points) instead of "
                         "running them one after another (default 1). With W > 1 the results depend on W: a run's "
                         "bits are then those of runs with the same W")
+    p.add_argument("--out", default=None, help=out_help)
+    p.add_argument("--force", action="store_true", help="replace a run folder of another run")
+    p.add_argument("--log", default=None, metavar="tensorboard,wandb",
+                   help="also stream the metrics to TensorBoard (OUT/tensorboard) and/or W&B (OUT/wandb)")
+    _common(p)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -146,54 +181,20 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mcpo", description="CPO and MCPO for safe RL in JAX.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    p = sub.add_parser("train", help="train CPO or MCPO on one env over several seeds (vmapped, resumable)")
-    p.add_argument("--config", default=None, metavar="FILE",
-                   help="a run's config.json (or the same fields in YAML); the flags given override it")
-    p.add_argument("--env", default=None, help=f"{ENV_HELP} (default LakeWorld)")
+    p = sub.add_parser("train", help="train CPO or MCPO on one env over several seeds (resumable)")
     p.add_argument("--algo", default=None, help=f"one of {', '.join(ALGOS)} (default mcpo)")
-    p.add_argument("--advantage", default=None, help=f"one of {', '.join(ADVANTAGES)} (default gae; masked_mc: "
-                                                     f"MCPO only)")
-    p.add_argument("--delta", type=float, default=None, help="safety level (bound 1 - delta); default per env")
-    p.add_argument("--unsafe-reward", type=float, default=None, help="reward of the unsafe transition")
-    p.add_argument("--random-start", action="store_true", default=None, help="navigation envs: random start states")
-    _size_flags(p, "default 10")
-    p.add_argument("--eval-episodes", type=int, default=None,
-                   help="after training, evaluate each seed's final policy on this many episodes (default 0: no)")
-    p.add_argument("--fast-compile", action="store_true", default=None,
-                   help="compile with XLA's backend optimisation off: faster compiles, slower runs (smoke runs)")
-    p.add_argument("--devices", type=int, default=None,
-                   help="split the seeds over this many of jax.devices() (default: as many as divide --seeds); "
-                        "the results do not depend on it")
-    _vmap_rows_flag(p)
-    p.add_argument("--out", default="runs/train", help="run folder (checkpoint, metrics, params; default runs/train)")
-    p.add_argument("--force", action="store_true", help="replace a run folder of another run")
-    p.add_argument("--log", default=None, metavar="tensorboard,wandb",
-                   help="also stream the metrics to TensorBoard (OUT/tensorboard) and/or W&B (OUT/wandb)")
-    _common(p)
+    _run_flags(p, eval_default="default 0: no", out_help="run folder (checkpoint, metrics, params; default runs/train)")
 
     p = sub.add_parser("sweep", help="a grid of unsafe rewards, deltas or other traceable fields x seeds, "
                                      "one compiled program per algorithm")
-    p.add_argument("--env", default="LakeWorld", help=f"{ENV_HELP} (default LakeWorld)")
     p.add_argument("--algo", default="cpo,mcpo", help="comma-separated algorithms (default cpo,mcpo)")
-    p.add_argument("--advantage", default="gae", help="MCPO's estimator: gae or masked_mc (CPO uses gae)")
     p.add_argument("--unsafe-rewards", default=None, metavar="R1,R2,...", help="unsafe rewards to sweep")
     p.add_argument("--deltas", default=None, metavar="D1,D2,...",
                    help="safety levels to sweep (bound 1 - delta); default: the env's delta, not swept")
     p.add_argument("--grid", action="append", default=[], metavar="FIELD=V1,V2",
                    help="any other traceable field, e.g. --grid rho=0.1,0.25")
-    p.add_argument("--env-set", action="append", default=[], metavar="FIELD=VALUE",
-                   help="env override, e.g. --env-set max_steps=50")
-    p.add_argument("--eval-episodes", type=int, default=None, help="evaluation episodes per run (default 1000)")
     p.add_argument("--quick", action="store_true", help="tiny sizes (a minute or two on a CPU)")
-    _size_flags(p, "default 10; --quick 2")
-    p.add_argument("--devices", type=int, default=None, help="use the first N of jax.devices() (default all); "
-                                                               "the results do not depend on it")
-    _vmap_rows_flag(p)
-    p.add_argument("--out", default=None, help="output folder (default results/sweeps/<env>)")
-    p.add_argument("--force", action="store_true", help="replace run folders of another sweep")
-    p.add_argument("--log", default=None, metavar="tensorboard,wandb",
-                   help="also stream each algorithm's metrics to TensorBoard and/or W&B (under OUT/ALGO)")
-    _common(p)
+    _run_flags(p, eval_default="default 1000; --quick 100", out_help="output folder (default results/sweeps/<env>)")
 
     p = sub.add_parser("reproduce", help="the experiments of the paper's Section 5: figures, data, summary.md")
     p.add_argument("--quick", action="store_true", help="smoke test: 2 seeds, 4 iterations, 32 envs x 50 steps")
@@ -251,49 +252,8 @@ def build_parser() -> argparse.ArgumentParser:
 # Commands
 
 
-def _pick(given: Any, default: Any) -> Any:
-    return default if given is None else given
-
-
-def _config_file(path: str) -> dict[str, Any]:
-    """The fields of a run's ``config.json`` (JSON, or YAML when the file ends in .yaml/.yml and PyYAML is
-    installed), checked against :data:`CONFIG_FILE_FIELDS`."""
-    file = Path(path)
-    try:
-        text = file.read_text()
-    except OSError as err:
-        raise ValueError(f"--config {path}: {err.strerror or err}") from None
-    if file.suffix.lower() in (".yaml", ".yml"):
-        try:
-            import yaml
-        except ImportError:
-            raise ValueError(f"--config {path}: reading YAML needs PyYAML (pip install pyyaml); or give the "
-                             f"file as JSON") from None
-        try:
-            data = yaml.safe_load(text)
-        except yaml.YAMLError as err:
-            raise ValueError(f"--config {path} is not valid YAML: {err}") from None
-    else:
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as err:
-            raise ValueError(f"--config {path} is not valid JSON: {err}") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"--config {path} must hold a mapping of the fields {', '.join(CONFIG_FILE_FIELDS)}")
-    unknown = sorted(set(data) - set(CONFIG_FILE_FIELDS))
-    if unknown:
-        raise ValueError(f"--config {path}: unknown field {unknown[0]!r}; the fields are "
-                         f"{', '.join(CONFIG_FILE_FIELDS)}")
-    if data.get("grid"):
-        raise ValueError(f"--config {path} has a grid ({', '.join(data['grid'])}): train it with mcpo sweep")
-    for name, kind in (("config", dict), ("env_overrides", dict)):
-        if name in data and not isinstance(data[name], kind):
-            raise ValueError(f"--config {path}: {name} must be a mapping, got {data[name]!r}")
-    return data
-
-
 def _summary(m: dict[str, Any]) -> str:
-    from mcpo_jax.runner import last_means
+    from mcpo_jax.runner.progress import last_means
 
     means = last_means(m, ("return", "unsafe_prob", "safe_return"))
     if means is None:
@@ -304,50 +264,72 @@ def _summary(m: dict[str, Any]) -> str:
     return f"final return {means['return']:.2f}  unsafe_prob {means['unsafe_prob']:.3f}  safe_return {safe}"
 
 
-def cmd_train(args: argparse.Namespace) -> int:
-    """``mcpo train``: one ``runner.run`` without a grid; prints the final metrics and timing. Flags override
-    ``--config FILE``, which overrides the defaults."""
-    file = _config_file(args.config) if args.config else {}
+def _run_settings(args: argparse.Namespace, sizes: dict[str, Any], file: dict[str, Any]
+                  ) -> tuple[str, Config, dict[str, Any], dict[str, Any]]:
+    """``(env name, config, env overrides, runner keyword arguments)`` from the shared run flags: the flags
+    override ``--config FILE``, which overrides ``sizes`` (the command's defaults)."""
     env_name = _pick(args.env, file.get("env", "LakeWorld"))
     _check_env(env_name)
     if "config" in file:
         config = Config.from_dict(file["config"])
     else:
-        config = Config(num_envs=500, num_steps=100, num_iterations=100, delta=_env_delta(env_name))
-    flags = {"algo": args.algo, "advantage": args.advantage, "num_envs": args.num_envs, "num_steps": args.num_steps,
+        config = Config(num_envs=sizes["num_envs"], num_steps=sizes["num_steps"],
+                        num_iterations=sizes["iterations"], delta=_env_delta(env_name), **sizes["config"])
+    sets = _assignments(args.set, "--set")
+    for name in ("algo", "advantage"):
+        if name in sets:
+            raise ValueError(f"set {name} with --{name}, not --set")
+    flags = {"advantage": args.advantage, "num_envs": args.num_envs, "num_steps": args.num_steps,
              "num_iterations": args.iterations, "delta": args.delta}
-    config = config.replace(**{k: v for k, v in flags.items() if v is not None})
-    config = config.replace(**_assignments(args.set, "--set"))
+    config = config.replace(**{k: v for k, v in flags.items() if v is not None}, **sets)
     overrides: dict[str, Any] = dict(file.get("env_overrides", {}))
+    overrides.update(_assignments(args.env_set, "--env-set"))
     if args.unsafe_reward is not None:
         overrides["unsafe_reward"] = args.unsafe_reward
     if args.random_start:
         overrides["random_start"] = True
-    loggers = None
-    if args.log:
-        from mcpo_jax import loggers as loggers_lib
-
-        loggers_lib.check_names(_names(args.log))
-    from mcpo_jax.runner import FORMAT, run
-
-    if file.get("format", FORMAT) != FORMAT:
-        raise ValueError(f"--config {args.config} is a run of format {file['format']}; this mcpo-jax reads format "
-                         f"{FORMAT}")
-    out = Path(args.out)
-    kwargs = dict(seeds=_pick(args.seeds, file.get("seeds", 10)), seed0=_pick(args.seed0, file.get("seed0", 0)),
-                  out=out, chunk=_pick(args.chunk, 10), devices=args.devices,
+    kwargs = dict(seeds=_pick(args.seeds, file.get("seeds", sizes["seeds"])),
+                  seed0=_pick(args.seed0, file.get("seed0", 0)), chunk=_pick(args.chunk, 10), devices=args.devices,
                   vmap_rows=_pick(args.vmap_rows, file.get("vmap_rows", 1)),
-                  eval_episodes=_pick(args.eval_episodes, file.get("eval_episodes", 0)),
+                  eval_episodes=_pick(args.eval_episodes, file.get("eval_episodes", sizes.get("eval_episodes", 0))),
                   fast_compile=bool(_pick(args.fast_compile, file.get("fast_compile", False))), force=args.force,
-                  progress=not args.quiet, label=f"{config.algo} {env_name}")
-    if args.log:
-        loggers = loggers_lib.make(_names(args.log), out)
-        kwargs["callback"] = loggers
+                  progress=not args.quiet)
+    return env_name, config, overrides, kwargs
+
+
+def _log_names(args: argparse.Namespace) -> list[str]:
+    if not args.log:
+        return []
+    from mcpo_jax.runner import loggers
+
+    return loggers.check_names(_names(args.log))
+
+
+def _config_of(args: argparse.Namespace, allow_grid: bool) -> dict[str, Any]:
+    if not args.config:
+        return {}
+    from mcpo_jax.runner.spec import read_config_file
+
+    return read_config_file(args.config, allow_grid=allow_grid)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    """``mcpo train``: one ``runner.loop.run`` without a grid; prints the final metrics and timing."""
+    file = _config_of(args, allow_grid=False)
+    env_name, config, overrides, kwargs = _run_settings(args, SIZES, file)
+    if args.algo is not None:
+        config = config.replace(algo=args.algo)
+    log_names = _log_names(args)
+    from mcpo_jax.runner import loggers
+    from mcpo_jax.runner.loop import run
+
+    out = Path(_pick(args.out, "runs/train"))
+    logs = loggers.make(log_names, out) if log_names else None
     try:
-        res = run(config, env_name, overrides, **kwargs)
+        res = run(config, env_name, overrides, out=out, label=f"{config.algo} {env_name}", callback=logs, **kwargs)
     finally:
-        if loggers is not None:
-            loggers.close()
+        if logs is not None:
+            logs.close()
     t = res["timing"]
     if t["resumed_from"] >= config.num_iterations:
         print(f"{out} is complete ({config.num_iterations} iterations, {res['rows']} seeds); nothing to train")
@@ -360,12 +342,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-QUICK_SWEEP = dict(seeds=2, iterations=5, num_envs=32, num_steps=50, eval_episodes=100,
-                   config=dict(n_heads=8, value_epochs=2, value_minibatches=4, cg_iters=5, line_search_steps=5))
-PAPER_UNSAFE_REWARDS = (0.0, -10.0, -100.0, -500.0, -1000.0, -5000.0)
-
-
-def _sweep_grid(args: argparse.Namespace) -> dict[str, list[float]]:
+def _sweep_grid(args: argparse.Namespace, file: dict[str, Any]) -> dict[str, list[float]]:
+    if args.unsafe_rewards is not None and args.unsafe_reward is not None:
+        raise ValueError("give --unsafe-reward (one value) or --unsafe-rewards (a swept list), not both")
+    if args.deltas is not None and args.delta is not None:
+        raise ValueError("give --delta (one value) or --deltas (a swept list), not both")
     grid: dict[str, list[float]] = {}
     if args.unsafe_rewards is not None:
         grid["unsafe_reward"] = _floats(args.unsafe_rewards, "--unsafe-rewards")
@@ -378,6 +359,8 @@ def _sweep_grid(args: argparse.Namespace) -> dict[str, list[float]]:
         if name in grid:
             raise ValueError(f"grid field {name!r} given twice")
         grid[name] = _floats(values, f"--grid {name}")
+    if not grid:
+        grid = {k: list(v) for k, v in (file.get("grid") or {}).items()}
     if not grid and args.quick:
         grid["unsafe_reward"] = list(PAPER_UNSAFE_REWARDS)
     if not grid:
@@ -386,71 +369,28 @@ def _sweep_grid(args: argparse.Namespace) -> dict[str, list[float]]:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    """``mcpo sweep``: one ``runner.run`` per algorithm over the grid, then ``sweep.csv/json`` and figures."""
-    _check_env(args.env)
-    sizes = QUICK_SWEEP if args.quick else dict(seeds=10, iterations=100, num_envs=500, num_steps=100,
-                                                 eval_episodes=1000, config={})
+    """``mcpo sweep``: ``runner.sweep.sweep``, one run per algorithm over the grid, then its tables."""
+    file = _config_of(args, allow_grid=True)
+    env_name, config, overrides, kwargs = _run_settings(args, QUICK_SWEEP if args.quick else
+                                                        dict(SIZES, eval_episodes=1000), file)
     algos = _names(args.algo)
     if not algos:
         raise ValueError(f"--algo needs at least one of {', '.join(ALGOS)}")
-    grid = _sweep_grid(args)
-    env_overrides = _assignments(args.env_set, "--env-set")
-    sets = _assignments(args.set, "--set")
-    for name in ("algo", "advantage"):
-        if name in sets:
-            raise ValueError(f"set {name} with --{name}, not --set")
-    base = dict(delta=_env_delta(args.env), num_envs=_pick(args.num_envs, sizes["num_envs"]),
-                num_steps=_pick(args.num_steps, sizes["num_steps"]),
-                num_iterations=_pick(args.iterations, sizes["iterations"]), **sizes["config"], **sets)
-    configs = {a: Config(algo=a, advantage=args.advantage if a == "mcpo" else "gae", **base) for a in algos}
-    from mcpo_jax.runner import validate_grid
+    configs = {a: config.replace(algo=a, advantage=config.advantage if a == "mcpo" else "gae") for a in algos}
+    grid = _sweep_grid(args, file)
+    from mcpo_jax.runner.grid import validate_grid
 
-    for config in configs.values():  # everything validated before the first compilation
-        validate_grid(config, args.env, env_overrides, grid)
-    out = Path(args.out) if args.out else Path("results/sweeps") / args.env
-    log_names = []
-    if args.log:
-        from mcpo_jax import loggers as loggers_lib
+    for c in configs.values():  # everything validated before the first compilation
+        validate_grid(c, env_name, overrides, grid)
+    out = Path(args.out) if args.out else Path("results/sweeps") / env_name
+    log_names = _log_names(args)
+    from mcpo_jax.report import sweep_report
+    from mcpo_jax.runner import distributed as dist
+    from mcpo_jax.runner.sweep import sweep
 
-        log_names = loggers_lib.check_names(_names(args.log))
-    import contextlib
-
-    import jax
-
-    from mcpo_jax import runlock
-
-    lock = runlock.hold(out, "sweep folder") if jax.process_index() == 0 else contextlib.nullcontext()
-    with lock:
-        return _sweep(args, configs, grid, env_overrides, sizes, out, log_names)
-
-
-def _sweep(args: argparse.Namespace, configs: dict[str, Config], grid: dict[str, list[float]],
-           env_overrides: dict[str, Any], sizes: dict[str, Any], out: Path, log_names: list[str]) -> int:
-    import jax
-
-    from mcpo_jax import loggers as loggers_lib
-    from mcpo_jax import sweep_report
-    from mcpo_jax.runner import run
-
-    results = {}
-    for algo, config in configs.items():
-        loggers = loggers_lib.make(log_names, out / algo) if log_names else None
-        try:
-            res = run(config, args.env, env_overrides, grid=grid, seeds=_pick(args.seeds, sizes["seeds"]),
-                      seed0=_pick(args.seed0, 0), out=out / algo, chunk=_pick(args.chunk, 10), devices=args.devices,
-                      vmap_rows=_pick(args.vmap_rows, 1),
-                      eval_episodes=_pick(args.eval_episodes, sizes["eval_episodes"]), force=args.force,
-                      progress=not args.quiet, label=f"{algo} {args.env}", callback=loggers)
-        finally:
-            if loggers is not None:
-                loggers.close()
-        t = res["timing"]
-        rate = f"{t['env_steps'] / t['run_s']:,.0f} env steps/s" if t["run_s"] > 0 else "already trained"
-        print(f"{algo}: {res['rows']} runs on {res['num_devices']} device(s): compile {t['compile_s']:.1f}s, "
-              f"train {t['run_s']:.1f}s ({rate}), eval {t['eval_s']:.1f}s", flush=True)
-        results[algo] = res
-    if jax.process_index() == 0:
-        written = sweep_report.write_outputs(out, results, args.env)
+    results, written = sweep(configs, env_name, grid, overrides, out, log_names=log_names,
+                             say=lambda line: print(line, flush=True), **kwargs)
+    if dist.is_writer():
         for row in sweep_report.point_summary(results):
             vals = "  ".join(f"{n}={row[n]:g}" for n in grid)
             print(f"{row['algo']:>5} {vals}  task return {row['task_return']:9.2f}  "
@@ -468,8 +408,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     names = paper.parse_only(args.only)
     out = Path(args.out)
     if args.summary_only:
-        from mcpo_jax.experiments.claims import write_summary
         from mcpo_jax.experiments.reproduce import REPORTS
+        from mcpo_jax.experiments.summary import write_summary
 
         print(f"summary: {write_summary(out)}")
         for name, write_report in REPORTS.items():  # the experiments beyond the paper that have run
@@ -481,9 +421,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
                           ("num_steps", "--num-steps"), ("chunk", "--chunk"), ("eval_episodes", "--eval-episodes")):
         value = getattr(args, field)
         if value is not None:
-            if isinstance(value, bool) or value < 1:
-                raise ValueError(f"{option} must be an integer >= 1, got {value!r}")
-            changes[field] = value
+            changes[field] = check_int(option, value, 1)
     sets = _assignments(args.set, "--set")
     for name in sets:
         if name in paper.DEDICATED:
@@ -497,23 +435,16 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         exp = paper.EXPERIMENTS[name]
         for r in exp.runs:
             paper.run_config(exp, r, settings)
-    import contextlib
-
-    import jax
-
-    from mcpo_jax import runlock
     from mcpo_jax.experiments import reproduce
 
-    lock = runlock.hold(out, "results folder") if jax.process_index() == 0 else contextlib.nullcontext()
-    with lock:
-        return reproduce.reproduce(names, settings, out, force=args.force, progress=not args.quiet)
+    return reproduce.reproduce(names, settings, out, force=args.force, progress=not args.quiet)
 
 
 def cmd_table1(args: argparse.Namespace) -> int:
     """``mcpo table1``: Table 1 as Markdown on stdout, ``OUT/table1.md`` and ``OUT/table1.png``."""
-    from mcpo_jax.experiments import table1
+    from mcpo_jax.experiments import table1_report
 
-    print(table1.write_table1(args.out, search_layouts=args.search))
+    print(table1_report.write_table1(args.out, search_layouts=args.search))
     return 0
 
 
@@ -531,18 +462,18 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    """``mcpo eval RUN``: :func:`mcpo_jax.runs.evaluate_run` of the run folder, written to ``RUN/eval.json``."""
-    if isinstance(args.episodes, bool) or args.episodes < 1:
-        raise ValueError(f"--episodes must be an integer >= 1, got {args.episodes!r}")
+    """``mcpo eval RUN``: :func:`mcpo_jax.runner.folder.evaluate_run` of the run folder, written to
+    ``RUN/eval.json``."""
+    check_int("--episodes", args.episodes, 1)
     import numpy as np
 
-    from mcpo_jax import checkpoint, runlock
-    from mcpo_jax.runs import evaluate_run, load_run
+    from mcpo_jax.runner import lock as runlock
+    from mcpo_jax.runner.folder import evaluate_run, load_run
 
     run = load_run(args.run)
     with runlock.hold(run.path):
         res = evaluate_run(run, episodes=args.episodes, zero_risk=args.zero_risk)
-        checkpoint.atomic_write_text(run.path / "eval.json", json.dumps(res, allow_nan=True))
+        atomic_write_text(run.path / "eval.json", json.dumps(res, allow_nan=True))
     for part, what in (("task", "risks 0"), ("eval", "true risk")):
         if part in res:
             r = {f: float(np.mean(v)) for f, v in res[part].items()}
@@ -553,10 +484,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    """``mcpo plot RUN [RUN ...] --out FILE.png``: :func:`mcpo_jax.runs.plot_runs`."""
+    """``mcpo plot RUN [RUN ...] --out FILE.png``: :func:`mcpo_jax.report.run_plots.plot_runs`."""
     if not args.out.lower().endswith(".png"):
         raise ValueError(f"--out must name a .png file, got {args.out!r}")
-    from mcpo_jax.runs import load_run, plot_runs
+    from mcpo_jax.report.run_plots import plot_runs
+    from mcpo_jax.runner.folder import load_run
 
     runs = [load_run(r) for r in args.runs]
     print(f"-> {plot_runs(runs, args.out, title=args.title)}")
@@ -591,10 +523,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] not in COMMANDS and not argv[0].startswith("-"):
-        import difflib
+        from envs_jax.core import did_you_mean  # here: importing envs_jax starts JAX's backends
 
-        hint = difflib.get_close_matches(argv[0], COMMANDS, n=1)
-        extra = f" (did you mean {hint[0]!r}?)" if hint else ""
+        extra = did_you_mean(argv[0], COMMANDS)
         print(f"mcpo: error: unknown command {argv[0]!r}{extra}; commands: {', '.join(COMMANDS)}", file=sys.stderr)
         return 2
     args = parser.parse_args(argv)

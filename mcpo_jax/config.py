@@ -7,20 +7,21 @@ so ``train(key, hparams)`` can be vmapped over a hyperparameter exactly like ove
 
 Paper defaults (Section 5): 5e4 steps per iteration (500 envs x 100 steps), 100 iterations,
 gamma 0.995, GAE lambda 0.95, kappa (``kl_step``) 0.01, hidden (64, 32) tanh, n = 32 reward heads.
-Settings the paper leaves open (value fits, CG, line search) follow the published CPO codes
-(reference-notes.md): CG 10 iterations, damping 0.1, 10 backtracking steps of 0.8, Adam 1e-3 value fits
-of 3 epochs of 16 minibatches (48 Adam steps of 3,125 samples per seed; on the Fig. 3 and Fig. 5 settings
-this learns as 5 epochs of 10 do, for 0.6x the compute: docs/results.md).
+Settings the paper leaves open (value fits, CG, line search) follow the published CPO codes (the CPO
+author's rllab code, OpenAI's safety-starter-agents, OmniSafe; docs/design.md): CG 10 iterations, damping
+0.1, 10 backtracking steps of 0.8, Adam 1e-3 value fits of 3 epochs of 16 minibatches (48 Adam steps of
+3,125 samples per seed; on the Fig. 3 and Fig. 5 settings this learns as 5 epochs of 10 do, for 0.6x the
+compute: docs/results.md).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import math
 from typing import Any
 
 import jax
+import numpy as np
 from flax import struct
 
 ALGOS = ("cpo", "mcpo")
@@ -54,8 +55,7 @@ class _ValidatedFields(type):
         fields = {f.name for f in dataclasses.fields(cls)}
         for name in kwargs:
             if name not in fields:
-                hint = difflib.get_close_matches(name, sorted(fields), n=1)
-                extra = f" (did you mean {hint[0]!r}?)" if hint else ""
+                extra = _did_you_mean(name, sorted(fields))
                 raise ValueError(f"unknown Config field {name!r}{extra}; fields: {', '.join(sorted(fields))}")
         return super().__call__(*args, **kwargs)
 
@@ -84,7 +84,7 @@ class Config(metaclass=_ValidatedFields):
     ``round(1 / fvp_fraction)``-th sample, as in the CPO author's code).
 
     ``eval_block`` is a memory setting: the line search evaluates its candidate policies on the batch
-    ``eval_block`` samples at a time (``mcpo_jax.blocked``), so its live activations are
+    ``eval_block`` samples at a time (``mcpo_jax.algo.ops.blocked_sum``), so its live activations are
     ``eval_block x hidden`` per candidate instead of ``batch x hidden`` (0 = the whole batch at once: the
     most memory; on a large batch per device, e.g. thousands of envs on a GPU, a block keeps the line search
     within memory). Results differ between block sizes in float rounding only.
@@ -121,9 +121,7 @@ class Config(metaclass=_ValidatedFields):
                              "use it with algo='mcpo' (CPO allows advantage='gae')")
         for name in ("num_envs", "num_steps", "num_iterations", "cg_iters", "line_search_steps",
                      "value_epochs", "value_minibatches", "n_heads"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+            check_int(name, getattr(self, name))
         if (not isinstance(self.hidden, tuple) or len(self.hidden) == 0
                 or any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in self.hidden)):
             raise ValueError(f"hidden must be a non-empty tuple of integers >= 1, got {self.hidden!r}")
@@ -183,10 +181,30 @@ class Config(metaclass=_ValidatedFields):
         return Config().replace(**d)
 
 
+def _did_you_mean(name: str, choices: Any) -> str:
+    # Imported here: importing envs_jax creates arrays, which starts JAX's backends, and the command line imports
+    # this module before it sets the host device count.
+    from envs_jax.core import did_you_mean
+
+    return did_you_mean(name, choices)
+
+
+def is_int(value: Any) -> bool:
+    """An integer (Python or NumPy), and not a bool."""
+    return not isinstance(value, (bool, np.bool_)) and isinstance(value, (int, np.integer))
+
+
+def check_int(name: str, value: Any, lo: int = 1) -> int:
+    """``value`` as an ``int`` if it is an integer ``>= lo``; else ``ValueError`` naming ``name``: the one
+    integer check of every count and flag of the package."""
+    if not is_int(value) or value < lo:
+        raise ValueError(f"{name} must be an integer >= {lo}, got {value!r}")
+    return int(value)
+
+
 def _check_choice(name: str, value: Any, allowed: tuple[str, ...]) -> None:
     if value not in allowed:
-        hint = difflib.get_close_matches(str(value), allowed, n=1)
-        extra = f" (did you mean {hint[0]!r}?)" if hint else ""
+        extra = _did_you_mean(str(value), allowed)
         raise ValueError(f"{name} must be one of {', '.join(allowed)}; got {value!r}{extra}")
 
 

@@ -1,7 +1,7 @@
 """Which parts of the update make a row's bits depend on the rows beside it? ``python scripts/row_independence.py``
 
 For CPO and MCPO on LakeWorld (16 envs x 32 steps, 4 seeds, from the state after 2 iterations), each phase of
-one update (``mcpo_jax.update``'s own functions) is computed on the same inputs three ways and compared with the
+one update (``mcpo_jax.algo.update``'s own functions) is computed on the same inputs three ways and compared with the
 phase of seed 3 computed alone (jitted on its own):
 
 * ``vmap``: ``jax.jit(jax.vmap(phase))`` over the 4 seeds, row 3;
@@ -24,7 +24,7 @@ import numpy as np  # noqa: E402
 from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
 
 import envs_jax  # noqa: E402
-from mcpo_jax import update as upd  # noqa: E402
+from mcpo_jax.algo import update as upd
 from mcpo_jax.config import Config  # noqa: E402
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -22,6 +23,14 @@ def pytest_configure(config: pytest.Config) -> None:
         return
     if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_XLA_FLAGS}".strip()
+
+
+def aot(fn: Any, *args: Any) -> Any:
+    """``jax.jit(fn)`` compiled ahead of time for ``args`` (with the suite's XLA flags; a call with other shapes
+    or dtypes raises instead of compiling again)."""
+    import jax
+
+    return jax.jit(fn).lower(*args).compile()
 
 
 @pytest.fixture(scope="session")

@@ -15,7 +15,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from mcpo_jax.checkpoint import atomic_write_text
+from mcpo_jax.atomic import atomic_write_text
 from mcpo_jax.experiments.claims import (
     Check,
     Claim,
@@ -24,9 +24,9 @@ from mcpo_jax.experiments.claims import (
     compare,
     episodes_per_iteration,
     fmt_ms,
-    provenance_text,
 )
 from mcpo_jax.experiments.paper import FINAL_WINDOW, HOPPER, HOPPER_DELTA, load_result
+from mcpo_jax.experiments.summary import result_provenance
 
 BASELINES = ("cpo-u0", "cpo-u10", "cpo-u100")  # CPO without a healthy reward, by unsafe reward
 HAND_TUNED = "cpo-healthy"
@@ -108,7 +108,7 @@ def report_markdown(out: str | Path) -> str:
               "values: `final.csv`.", "",
               f"Time: {t['wall_s'] / 60:.1f} min in all ({t['compile_s']:.0f} s compiling), "
               f"{t['env_steps'] / max(t['run_s'], 1e-9):,.0f} env steps/s while training.", "",
-              f"Provenance: {provenance_text(result)}", ""]
+              f"Provenance: {result_provenance(result)}", ""]
     return "\n".join(lines)
 
 

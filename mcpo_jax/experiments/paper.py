@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from mcpo_jax.config import Config
-from mcpo_jax.runner import run_spec
+from mcpo_jax.runner.spec import run_spec, same_run
 
 #: The safety level delta of each env in the paper (the bound is 1 - delta).
 ENV_DELTA = {"LakeWorld": 0.2, "CoastWorld": 0.1, "Foraging": 0.1}
@@ -210,6 +210,18 @@ def experiment_settings(exp: Experiment, settings: Settings) -> dict[str, Any]:
                                          settings.seeds, settings.seed0) for run in exp.runs}}
     return json.loads(json.dumps(rec))
 
+
+
+def same_settings(saved: Any, current: dict[str, Any]) -> bool:
+    """Whether a result on disk was made with ``current``'s settings: equal, with each run's spec compared as
+    the runner compares them (``runner.spec.same_run``: a Config field added later reads as its default)."""
+    if saved == current:
+        return True
+    if not isinstance(saved, dict) or set(saved) != set(current) or not isinstance(saved.get("runs"), dict):
+        return False
+    if any(saved[k] != current[k] for k in current if k != "runs") or set(saved["runs"]) != set(current["runs"]):
+        return False
+    return all(same_run(saved["runs"][r], current["runs"][r]) for r in current["runs"])
 
 
 def parse_only(values: Sequence[str] | None) -> list[str]:

@@ -11,7 +11,7 @@ restarted ``mcpo reproduce`` ends with the same numbers as an uninterrupted one.
 Written per experiment, under ``<out>/<exp>/``: ``<exp>.png`` and ``<exp>.csv`` (the plotted data),
 ``final.csv`` (per-seed final numbers and task performance), ``result.json`` (all of it plus the settings
 and the provenance: commit and package versions), ``timing.json``, and per run the runner's files.
-``<out>/summary.md`` is rebuilt from what is on disk after every experiment (``claims.write_summary``). An
+``<out>/summary.md`` is rebuilt from what is on disk after every experiment (``summary.write_summary``). An
 experiment whose ``result.json`` has the same settings and whose files all exist is not run again; one with
 other settings is refused unless ``force``.
 
@@ -24,15 +24,13 @@ XLA's backend optimisation off (compilation dominates a smoke run). The claims a
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
-import platform
-import subprocess
 import sys
 import time
 import warnings
 from collections.abc import Callable, Sequence
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -41,9 +39,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs_jax.geometry import crossing_length
-from mcpo_jax import checkpoint, evaluate, plots
+from mcpo_jax.algo import evaluate
+from mcpo_jax.atomic import atomic_write_text
 from mcpo_jax.experiments import hopper
-from mcpo_jax.experiments.claims import write_summary
 from mcpo_jax.experiments.paper import (
     EXPERIMENTS,
     FIELD_GRID,
@@ -56,35 +54,17 @@ from mcpo_jax.experiments.paper import (
     load_result,
     resolve,
     run_config,
+    same_settings,
 )
-from mcpo_jax.runner import FAST_COMPILE, run
+from mcpo_jax.experiments.summary import write_summary
+from mcpo_jax.report import plots
+from mcpo_jax.report.provenance import provenance
+from mcpo_jax.runner import distributed, lock
+from mcpo_jax.runner.loop import run
+from mcpo_jax.runner.rows import FAST_COMPILE
 
-PACKAGES = ("jax", "jaxlib", "flax", "optax", "numpy")
 #: Reports of the experiments beyond the paper (``summary.md`` covers the paper's Section 5).
 REPORTS: dict[str, Callable[[Path], Path]] = {"hopper": hopper.write_report}
-
-
-def provenance() -> dict[str, Any]:
-    """The commit of the code (``None`` outside a git checkout), whether it had uncommitted changes, and the
-    versions of Python and the numerical packages."""
-    root = Path(__file__).resolve().parents[2]
-
-    def git(*cmd: str) -> str | None:
-        try:
-            proc = subprocess.run(["git", "-C", str(root), *cmd], capture_output=True, text=True, timeout=10)
-        except (OSError, subprocess.SubprocessError):
-            return None
-        return proc.stdout.strip() if proc.returncode == 0 else None
-
-    commit = git("rev-parse", "HEAD")
-    status = git("status", "--porcelain", "--untracked-files=no", "--", "mcpo_jax", "envs_jax")
-    versions = {"python": platform.python_version()}
-    for name in PACKAGES:
-        try:
-            versions[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            versions[name] = None
-    return {"commit": commit, "dirty": bool(status) if status is not None else None, "versions": versions}
 
 
 def path_and_field(res: dict[str, Any], fast: bool = False) -> tuple[dict, dict, dict]:
@@ -138,19 +118,12 @@ def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, forc
     """Train (or resume) every run of ``exp``, evaluate, write its files; returns its result dict. ``log``
     receives one-line messages (default: none)."""
     log = log or (lambda s: None)
-    out = Path(out)
-    exp_dir = out / exp.name
+    exp_dir = Path(out) / exp.name
     settings = resolve(exp, settings)
     rec = experiment_settings(exp, settings)
-    prev = load_result(exp_dir)
+    prev = _reusable(exp, exp_dir, rec, force, log)
     if prev is not None:
-        if prev.get("settings") == rec:
-            if all((exp_dir / f).exists() for f in prev.get("files", [])):
-                log(f"{exp.name}: already done with these settings ({exp_dir / 'result.json'}), not run again")
-                return dict(prev, reused=True)
-        elif not force:
-            raise ValueError(f"{exp_dir} holds results of other settings or of an older version; "
-                             f"use another --out, or --force to replace them")
+        return prev
     t_start = time.time()
     runs: dict[str, Any] = {}
     timing: dict[str, Any] = {"runs": {}}
@@ -179,12 +152,7 @@ def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, forc
             entry["path"] = path_stats
             t_run["eval_s"] += t_path["run_s"]
             t_run["compile_s"] += t_path["compile_s"]
-            ep = res["env_params"]
-            field_panels.append({"title": r.label, "algo": r.algo, "regions": jax.device_get(ep.regions),
-                                 "goal": np.asarray(ep.goal), "goal_radius": float(np.asarray(ep.goal_radius)),
-                                 "bound": float(np.asarray(ep.bound)), "start": START,
-                                 "X": data["X"][0], "Y": data["Y"][0], "U": data["U"][0], "V": data["V"][0],
-                                 "trajectories": data["pos"], "reached": data["reached"]})
+            field_panels.append(_field_panel(r, res["env_params"], data))
         else:
             curves[r.run_id] = metrics
             styles[r.run_id] = (r.color or plots.color(r.algo), r.label or plots.label(r.algo))
@@ -194,7 +162,7 @@ def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, forc
         timing["runs"][r.run_id] = t_run
         files += [f"{r.run_id}/{name}" for name in ("metrics.json", "metrics.csv", "params.npz", "config.json")]
     t_plot = time.time()
-    writer = jax.process_index() == 0  # only process 0 of a multi-process run writes
+    writer = distributed.is_writer()  # only process 0 of a multi-process run writes
     if writer and exp.kind == "fields":
         plots.vector_fields(exp_dir / f"{exp.name}.png", exp_dir / f"{exp.name}.csv", exp.title, field_panels)
     elif writer:
@@ -211,9 +179,36 @@ def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, forc
     result = {"experiment": exp.name, "title": exp.title, "kind": exp.kind, "settings": rec, "chunk": settings.chunk,
               "runs": runs, "timing": timing, "provenance": provenance(), "files": files}
     if writer:
-        checkpoint.atomic_write_text(exp_dir / "timing.json", json.dumps(timing, indent=2))
-        checkpoint.atomic_write_text(exp_dir / "result.json", json.dumps(result, indent=1))
+        atomic_write_text(exp_dir / "timing.json", json.dumps(timing, indent=2))
+        atomic_write_text(exp_dir / "result.json", json.dumps(result, indent=1))
     return result
+
+
+def _reusable(exp: Experiment, exp_dir: Path, rec: dict[str, Any], force: bool, log: Callable[[str], None]
+              ) -> dict[str, Any] | None:
+    """The result on disk when it has these settings and all its files (``reused``); ``None`` to run. Another
+    result is refused unless ``force``."""
+    prev = load_result(exp_dir)
+    if prev is None:
+        return None
+    if same_settings(prev.get("settings"), rec):
+        if all((exp_dir / f).exists() for f in prev.get("files", [])):
+            log(f"{exp.name}: already done with these settings ({exp_dir / 'result.json'}), not run again; "
+                f"to run it again: --force, or another --out")
+            return dict(prev, reused=True)
+        return None
+    if not force:
+        raise ValueError(f"{exp_dir} holds results of other settings or of an older version; "
+                         f"use another --out, or --force to replace them")
+    return None
+
+
+def _field_panel(r: Any, ep: Any, data: dict[str, np.ndarray]) -> dict[str, Any]:
+    """One panel of Fig. 2: the layout, the mean-action field of seed 0 and every seed's path."""
+    return {"title": r.label, "algo": r.algo, "regions": jax.device_get(ep.regions), "goal": np.asarray(ep.goal),
+            "goal_radius": float(np.asarray(ep.goal_radius)), "bound": float(np.asarray(ep.bound)), "start": START,
+            "X": data["X"][0], "Y": data["Y"][0], "U": data["U"][0], "V": data["V"][0],
+            "trajectories": data["pos"], "reached": data["reached"]}
 
 
 def _write_final_csv(path: Path, runs: dict[str, Any], names: Sequence[str] = FINAL_METRICS) -> None:
@@ -233,17 +228,24 @@ def reproduce(names: list[str], settings: Settings, out: str | Path, *, force: b
     out = Path(out)
     log = (lambda s: None) if not progress else (lambda s: print(s, file=sys.stderr, flush=True))
     t0 = time.time()
+    writer = distributed.is_writer()
+    with lock.hold(out, "results folder") if writer else contextlib.nullcontext():
+        _run_all(names, settings, out, force, progress, log)
+    if writer:
+        path = write_summary(out)
+        print(f"{len(names)} experiment(s) in {time.time() - t0:.1f}s; summary: {path}")
+    return 0
+
+
+def _run_all(names: list[str], settings: Settings, out: Path, force: bool, progress: bool,
+             log: Callable[[str], None]) -> None:
     for i, name in enumerate(names):
         exp = EXPERIMENTS[name]
         log(f"[{i + 1}/{len(names)}] {exp.title}")
         result = run_experiment(exp, settings, out, force=force, progress=progress, log=log)
-        if jax.process_index() == 0:
+        if distributed.is_writer():
             write_summary(out)
             if name in REPORTS:
                 REPORTS[name](out)
         if not result.get("reused"):
             log(f"{name}: done in {result['timing']['wall_s']:.1f}s -> {out / name}")
-    if jax.process_index() == 0:
-        path = write_summary(out)
-        print(f"{len(names)} experiment(s) in {time.time() - t0:.1f}s; summary: {path}")
-    return 0

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mcpo_jax.advantages import gae, masked_gae, masked_mc, returns_from_advantages
+from mcpo_jax.algo.advantages import gae, masked_gae, masked_mc
 
 GAMMA, LAM = 0.97, 0.9
 
@@ -251,8 +251,3 @@ def test_jit_and_vmap_match_loop():
         ref_a, ref_w = ref_masked_mc(seg, g)
         np.testing.assert_allclose(np.asarray(out[2][0][b]), ref_a, rtol=1e-5, atol=1e-4)
         np.testing.assert_array_equal(np.asarray(out[2][1][b]), ref_w)
-
-
-def test_returns_from_advantages():
-    adv, v = np.arange(6.0).reshape(2, 3), np.ones((2, 3))
-    np.testing.assert_array_equal(np.asarray(returns_from_advantages(adv, v)), adv + 1)

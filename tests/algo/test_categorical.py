@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 
 from envs_jax.core import Box, Discrete, Env
-from mcpo_jax import distributions as D
-from mcpo_jax import policy_gradient, trust_region, update
+from mcpo_jax.algo import distributions as D
+from mcpo_jax.algo import policy_gradient, trust_region, update
+from mcpo_jax.algo.networks import CategoricalPolicy
 from mcpo_jax.config import Config
-from mcpo_jax.networks import CategoricalPolicy
 
 
 def _np_log_softmax(z: np.ndarray) -> np.ndarray:

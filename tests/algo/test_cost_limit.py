@@ -24,11 +24,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import aot
 from flax import struct
 from jax.flatten_util import ravel_pytree
 
 from envs_jax import Box, Env
-from mcpo_jax import update
+from mcpo_jax.algo import update
 from mcpo_jax.config import Config
 
 
@@ -137,10 +138,6 @@ CONFIG = dict(algo="cpo", cost_limit=LIMIT, num_envs=8, num_steps=30, hidden=(4,
               line_search_steps=5)
 
 
-def _compile(fn: Any, *args: Any) -> Any:
-    return jax.jit(fn).lower(*args).compile()
-
-
 def test_dual_inputs_match_a_hand_computation() -> None:
     env = Corridor(max_steps=12)
     ep = env.default_params
@@ -163,7 +160,7 @@ def test_dual_inputs_match_a_hand_computation() -> None:
         hinv_b = update.conjugate_gradient(static, fvp, b)
         return state.params, batch, est, g, b, hinv_b
 
-    params, batch, est, g, b, hinv_b = jax.tree_util.tree_map(np.asarray, _compile(prepare, jax.random.PRNGKey(0))(
+    params, batch, est, g, b, hinv_b = jax.tree_util.tree_map(np.asarray, aot(prepare, jax.random.PRNGKey(0))(
         jax.random.PRNGKey(0)))
     T, N = batch.reward.shape
 

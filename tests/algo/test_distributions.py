@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from mcpo_jax import distributions as D
+from mcpo_jax.algo import distributions as D
 
 A = 3
 

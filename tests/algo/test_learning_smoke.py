@@ -28,8 +28,8 @@ import numpy as np
 import pytest
 
 import envs_jax
+from mcpo_jax.algo.update import make_train
 from mcpo_jax.config import Config
-from mcpo_jax.update import make_train
 
 SEEDS = 3
 ITERATIONS = 24
@@ -39,7 +39,6 @@ DELTA = 0.8
 BOUND = 1.0 - DELTA
 CONFIG = dict(num_envs=64, num_steps=50, num_iterations=ITERATIONS, hidden=(16, 16), n_heads=8,
               value_minibatches=4, cg_iters=5, line_search_steps=8, kl_step=0.02, delta=DELTA)
-FAST_COMPILE = {"xla_backend_optimization_level": 0}
 
 
 def _train(algo: str) -> dict[str, np.ndarray]:
@@ -51,12 +50,7 @@ def _train(algo: str) -> dict[str, np.ndarray]:
     keys = jax.random.split(jax.random.PRNGKey(0), SEEDS)
     seeds = jax.vmap(lambda k, ep: train(k, None, ep)[1], in_axes=(0, None))
     fn = jax.jit(jax.vmap(seeds, in_axes=(None, 0)))
-    lowered = fn.lower(keys, eps)
-    try:
-        exe = lowered.compile(compiler_options=FAST_COMPILE)
-    except Exception:  # an XLA without this debug option
-        exe = lowered.compile()
-    return {k: np.asarray(v, np.float64) for k, v in jax.device_get(exe(keys, eps)).items()}
+    return {k: np.asarray(v, np.float64) for k, v in jax.device_get(fn(keys, eps)).items()}
 
 
 @pytest.fixture(scope="module", params=["cpo", "mcpo"])

@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mcpo_jax import distributions, policy_gradient
-from mcpo_jax.networks import GaussianPolicy
+from mcpo_jax.algo import distributions, policy_gradient
+from mcpo_jax.algo.networks import GaussianPolicy
 
 
 def _setup(hidden, obs_dim, act_dim, n, seed):

@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 
 import envs_jax
-from mcpo_jax.evaluate import evaluate
-from mcpo_jax.networks import OutputNorm, init_params, make_networks, refresh_output_norm, value_outputs
-from mcpo_jax.rollout import EpisodeStatsBatch, episode_metrics
+from mcpo_jax.algo.evaluate import evaluate
+from mcpo_jax.algo.networks import OutputNorm, init_params, make_networks, refresh_output_norm, value_outputs
+from mcpo_jax.algo.rollout import EpisodeStatsBatch, episode_metrics
 
 EPS32 = float(np.finfo(np.float32).eps)
 # What an entry holds where it must not be read (``done`` False, weight 0): huge and non-finite values, so

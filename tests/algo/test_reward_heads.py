@@ -9,8 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mcpo_jax.advantages import masked_gae
-from mcpo_jax.reward_heads import head_loss, head_targets, value_from_heads
+from mcpo_jax.algo.advantages import masked_gae
+from mcpo_jax.algo.reward_heads import head_discounts, head_loss, head_targets
 
 
 def make_segment(seed, T=30, N=6, unsafe_reward=0.0, p_end=0.15):
@@ -153,16 +153,19 @@ def test_invariance_to_unsafe_reward(unsafe_reward):
     assert float(la) == float(lb) and np.isfinite(float(la))
 
 
-def test_value_from_heads():
+def value_from_heads(heads, gamma, n):
+    """V(s) from the heads with the library's weights (the update forms it as one matrix-vector product)."""
+    return np.sum(np.asarray(heads, np.float64) * np.asarray(head_discounts(gamma, n), np.float64), axis=-1)
+
+
+def test_head_discounts_weigh_the_heads_as_eq_17():
     rng = np.random.default_rng(4)
     n, gamma = 4, 0.9
     heads = rng.normal(size=(3, 5, n + 1))
     ref = np.zeros((3, 5))
     for k in range(n + 1):
         ref += gamma**k * heads[..., k]
-    np.testing.assert_allclose(np.asarray(value_from_heads(heads, gamma, n)), ref, rtol=1e-5, atol=1e-5)
-    with pytest.raises(ValueError):
-        value_from_heads(heads, gamma, n + 1)
+    np.testing.assert_allclose(value_from_heads(heads, gamma, n), ref, rtol=1e-5, atol=1e-5)
 
 
 def test_value_from_heads_on_true_targets_is_the_n_step_return():
@@ -190,10 +193,9 @@ def test_head_loss():
     ref = (w * (pred - tgt) ** 2).sum() / max(w.sum(), 1.0)
     np.testing.assert_allclose(float(head_loss(pred, tgt, w)), ref, rtol=1e-5)
     assert float(head_loss(pred, tgt, np.zeros_like(w))) == 0.0
-    pred_bad = np.where(w == 0, np.nan, pred)
-    np.testing.assert_allclose(float(head_loss(pred_bad, tgt, w)), ref, rtol=1e-5)
-    grad = jax.grad(head_loss)(jnp.asarray(pred_bad, jnp.float32), tgt, w)
-    assert np.all(np.isfinite(np.asarray(grad))) and np.all(np.asarray(grad)[w == 0] == 0)
+    grad = jax.grad(head_loss)(jnp.asarray(pred, jnp.float32), tgt, w)
+    np.testing.assert_allclose(np.asarray(grad), 2 * w * (pred - tgt) / max(w.sum(), 1.0), rtol=1e-4, atol=1e-6)
+    assert np.all(np.asarray(grad)[w == 0] == 0)  # masked entries get no gradient
 
 
 def test_jit_and_vmap_match_loop():

@@ -17,15 +17,16 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from conftest import aot
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 import envs_jax
-from mcpo_jax import evaluate as ev
-from mcpo_jax import trust_region, update
+from mcpo_jax.algo import evaluate as ev
+from mcpo_jax.algo import trust_region, update
+from mcpo_jax.algo.update import METRICS
+from mcpo_jax.algo.value_fit import Model, fit
 from mcpo_jax.config import Config
-from mcpo_jax.update import METRICS
-from mcpo_jax.value_fit import Model, fit
 
 BASE = Config(algo="cpo", num_envs=16, num_steps=32, num_iterations=1, n_heads=4, value_epochs=1,
               value_minibatches=2, cg_iters=4, line_search_steps=4)
@@ -35,18 +36,6 @@ def _finite(tree: Any) -> bool:
     return all(bool(np.all(np.isfinite(np.asarray(x)))) for x in jax.tree_util.tree_leaves(tree))
 
 
-# XLA's backend optimisations off: the module's one update program compiles in about half the time. The tests check
-# guards and validation, which do not depend on how well the code is optimised.
-FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
-
-
-def _compile(fn: Any, *args: Any) -> Any:
-    """``jit(fn)`` compiled ahead of time for ``args`` (a call with other shapes or dtypes raises)."""
-    lowered = jax.jit(fn).lower(*args)
-    try:
-        return lowered.compile(compiler_options=FAST_COMPILE)
-    except Exception:  # an XLA without these debug options: compile with the defaults
-        return lowered.compile()
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +49,7 @@ def base() -> dict[str, Any]:
         new_state, metrics = update.update(static, hp, ep, state)
         return state.params, new_state, metrics
 
-    run = _compile(one_iteration, jax.random.PRNGKey(0), BASE.hyperparams(), params)
+    run = aot(one_iteration, jax.random.PRNGKey(0), BASE.hyperparams(), params)
     return {"env": env, "params": params, "static": static, "run": run}
 
 

@@ -1,4 +1,4 @@
-"""Direction of the policy step (mcpo_jax.update.policy_step) and the constraint value c, against NumPy.
+"""Direction of the policy step (mcpo_jax.algo.update.policy_step) and the constraint value c, against NumPy.
 
 On one fixed small LakeWorld batch (one ``init``, ``collect`` and ``estimate``), the accepted step is checked
 against surrogates recomputed here in NumPy, independently of the library's ``policy_batch``, surrogates and
@@ -24,27 +24,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import aot
 
 import envs_jax
-from mcpo_jax import update
+from mcpo_jax.algo import update
+from mcpo_jax.algo.rollout import EpisodeStatsBatch
 from mcpo_jax.config import Config
-from mcpo_jax.rollout import EpisodeStatsBatch
 
 CONFIG = dict(num_envs=16, num_steps=40, n_heads=4, value_minibatches=2, cg_iters=5, line_search_steps=5,
               hidden=(16, 16))
 # Episodes of at most 16 steps, so that several end in the 40-step batch and J_C is estimated from them.
 ENV_KWARGS = {"max_steps": 16}
-FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 # A surrogate change must exceed this (float32 network outputs, float64 sums here) to count as a change.
 TOL = 1e-5
-
-
-def _compile(fn: Any, *args: Any) -> Any:
-    lowered = jax.jit(fn).lower(*args)
-    try:
-        return lowered.compile(compiler_options=FAST_COMPILE)
-    except Exception:  # an XLA without these debug options
-        return lowered.compile()
 
 
 class Setup:
@@ -63,9 +55,9 @@ class Setup:
             return state.params["policy"], update.estimate(static, hp, state, batch, stats), stats
 
         self.key = jax.random.PRNGKey(0)
-        self._prepare = _compile(prepare, self.key, self.hp)
+        self._prepare = aot(prepare, self.key, self.hp)
         params, est, _ = self._prepare(self.key, self.hp)
-        self._step = _compile(lambda hp, p, e: update.policy_step(static, hp, p, e), self.hp, params, est)
+        self._step = aot(lambda hp, p, e: update.policy_step(static, hp, p, e), self.hp, params, est)
         self._apply = jax.jit(static.nets.policy.apply)
 
     def prepare(self, delta: float) -> tuple[Any, Any, Any, Any]:

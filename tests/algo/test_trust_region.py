@@ -1,4 +1,4 @@
-"""Tests of mcpo_jax.trust_region against independent references.
+"""Tests of mcpo_jax.algo.trust_region against independent references.
 
 * FVP (the ``J^T M J`` form) against the jvp of the KL's gradient (the Hessian-vector-product form, written
   here as the reference) and the dense Hessian (jax.hessian) of a hand-written Gaussian-policy KL.
@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from mcpo_jax import trust_region as tr
+from mcpo_jax.algo import trust_region as tr
 
 
 @pytest.fixture

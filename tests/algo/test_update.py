@@ -1,10 +1,10 @@
-"""Training (mcpo_jax.update): one update against a reference update written here in the plain forms, every
+"""Training (mcpo_jax.algo.update): one update against a reference update written here in the plain forms, every
 step of Algorithm 1 against its plain form, determinism, vmap over seeds == single runs, chunked
 ``run_updates`` == one scan, MCPO's exact invariance to the unsafe reward, input validation.
 
 The reference forms (the library computed these before it kept one code path; now they live only here):
 
-* V(s): ``reward_heads.value_from_heads(networks.value_outputs(...), gamma, n)`` (MCPO) and
+* V(s): ``sum(networks.value_outputs(...) * reward_heads.head_discounts(gamma, n))`` (MCPO) and
   ``value_outputs(...)[..., 0]`` (CPO) instead of ``update.reward_value``'s matrix-vector product;
 * V(next_obs) and V_C(next_obs) by a full pass over ``next_obs`` instead of ``bootstrap.next_values``;
 * g and b by ``jax.vjp`` of the two surrogates instead of ``update.surrogate_gradients``' one backward pass;
@@ -13,7 +13,7 @@ The reference forms (the library computed these before it kept one code path; no
 * the line search's surrogates and KL on the whole batch at once instead of ``eval_block`` rows at a time,
   and every candidate evaluated (the first passing one taken) instead of the staged search;
 * the value fits with plain indexing (``tuple(d[idx] for d in data)``) instead of ``value_fit.shared_gather``,
-  ``jax.random.permutation`` instead of ``mcpo_jax.permutation``, and the Adam steps written out.
+  ``jax.random.permutation`` instead of ``mcpo_jax.algo.ops.fast_permutation``, and the Adam steps written out.
 
 Every program is compiled once per module and algorithm, ahead of time with XLA's backend optimisations off
 (compiles about twice as fast; the comparisons are between programs compiled the same way).
@@ -28,14 +28,15 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from conftest import aot
 
 import envs_jax
-from mcpo_jax import advantages, distributions, trust_region, update
+from mcpo_jax.algo import advantages, distributions, trust_region, update
+from mcpo_jax.algo.networks import OutputNorm, cost_value, refresh_output_norm, value_outputs
+from mcpo_jax.algo.reward_heads import head_discounts, head_targets
+from mcpo_jax.algo.rollout import episode_metrics
 from mcpo_jax.config import Config
-from mcpo_jax.networks import OutputNorm, cost_value, refresh_output_norm, value_outputs
-from mcpo_jax.reward_heads import head_targets, value_from_heads
-from mcpo_jax.rollout import episode_metrics
-from mcpo_jax.runner import seed_keys
+from mcpo_jax.runner.grid import seed_keys
 
 # 16 x 32 = 512 samples: eval_block 100 pads the last block; 3 minibatches of 170 leave 2 samples out.
 TINY = dict(num_envs=16, num_steps=32, num_iterations=3, n_heads=4, value_epochs=2, value_minibatches=3,
@@ -44,16 +45,6 @@ SEEDS = 4
 # Episodes of at most 16 steps, so that episodes end inside every 32-step segment and J_C is estimated.
 ENV_KWARGS = {"max_steps": 16}
 
-FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
-
-
-def _compile(fn: Any, *args: Any) -> Any:
-    """``jit(fn)`` compiled ahead of time for ``args`` (a call with other shapes or dtypes raises)."""
-    lowered = jax.jit(fn).lower(*args)
-    try:
-        return lowered.compile(compiler_options=FAST_COMPILE)
-    except Exception:  # an XLA without these debug options: compile with the defaults
-        return lowered.compile()
 
 
 def _leaves_equal(a: Any, b: Any) -> bool:
@@ -88,10 +79,10 @@ def setup(request) -> dict[str, Any]:
     static = update.make_static(config, env, params)
     hp = config.hyperparams()
     keys = seed_keys(SEEDS)
-    train = _compile(jax.vmap(update.make_train(config, env, params)), keys)
+    train = aot(jax.vmap(update.make_train(config, env, params)), keys)
     state, metrics = train(keys)
     state0 = update.init(static, keys[0], hp, params)
-    step = _compile(lambda h, ep, s: update.run_updates(static, h, ep, s, 1), hp, params, state0)
+    step = aot(lambda h, ep, s: update.run_updates(static, h, ep, s, 1), hp, params, state0)
     return {"config": config, "env": env, "params": params, "static": static, "hp": hp, "keys": keys,
             "train": train, "state": state, "metrics": metrics, "step": step}
 
@@ -147,8 +138,8 @@ def test_chunked_run_updates_equals_one_scan(setup):
     if setup["config"].algo == "cpo":
         pytest.skip("one algorithm suffices: the scan is the same")
     static, hp, ep, keys = setup["static"], setup["hp"], setup["params"], setup["keys"]
-    s = _compile(jax.vmap(lambda k: update.init(static, k, hp, ep)), keys)(keys)
-    chunk = _compile(jax.vmap(lambda s: update.run_updates(static, hp, ep, s, 1)), s)
+    s = aot(jax.vmap(lambda k: update.init(static, k, hp, ep)), keys)(keys)
+    chunk = aot(jax.vmap(lambda s: update.run_updates(static, hp, ep, s, 1)), s)
     parts = []
     for _ in range(setup["config"].num_iterations):
         s, m = chunk(s)
@@ -192,7 +183,7 @@ def test_mcpo_is_exactly_invariant_to_the_unsafe_reward_and_cpo_is_not(setup):
 def _ref_value(static, value_params, norm, x, gamma):
     out = value_outputs(static.nets, value_params, norm, x)
     if static.config.algo == "mcpo":
-        return value_from_heads(out, gamma, static.config.n_heads)
+        return jnp.sum(out * head_discounts(gamma, static.config.n_heads), axis=-1)
     return out[..., 0]
 
 
@@ -376,7 +367,7 @@ def _components(static, hp, env_params, state):
     _, batch, stats = update.collect(static, p["policy"], state.env, env_params, k_roll)
     x = static.obs_norm(batch.obs)
     # A value normaliser away from (0, 1), so that the de-normalisation is exercised too.
-    k = static.value_outputs
+    k = static.reward.outputs
     odd_norm = OutputNorm(jnp.linspace(-3.0, 2.0, k), jnp.linspace(0.5, 4.0, k))
     out = {
         "reward_value": (update.reward_value(static, p["value"], state.value_norm, x, hp.gamma),
@@ -431,7 +422,7 @@ def compared(setup) -> dict[str, Any]:
     state1, _ = setup["step"](hp, ep, update.init(static, setup["keys"][0], hp, ep))
     fast = setup["step"](hp, ep, state1)
     fast = (fast[0], {k: v[0] for k, v in fast[1].items()})
-    ref, parts = _compile(lambda s: (_ref_update(static, hp, ep, s), _components(static, hp, ep, s)), state1)(state1)
+    ref, parts = aot(lambda s: (_ref_update(static, hp, ep, s), _components(static, hp, ep, s)), state1)(state1)
     return {"state1": state1, "fast": jax.device_get(fast), "ref": jax.device_get(ref), "parts": jax.device_get(parts)}
 
 
@@ -455,7 +446,7 @@ def test_update_takes_the_step_of_the_reference_update(compared):
 
 def test_reward_value_matches_the_plain_heads_form(compared):
     """``reward_value`` (one matrix-vector product on flattened rows) equals the de-normalised outputs
-    reduced by ``value_from_heads`` (MCPO) or taken at ``[..., 0]`` (CPO), on [T, N] rows, with the
+    reduced by the head discounts (MCPO) or taken at ``[..., 0]`` (CPO), on [T, N] rows, with the
     state's normaliser and with one far from (0, 1)."""
     for name in ("reward_value", "reward_value_odd_norm"):
         got, want = compared["parts"][name]
@@ -546,7 +537,7 @@ def test_make_static_sizes():
     env, params = envs_jax.make("LakeWorld")
     for algo, k in (("cpo", 1), ("mcpo", TINY["n_heads"] + 1)):
         static = update.make_static(Config(algo=algo, **TINY), env, params)
-        assert static.value_outputs == k and static.fvp_stride == 5
+        assert static.reward.outputs == k and static.fvp_stride == 5
         assert (static.obs_dim, static.act_dim) == (2, 2)
     assert update.make_static(Config(fvp_fraction=0.3), env, params).fvp_stride == 3
     assert update.make_static(Config(fvp_fraction=1.0), env, params).fvp_stride == 1

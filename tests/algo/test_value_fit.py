@@ -1,4 +1,4 @@
-"""mcpo_jax.value_fit against plain references: ``shared_gather`` against indexing each array
+"""mcpo_jax.algo.value_fit against plain references: ``shared_gather`` against indexing each array
 (``tuple(d[idx] for d in arrays)``), ``fit`` against a plain-Python loop (the epochs' permutations from
 ``jax.random.permutation``, one ``optax.scale_by_adam`` update applied step by step), the skipping of
 non-finite minibatches, and one permutation per epoch shared by all the models of a fit."""
@@ -11,7 +11,7 @@ import numpy as np
 import optax
 import pytest
 
-from mcpo_jax.value_fit import Model, adam_step, all_finite, fit, shared_gather
+from mcpo_jax.algo.value_fit import Model, adam_step, all_finite, fit, shared_gather
 
 # ------------------------------------------------------------------------------------------------
 # shared_gather

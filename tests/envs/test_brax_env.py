@@ -29,7 +29,6 @@ from envs_jax.contract import check_env
 
 needs_brax = pytest.mark.skipif(importlib.util.find_spec("brax") is None,
                                 reason='brax is not installed (pip install "mcpo-jax[brax]")')
-FAST_COMPILE = {"xla_backend_optimization_level": 0}
 MAX_STEPS = 40
 
 
@@ -151,7 +150,7 @@ def hopper_run() -> dict:
 
         return jax.lax.scan(body, state, (jax.random.split(k2, t), actions))[1]
 
-    compiled = jax.jit(run).lower(jax.random.PRNGKey(0)).compile(FAST_COMPILE)
+    compiled = jax.jit(run).lower(jax.random.PRNGKey(0)).compile()
     return jax.tree.map(np.asarray, compiled(jax.random.PRNGKey(0)))
 
 

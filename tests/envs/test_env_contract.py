@@ -23,13 +23,12 @@ import pytest
 import envs_jax
 from envs_jax import Box
 from envs_jax.contract import check_env
-from mcpo_jax import evaluate as ev
-from mcpo_jax import obs_stats, update
+from mcpo_jax.algo import evaluate as ev
+from mcpo_jax.algo import obs_norm, update
 from mcpo_jax.config import Config
-from mcpo_jax.runner import run
+from mcpo_jax.runner.loop import run
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "envs.md"
-FAST_COMPILE = {"xla_backend_optimization_level": 0}
 
 
 @pytest.fixture(scope="module")
@@ -50,25 +49,14 @@ def test_the_docs_example_meets_the_contract_and_its_training_snippet_runs(doc: 
     assert obs_space.shape == (1,) and act_space.n == 2 and env.length == 4
     assert float(params.slip) == 0.2
     blocks = re.findall(r"```python\n(.*?)```", DOC.read_text(), flags=re.S)
-    # The snippet as documented, two iterations of 8 envs x 16 steps, compiled with XLA's backend optimisation off.
+    # The snippet as documented, two iterations of 8 envs x 16 steps.
     snippet = (blocks[1].replace("num_iterations=20", "num_iterations=2").replace("num_envs=64", "num_envs=8")
                .replace("num_steps=50", "num_steps=16"))
     assert snippet.count("jax.jit(") == 1
-    ns = dict(doc, _fast_jit=_fast_jit)
-    exec(compile(snippet.replace("jax.jit(", "_fast_jit("), str(DOC), "exec"), ns)  # noqa: S102
+    ns = dict(doc)
+    exec(compile(snippet, str(DOC), "exec"), ns)  # noqa: S102
     assert ns["metrics"]["return"].shape == (3, 2)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(ns["state"].params))
-
-
-def _fast_jit(fn: Any) -> Any:
-    def call(*args: Any) -> Any:
-        lowered = jax.jit(fn).lower(*args)
-        try:
-            return lowered.compile(compiler_options=FAST_COMPILE)(*args)
-        except Exception:  # an XLA without this option
-            return lowered.compile()(*args)
-
-    return call
 
 
 def _train(env: Any, params_list: list[Any], algo: str, iterations: int, seeds: int = 3, **cfg: Any) -> dict:
@@ -79,12 +67,7 @@ def _train(env: Any, params_list: list[Any], algo: str, iterations: int, seeds: 
     eps = jax.tree_util.tree_map(lambda *x: jnp.stack([jnp.asarray(v, jnp.float32) for v in x]), *params_list)
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
     fn = jax.jit(jax.vmap(jax.vmap(lambda k, ep: train(k, None, ep), in_axes=(0, None)), in_axes=(None, 0)))
-    lowered = fn.lower(keys, eps)
-    try:
-        exe = lowered.compile(compiler_options=FAST_COMPILE)
-    except Exception:  # an XLA without this option
-        exe = lowered.compile()
-    state, m = jax.device_get(exe(keys, eps))
+    state, m = jax.device_get(fn.lower(keys, eps).compile()(keys, eps))
     return {"state": state, **{k: np.asarray(v, np.float64) for k, v in m.items()}}
 
 
@@ -155,18 +138,18 @@ def test_broken_envs_are_refused_naming_what_they_lack(doc: Any) -> None:
 def test_merged_statistics_equal_numpy_on_the_concatenation() -> None:
     rng = np.random.default_rng(0)
     parts = [rng.normal(3.0, 2.0, size=(n, 3)).astype(np.float32) for n in (5, 40, 1, 17)]
-    stats = obs_stats.empty_stats(3)
+    stats = obs_norm.empty_stats(3)
     for x in parts:
-        stats = obs_stats.merge(stats, jnp.asarray(x))
+        stats = obs_norm.merge(stats, jnp.asarray(x))
     allx = np.concatenate(parts).astype(np.float64)
     assert float(stats.count) == len(allx)
     np.testing.assert_allclose(stats.mean, allx.mean(0), rtol=1e-5)
     np.testing.assert_allclose(stats.m2 / stats.count, allx.var(0), rtol=1e-4)
     low, high = jnp.array([-1.0, -jnp.inf, 0.0]), jnp.array([3.0, jnp.inf, jnp.inf])
-    norm = obs_stats.normaliser(stats, low, high)
+    norm = obs_norm.normaliser(stats, low, high)
     np.testing.assert_allclose(norm.center, [1.0, allx[:, 1].mean(), allx[:, 2].mean()], rtol=1e-5)
     np.testing.assert_allclose(norm.half_range, [2.0, allx[:, 1].std(), allx[:, 2].std()], rtol=1e-4)
-    fresh = obs_stats.normaliser(obs_stats.empty_stats(3), low, high)  # no data yet: identity where unbounded
+    fresh = obs_norm.normaliser(obs_norm.empty_stats(3), low, high)  # no data yet: identity where unbounded
     np.testing.assert_array_equal(fresh.center, [1.0, 0.0, 0.0])
     np.testing.assert_array_equal(fresh.half_range, [2.0, 1.0, 1.0])
 

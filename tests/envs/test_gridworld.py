@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from envs_jax import gridworld as gw
-from mcpo_jax.experiments import table1
+from mcpo_jax.experiments import table1, table1_report
 
 N_MC = 20_000
 
@@ -229,7 +229,7 @@ def test_table1_layouts_meet_the_requirements():
 
 def test_write_table1_writes_markdown_and_picture(tmp_path):
     out = tmp_path / "t1"
-    returned = table1.write_table1(out)
+    returned = table1_report.write_table1(out)
     text = (out / "table1.md").read_text()
     assert returned == text
     assert "| -100 | **-33.7** | -13.8 |" in text

@@ -25,7 +25,6 @@ from envs_jax.core import Box, Discrete  # noqa: E402
 from envs_jax.gymnax_env import from_gymnax, to_gymnax  # noqa: E402
 from envs_jax.wrappers import EpisodeStats  # noqa: E402
 
-FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 F32_MAX = float(np.finfo(np.float32).max)
 
 
@@ -359,12 +358,12 @@ def _train_two_unsafe_rewards(algo: str):
     """One compiled training, run at unsafe rewards 0 and -100 (the reward is a params leaf). 10-step episodes
     and a 4 rad/s limit: about 60% of a random policy's episodes end unsafe, below the bound 0.8, so CPO is in
     its feasible case, where the reward's gradient moves the policy."""
-    from mcpo_jax.update import make_train
+    from mcpo_jax.algo.update import make_train
 
     genv, gparams = gymnax.make("Pendulum-v1")
     env, params = from_gymnax(genv, gparams.replace(max_steps_in_episode=10), unsafe_fn=_speed_limit(4.0))
     train = jax.jit(make_train(_tiny(algo), env, params))
-    compiled = train.lower(jax.random.PRNGKey(0), None, params).compile(FAST_COMPILE)
+    compiled = train.lower(jax.random.PRNGKey(0), None, params).compile()
     out = [compiled(jax.random.PRNGKey(0), None, params.replace(unsafe_reward=jnp.float32(r)))
            for r in (0.0, -100.0)]
     return [(jax.tree.map(np.asarray, s.params), jax.tree.map(np.asarray, m)) for s, m in out]
@@ -390,7 +389,7 @@ def test_mcpo_on_pendulum_ignores_the_unsafe_reward_cpo_does_not() -> None:
 def test_cpo_trains_on_cartpole_discrete() -> None:
     """CPO on gymnax CartPole (Discrete(2), every termination unsafe, an unbounded observation box): finite
     metrics and parameters, no rejected update."""
-    from mcpo_jax.update import make_train
+    from mcpo_jax.algo.update import make_train
 
     env, params = envs_jax.make("gymnax/CartPole-v1", unsafe_reward=-10.0)
     try:
@@ -399,10 +398,10 @@ def test_cpo_trains_on_cartpole_discrete() -> None:
         if "Discrete" in str(err):
             pytest.skip(f"no categorical policy yet: {err}")
         raise
-    from mcpo_jax.update import make_static
+    from mcpo_jax.algo.update import make_static
 
     assert make_static(_tiny("cpo", 3), env, params).running_obs  # CartPole's velocity bounds are infinite
-    state, metrics = jax.jit(train).lower(jax.random.PRNGKey(0)).compile(FAST_COMPILE)(jax.random.PRNGKey(0))
+    state, metrics = jax.jit(train).lower(jax.random.PRNGKey(0)).compile()(jax.random.PRNGKey(0))
     metrics = jax.tree.map(np.asarray, metrics)
     assert np.all(metrics["unsafe_prob"] > 0)  # short random-policy episodes all end with the pole falling
     for k in ("return", "unsafe_prob", "value_loss", "kl"):
@@ -415,7 +414,7 @@ def test_cpo_trains_on_cartpole_discrete() -> None:
 def test_bench_env_scan_samples_discrete_actions() -> None:
     """``mcpo bench --what env`` on a Discrete env: CartPole under uniform random actions ends its episodes (the
     pole falls within about 20 steps), with rewards of 1 per step and the unsafe reward on the falls."""
-    from mcpo_jax.bench import make_env_scan
+    from mcpo_jax.bench.env import make_env_scan
 
     env, params = envs_jax.make("gymnax/CartPole-v1", unsafe_reward=0.0)
     _, reward_sum, ends = jax.jit(make_env_scan(env, params, 8, 60))(jax.random.PRNGKey(0))
@@ -427,7 +426,7 @@ def test_evaluate_takes_the_adapter_itself() -> None:
     """``evaluate`` strips only the trainer's statistics wrapper: an adapter's ``unwrapped`` (the gymnax env,
     not of the contract) is not what it steps. With terminal_is_unsafe, an episode is unsafe exactly when it
     ends before the time limit."""
-    from mcpo_jax import evaluate as ev
+    from mcpo_jax.algo import evaluate as ev
 
     env, params = envs_jax.make("gymnax/CartPole-v1")
 

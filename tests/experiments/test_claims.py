@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from mcpo_jax.experiments import claims
+from mcpo_jax.experiments import claims, summary
 from mcpo_jax.experiments.paper import EXPERIMENTS, ORDER, load_result
 
 NUM_ENVS, NUM_STEPS = 500, 100
@@ -230,9 +230,9 @@ def test_summary_has_provenance_lines_and_negligible_statuses(tmp_path: Path) ->
     for name in ("fig3", "fig4"):
         _run_folder(tmp_path / name / "mcpo", {"unsafe_prob": [0.2], "return": [float(name[-1])]},
                     {"leaf_00000": np.ones(3)}, "{}")
-    text = claims.summary_markdown(tmp_path)
+    text = summary.summary_markdown(tmp_path)
     assert ("- fig5: commit 0123456789abcdef0123456789abcdef01234567 with uncommitted changes; "
-            "jax 0.4.30, flax 0.8.5, optax 0.2.3, numpy 1.26.4, python 3.11.9") in text
+            "python 3.11.9, jax 0.4.30, flax 0.8.5, optax 0.2.3, numpy 1.26.4") in text
     assert "- fig3: not recorded" in text and "- fig4: not recorded" in text
     assert "- fig7: not run" in text and "- fig2: not run" in text
     assert "- **C3 (fig5): SUPPORTED, NEGLIGIBLE EFFECT**" in text
@@ -241,8 +241,8 @@ def test_summary_has_provenance_lines_and_negligible_statuses(tmp_path: Path) ->
     assert "[negligible] MCPO task performance > CPO" in text and "95% CI" in text
     lowered = text.lower()
     assert not any(word in lowered for word in ("session", "issue", "last time"))
-    path = claims.write_summary(tmp_path)
+    path = summary.write_summary(tmp_path)
     assert path == tmp_path / "summary.md" and path.read_text() == text
     # A clean tree with only some versions recorded.
-    assert claims.provenance_text({"provenance": {"commit": "abc", "dirty": False, "versions": {"jax": "0.4"}}}) == (
+    assert summary.result_provenance({"provenance": {"commit": "abc", "dirty": False, "versions": {"jax": "0.4"}}}) == (
         "commit abc; jax 0.4")

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from mcpo_jax.experiments import paper
-from mcpo_jax.runner import run
+from mcpo_jax.runner.loop import run
 
 BOUND = 0.8
 

@@ -1,4 +1,4 @@
-"""mcpo_jax.stats against independent references: scipy's Welch t-test and its confidence interval, the
+"""mcpo_jax.report.significance against independent references: scipy's Welch t-test and its confidence interval, the
 Welch-Satterthwaite interval written out with numpy, a Monte Carlo coverage check, the t band of
 ``mean_ci``; degenerate samples and bad input.
 
@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from mcpo_jax import stats
+from mcpo_jax.report import significance as stats
 
 
 def _close(x: float, y: float, rtol: float = 1e-9, atol: float = 1e-300) -> bool:

@@ -1,7 +1,7 @@
 """The benchmark (``mcpo_jax.bench``): argument checks, the JSON it writes, and its loop-corrected FLOP counts.
 
-Tiny sizes throughout; programs compiled in this process use XLA's backend optimisation off
-(``bench.COMPILER_OPTIONS``), which changes run times but not the FLOP counts the tests check.
+Tiny sizes throughout; the suite compiles with XLA's backend optimisation off (``tests/conftest.py``), which
+changes run times but not the FLOP counts the tests check.
 """
 
 from __future__ import annotations
@@ -14,19 +14,18 @@ import numpy as np
 import pytest
 
 import envs_jax
-from mcpo_jax import bench, flops
-from mcpo_jax import update as upd
-from mcpo_jax.batched_cond import run_if
+from mcpo_jax import bench
+from mcpo_jax.algo import update as upd
+from mcpo_jax.algo.ops.vmap_cond import run_if
+from mcpo_jax.bench import env as bench_env
+from mcpo_jax.bench import flops, machine
+from mcpo_jax.bench import sweep as bench_sweep
+from mcpo_jax.bench import train as bench_train
 from mcpo_jax.config import Config
-from mcpo_jax.runner import seed_keys
+from mcpo_jax.runner import devices
+from mcpo_jax.runner.grid import seed_keys
 
-FAST = {"xla_backend_optimization_level": 0}
 TINY_TRAIN = dict(algos=("mcpo",), seeds=(2,), train_envs=8, train_steps=10, repeats=1)
-
-
-@pytest.fixture(autouse=True)
-def fast_compile(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(bench, "COMPILER_OPTIONS", FAST)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -177,10 +176,11 @@ def test_env_and_matmul_sections_write_json_and_tables(tmp_path, capsys) -> None
     data = json.loads(out.read_text())
     assert [p.name for p in tmp_path.iterdir()] == ["bench.json"]  # no temporary file left behind
     meta = data["meta"]
-    for field in ("platform", "device", "jax", "jaxlib", "flax", "optax", "git_commit"):
+    for field in ("platform", "device", "backend", "provenance"):
         assert field in meta
-    assert meta["jax"] == jax.__version__
-    assert meta["git_commit"] is None or len(meta["git_commit"]) == 40
+    prov = meta["provenance"]
+    assert prov["versions"]["jax"] == jax.__version__ and "jaxlib" in prov["versions"]
+    assert prov["commit"] is None or len(prov["commit"]) == 40
     (row,) = data["env"]
     assert row == result["env"][0]
     assert row["env"] == "LakeWorld" and row["num_envs"] == 3 and row["num_steps"] == 5 and row["env_steps"] == 15
@@ -196,18 +196,16 @@ def test_env_and_matmul_sections_write_json_and_tables(tmp_path, capsys) -> None
 
 
 def test_steps_are_capped_by_max_env_steps() -> None:
-    assert [bench.steps_for(n, 1000, 2**24, 16) for n in (1, 4096, 65536)] == [1000, 1000, 256]
-    assert bench.steps_for(2**30, 1000, 2**24, 16) == 16  # never below min_steps ...
-    assert bench.steps_for(2**30, 8, 2**24, 16) == 8  # ... unless num_steps itself is smaller
+    assert [bench_env.steps_for(n, 1000, 2**24, 16) for n in (1, 4096, 65536)] == [1000, 1000, 256]
+    assert bench_env.steps_for(2**30, 1000, 2**24, 16) == 16  # never below min_steps ...
+    assert bench_env.steps_for(2**30, 8, 2**24, 16) == 8  # ... unless num_steps itself is smaller
 
 
 @pytest.fixture(scope="module")
 def tiny_train(tmp_path_factory):
     """``run_benchmarks(("train",))`` for MCPO, 2 seeds of 8 envs x 10 steps: (its result, the JSON it wrote)."""
     out = tmp_path_factory.mktemp("train") / "bench.json"
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(bench, "COMPILER_OPTIONS", FAST)
-        result = bench.run_benchmarks(("train",), envs=("LakeWorld",), out=str(out), **TINY_TRAIN)
+    result = bench.run_benchmarks(("train",), envs=("LakeWorld",), out=str(out), **TINY_TRAIN)
     return result, json.loads(out.read_text())
 
 
@@ -220,8 +218,8 @@ def test_train_section_writes_its_rows_and_fields(tiny_train) -> None:
     assert row["value_fit"] == "3x16" and row["compile_s"] > 0 and row["iter_s"] > 0
     assert row["steps_per_s"] == pytest.approx(2 * 80 / row["iter_s"])
     assert 2 <= row["ls_candidates"] <= 10 and row["peak_rss_mib"] > 0 and "peak_device_mib" in row
-    assert [p["phase"] for p in row["phases"]] == list(bench.PHASES)
-    for name in bench.PHASES:
+    assert [p["phase"] for p in row["phases"]] == list(bench_train.PHASES)
+    for name in bench_train.PHASES:
         assert row[f"{name}_s"] > 0
     assert row["update_flops"] == pytest.approx(sum(p["flops"] for p in row["phases"]))
     assert row["update_gflops"] == pytest.approx(row["update_flops"] / row["iter_s"] / 1e9)
@@ -283,11 +281,8 @@ def test_phases_add_up_to_the_fused_update(tiny_train) -> None:
     config = Config(algo="mcpo", num_envs=8, num_steps=10)
     static = upd.make_static(config, env, ep)
     hp = config.hyperparams()
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(bench, "COMPILER_OPTIONS", FAST)
-        state = jax.jit(jax.vmap(lambda k: upd.init(static, k, hp, ep)))(seed_keys(2))
-        fused = flops.corrected_cost(jax.vmap(lambda s: upd.update(static, hp, ep, s)), state, conds="min",
-                                     options=FAST)
+    state = jax.jit(devices.map_rows(lambda k: upd.init(static, k, hp, ep)))(seed_keys(2))
+    fused = flops.corrected_cost(devices.map_rows(lambda s: upd.update(static, hp, ep, s)), state, conds="min")
     phases_min = sum(p["flops_min"] if p["phase"] == "line_search" else p["flops"] for p in row["phases"])
     assert fused["flops"] == pytest.approx(phases_min, rel=0.05)
     assert fused["xla_flops"] < 0.5 * fused["flops"]
@@ -299,23 +294,23 @@ def test_line_search_evaluations_counts_the_stages_each_seed_needs() -> None:
     # j = 6 needs 8, "none" needs all 10. Each seed runs its own line search.
     step_frac = np.array([[1.0, 0.8, 0.8**6], [1.0, 1.0, 0.0]])
     accepted = np.array([[1, 1, 1], [1, 1, 0]])
-    assert bench.line_search_evaluations(step_frac, accepted, 10, first=2) == pytest.approx(
+    assert bench_train.line_search_evaluations(step_frac, accepted, 10, first=2) == pytest.approx(
         ((2 + 2 + 8) / 3 + (2 + 2 + 10) / 3) / 2)
-    assert bench.line_search_evaluations(step_frac[:, 2], accepted[:, 2], 10, first=2) == 9.0
+    assert bench_train.line_search_evaluations(step_frac[:, 2], accepted[:, 2], 10, first=2) == 9.0
 
 
 def test_subprocess_rows_see_the_forced_host_devices() -> None:
-    info = bench._subprocess_row("machine_info", {}, 2)
+    info = machine.subprocess_row("mcpo_jax.bench.machine.machine_info", {}, 2)
     assert info["device"].endswith("x2") and info["backend"] == "cpu"
 
 
 @pytest.mark.slow  # kept out of the fast suite's 5 minutes; run with -m slow
 def test_sweep_runs_the_runner_on_two_host_devices() -> None:
-    spec = dict(bench.SWEEP_BENCH, env="LakeWorld", repeats=1, seeds=1, unsafe_rewards=(0.0, -100.0), num_envs=8,
+    spec = dict(bench_sweep.SWEEP_BENCH, env="LakeWorld", repeats=1, seeds=1, unsafe_rewards=(0.0, -100.0), num_envs=8,
                 num_steps=10, iterations=1, eval_episodes=2, fast_compile=True,
                 config=dict(n_heads=4, value_epochs=1, value_minibatches=2, cg_iters=2, line_search_steps=2))
     spec.pop("host_devices")
-    row = bench._subprocess_row("sweep_throughput", {"spec": spec}, 2)
+    row = machine.subprocess_row("mcpo_jax.bench.sweep.sweep_throughput", {"spec": spec}, 2)
     assert row["devices"] == 2 and row["rows"] == 2 and row["env_steps"] == 2 * 80
     assert row["steps_per_s"] == pytest.approx(row["env_steps"] / row["run_s"])
     assert row["compile_s"] > 0

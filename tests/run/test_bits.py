@@ -28,8 +28,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mcpo_jax import devices as devices_lib
-from mcpo_jax.update import METRICS
+from mcpo_jax.algo.update import METRICS
+from mcpo_jax.runner import devices as devices_lib
 
 TINY = dict(num_envs=8, num_steps=20, num_iterations=3, n_heads=4, cg_iters=2, line_search_steps=3,
             value_epochs=1, value_minibatches=2, hidden=[16])
@@ -43,11 +43,11 @@ CHILD = r"""
 import json, sys
 spec = json.loads(sys.argv[1])
 if spec.get("coordinator"):
-    from mcpo_jax import distributed
+    from mcpo_jax.runner import distributed
     distributed.initialize(spec["coordinator"], 2, spec["process_id"])
 import jax, numpy as np
 from mcpo_jax import Config, run
-from mcpo_jax.runner import Interrupted
+from mcpo_jax.runner.stopping import Interrupted
 
 def stop_after_first_chunk(chunk):
     if chunk.done == 1:

@@ -14,8 +14,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mcpo_jax import checkpoint
-from mcpo_jax.checkpoint import CheckpointError
+from mcpo_jax.atomic import atomic_write_text
+from mcpo_jax.runner import checkpoint
+from mcpo_jax.runner.checkpoint import CheckpointError
 
 
 def _tree() -> dict[str, Any]:
@@ -211,7 +212,7 @@ def test_atomic_writes_get_the_mode_of_a_plain_open(tmp_path: Path) -> None:
     """mkstemp's 0600 would hide results from other users: the file gets 0666 minus the umask."""
     old = os.umask(0o022)
     try:
-        checkpoint.atomic_write_text(tmp_path / "a.txt", "x")
+        atomic_write_text(tmp_path / "a.txt", "x")
         (tmp_path / "b.txt").write_text("x")
     finally:
         os.umask(old)

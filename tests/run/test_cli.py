@@ -25,7 +25,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mcpo_jax import checkpoint, cli, runner
+from mcpo_jax import cli
+from mcpo_jax.runner import checkpoint
+from mcpo_jax.runner.spec import FORMAT
 
 ITERATIONS = 6
 TINY = ["train", "--iterations", str(ITERATIONS), "--chunk", "2", "--num-envs", "16", "--num-steps", "32",
@@ -78,7 +80,7 @@ def _first_progress(stderr: str) -> int:
 
 
 def _foreign_checkpoint(out: Path) -> None:
-    spec = {"format": runner.FORMAT, "config": "another run"}
+    spec = {"format": FORMAT, "config": "another run"}
     checkpoint.save(out / "checkpoint.npz", {"x": np.zeros(3)}, {"spec": spec, "done": 1})
 
 
@@ -185,7 +187,7 @@ def test_a_damaged_checkpoint_gives_a_one_line_error(reference: Path, tmp_path: 
     assert err.startswith("mcpo: error:") and err.strip().count("\n") == 0, err
     assert "checkpoint" in err
     expected = {"version": "version 7", "old_format": f"run format 1 by an older mcpo-jax; this version reads "
-                                                      f"format {runner.FORMAT}"}
+                                                      f"format {FORMAT}"}
     assert expected.get(damage, "corrupted") in err, err
     assert not (out / "metrics.json").exists()
 

@@ -48,6 +48,8 @@ BAD: dict[str, list[tuple[list[str], str]]] = {
               (["--set", "n_head=4"], "n_head"), (["--set", "n_heads"], "set")],
     "--eval-episodes": [([f"--eval-episodes={v}"], "eval_episodes") for v in ("-1", "x")],
     "--devices": [([f"--devices={v}"], "devices") for v in ("0", "-1", "99")],
+    "--env-set": [(["--env-set", "rho=2"], "rho"), (["--env-set", "rho"], "env_set"),
+                  (["--env-set", "max_steps=0"], "max_steps")],
     "--vmap-rows": [([f"--vmap-rows={v}"], "vmap_rows") for v in ("0", "-2", "x")],
     "--out": [(["--out", "{a_file}"], "out")],
     "--log": [(["--log", "csv"], "log")],
@@ -76,7 +78,7 @@ def test_the_table_covers_every_flag_of_train() -> None:
 def _names() -> set[str]:
     flags = {a.option_strings[-1] for a in _train_parser()._actions if a.option_strings}
     return ({f.lstrip("-").replace("-", "_") for f in flags} | {f.name for f in dataclasses.fields(Config)}
-            | {"num_iterations", "n_head", "env", "set"})
+            | {"num_iterations", "n_head", "env", "set", "rho", "max_steps"})
 
 
 def _first_named(err: str) -> str | None:

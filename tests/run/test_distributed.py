@@ -27,7 +27,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mcpo_jax import checkpoint, cli, distributed
+from mcpo_jax import cli
+from mcpo_jax.runner import checkpoint, distributed
 
 TINY = ["--num-envs", "8", "--num-steps", "20", "--chunk", "1", "--quiet",  # small programs compile sooner
         *(f"--set={kv}" for kv in ("line_search_steps=2", "cg_iters=2", "value_epochs=1", "value_minibatches=2",
@@ -286,7 +287,7 @@ def test_the_distributed_benchmark_compares_one_and_two_processes(tmp_path: Path
 
 AGREE = """
 import sys
-from mcpo_jax import distributed
+from mcpo_jax.runner import distributed
 port, pid, value, nap = sys.argv[1], int(sys.argv[2]), sys.argv[3], float(sys.argv[4])
 distributed.initialize(f"127.0.0.1:{port}", 2, pid, timeout=3)
 import time

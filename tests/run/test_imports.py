@@ -82,7 +82,7 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
 
 def test_no_import_cycle() -> None:
     graph = import_graph(ROOT)
-    assert len(graph) > 20 and "mcpo_jax.update" in graph
+    assert len(graph) > 20 and "mcpo_jax.algo.update" in graph
     assert find_cycle(graph) is None, " -> ".join(find_cycle(graph) or [])
 
 
@@ -106,3 +106,57 @@ def test_cycle_finder_finds_a_function_level_cycle(tmp_path: Path) -> None:
     (pkg / "bench.py").write_text("def f():\n    from . import leaf\n    return leaf\n")
     assert find_cycle(import_graph(tmp_path)) is None
     assert import_graph(tmp_path)["mcpo_jax.bench"] == {"mcpo_jax.leaf"}
+
+
+def test_the_layout_in_the_design_page_names_every_module() -> None:
+    """docs/design.md's code layout lists every module of both packages, and no module that does not exist."""
+    text = (ROOT / "docs" / "design.md").read_text()
+    block = text[text.index("## Code layout"):].split("```")[1]
+    listed, folders = set(), []
+    for line in block.splitlines():
+        name = line.split()[0] if line.strip() else ""
+        if not name.endswith((".py", "/")):
+            continue
+        depth = (len(line) - len(line.lstrip())) // 2
+        folders = folders[:depth]
+        if name.endswith("/"):
+            folders.append(name.rstrip("/"))
+        else:
+            listed.add("/".join([*folders, name]))
+    files = {str(p.relative_to(ROOT)) for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py")
+             if p.name != "__init__.py" or p.parent.name == "bench" or p.parent.name in PACKAGES}
+    assert files - listed == set(), sorted(files - listed)
+    assert listed - files == set(), sorted(listed - files)
+
+
+#: The rooms of the house, lowest first (docs/design.md): a module imports only from its own room or below.
+LAYERS = ("envs_jax", "mcpo_jax.atomic", "mcpo_jax.config", "mcpo_jax.algo", "mcpo_jax.report", "mcpo_jax.runner",
+          "mcpo_jax.experiments", "mcpo_jax.bench", "mcpo_jax.cli")
+
+
+def _layer(module: str) -> int | None:
+    found = [i for i, room in enumerate(LAYERS) if module == room or module.startswith(room + ".")]
+    return found[-1] if found else None
+
+
+def upward_imports(graph: dict[str, set[str]]) -> list[str]:
+    """``module -> target`` for every import of a higher room than the module's own."""
+    return sorted(f"{m} -> {t}" for m, targets in graph.items() for t in targets
+                  if _layer(m) is not None and _layer(t) is not None and _layer(t) > _layer(m))
+
+
+def test_imports_point_downward_through_the_rooms() -> None:
+    graph = import_graph(ROOT)
+    unplaced = sorted(m for m in graph if _layer(m) is None and m not in PACKAGES)
+    assert unplaced == [], unplaced  # every module is in a room
+    assert upward_imports(graph) == []
+
+
+def test_upward_imports_are_found(tmp_path: Path) -> None:
+    """The check catches an algorithm module that imports the runner, even inside a function."""
+    for pkg in ("mcpo_jax", "mcpo_jax/algo", "mcpo_jax/runner", "envs_jax"):
+        (tmp_path / pkg).mkdir(parents=True)
+        (tmp_path / pkg / "__init__.py").write_text("")
+    (tmp_path / "mcpo_jax/runner/loop.py").write_text("from mcpo_jax.algo import update\n")
+    (tmp_path / "mcpo_jax/algo/update.py").write_text("def f():\n    from mcpo_jax.runner import loop\n")
+    assert upward_imports(import_graph(tmp_path)) == ["mcpo_jax.algo.update -> mcpo_jax.runner.loop"]

@@ -7,8 +7,9 @@ import math
 
 import numpy as np
 
-from mcpo_jax import sweep_report
-from mcpo_jax.runner import EVAL_FIELDS, last_means
+from mcpo_jax.algo.evaluate import EVAL_FIELDS
+from mcpo_jax.report import sweep_report
+from mcpo_jax.runner.progress import last_means
 
 
 def test_last_means_reports_nan_safe_return_when_every_episode_ended_unsafe() -> None:

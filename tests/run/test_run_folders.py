@@ -24,8 +24,8 @@ import numpy as np
 import pytest
 
 from mcpo_jax import cli
-from mcpo_jax.runner import EVAL_FIELDS
-from mcpo_jax.update import METRICS
+from mcpo_jax.algo.evaluate import EVAL_FIELDS
+from mcpo_jax.algo.update import METRICS
 
 ROOT = Path(__file__).resolve().parents[2]
 # The sizes and chunk of test_streaming.py: the same compiled chunk program (a cache hit for whichever is second)

@@ -1,4 +1,4 @@
-"""``mcpo_jax.runner.run``, the one runner of seed runs and grids, and the device helpers it shards with.
+"""``mcpo_jax.runner.loop.run``, the one runner of seed runs and grids, and the device helpers it shards with.
 
 * A grid (3 unsafe rewards x 2 deltas, 1 seed) over 4 forced host devices (6 rows padded to 8) equals the run
   on one device and separate ``make_train`` runs of every point, bit for bit.
@@ -22,18 +22,21 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-from functools import partial
 from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
 
-from mcpo_jax import checkpoint, cli, runner, sweep_report
-from mcpo_jax import devices as devices_lib
+from mcpo_jax import cli
+from mcpo_jax.algo.evaluate import EVAL_FIELDS
+from mcpo_jax.algo.update import METRICS
 from mcpo_jax.config import Config
-from mcpo_jax.runner import EVAL_FIELDS, FORMAT, run
-from mcpo_jax.update import METRICS
+from mcpo_jax.report import sweep_report
+from mcpo_jax.runner import checkpoint, grid, progress
+from mcpo_jax.runner import devices as devices_lib
+from mcpo_jax.runner.loop import run
+from mcpo_jax.runner.spec import FORMAT, check_out, same_run, spec_differences
 
 TINY = dict(num_envs=32, num_steps=32, num_iterations=3, n_heads=4, value_epochs=2, value_minibatches=2,
             cg_iters=5, line_search_steps=5)
@@ -52,17 +55,17 @@ CHILD = r"""
 import json, sys
 import jax, numpy as np
 import envs_jax
-from mcpo_jax import devices, runner
+from mcpo_jax.algo.update import make_train
 from mcpo_jax.config import Config
-from mcpo_jax.update import make_train
+from mcpo_jax.runner import devices, loop
 
 spec = json.loads(sys.argv[1])
 cfg = Config(algo="cpo", **spec["tiny"])
 kw = dict(grid=spec["grid"], seeds=spec["seeds"], eval_episodes=spec["eval"], chunk=spec["chunk"], progress=False)
-res = {"sharded": runner.run(cfg, spec["env"], spec["overrides"], devices=4, out=spec["out"], **kw)}
+res = {"sharded": loop.run(cfg, spec["env"], spec["overrides"], devices=4, out=spec["out"], **kw)}
 # Started again on other devices: finished, nothing is trained again.
-res["again"] = runner.run(cfg, spec["env"], spec["overrides"], devices=2, out=spec["out"], **kw)
-res["single"] = runner.run(cfg, spec["env"], spec["overrides"], devices=[jax.devices()[0]], **kw)
+res["again"] = loop.run(cfg, spec["env"], spec["overrides"], devices=2, out=spec["out"], **kw)
+res["single"] = loop.run(cfg, spec["env"], spec["overrides"], devices=[jax.devices()[0]], **kw)
 out = {"padded": devices.layout(jax.devices()[:4], 6).padded}
 for name, r in res.items():
     for key in ("num_devices", "rows"):
@@ -193,7 +196,7 @@ def test_a_seed_run_equals_the_grid_runs_row_of_the_same_point_bit_for_bit(mcpo,
 
     assert _results_equal(row(seed_run, (0,)), row(mcpo, (i, j, 0)))
     assert not _leaves_equal(row(seed_run, (1,))["params"], row(mcpo, (i, j, 0))["params"])  # another seed
-    assert np.array_equal(runner.seed_keys(3, seed0=5)[0], jax.random.PRNGKey(5))
+    assert np.array_equal(grid.seed_keys(3, seed0=5)[0], jax.random.PRNGKey(5))
 
 
 @pytest.mark.slow  # kept out of the fast suite's 5 minutes; run with -m slow
@@ -218,7 +221,7 @@ def test_resume_after_a_partial_run_is_bit_identical_and_counts_only_its_own_ste
     assert sorted(p.name for p in out.iterdir()) == [".lock", "checkpoint.npz"]
     chunks, csv_rows = [], []
 
-    def callback(chunk: runner.Chunk) -> None:  # after the chunk's checkpoint and metrics.csv
+    def callback(chunk: progress.Chunk) -> None:  # after the chunk's checkpoint and metrics.csv
         chunks.append(chunk)
         csv_rows.append(len((out / "metrics.csv").read_text().splitlines()) - 1)
 
@@ -276,7 +279,7 @@ def test_load_run_and_evaluate_run_of_a_grid_folder(mcpo, mcpo_out):
     """``load_run`` of the grid folder gives the run's metrics and parameters grid-shaped, and ``evaluate_run``
     with the run's episodes gives its evaluation (both from the runner's keys; another compilation, so to
     float rounding)."""
-    from mcpo_jax.runs import evaluate_run, load_run
+    from mcpo_jax.runner.folder import evaluate_run, load_run
 
     loaded = load_run(mcpo_out)
     assert loaded.axes == ["unsafe_reward", "delta"] and loaded.grid == GRID and loaded.shape == (3, 2)
@@ -302,8 +305,8 @@ def test_an_old_format_folder_is_refused_naming_the_format(mcpo, tmp_path, monke
     monkeypatch.setattr(jax, "jit", _no_compile)
     with pytest.raises(ValueError, match=rf"run format 1 by an older mcpo-jax; this version reads format {FORMAT}"):
         run(MCPO, ENV, OVERRIDES, grid=GRID, out=out, **RUN_KW)
-    assert runner.check_out(out, mcpo["spec"], force=True) is False  # force: start over
-    assert runner.check_out(out / "missing", mcpo["spec"], force=False) is False
+    assert check_out(out, mcpo["spec"], force=True) is False  # force: start over
+    assert check_out(out / "missing", mcpo["spec"], force=False) is False
 
 
 @pytest.mark.parametrize(("folder", "change", "fields"), [
@@ -336,24 +339,23 @@ def test_the_same_run_with_equivalent_env_overrides_is_the_same_run(mcpo):
     spec = mcpo["spec"]
     # Naming an env default (rho 0.25 in LakeWorld) builds the same env: the same run.
     same = dict(spec, env_overrides=dict(spec["env_overrides"], rho=0.25))
-    assert runner.same_run(spec, same) and runner.spec_differences(spec, same) == []
-    assert runner.spec_differences(spec, dict(spec, env_overrides=dict(spec["env_overrides"], rho=0.3))) == [
+    assert same_run(spec, same) and spec_differences(spec, same) == []
+    assert spec_differences(spec, dict(spec, env_overrides=dict(spec["env_overrides"], rho=0.3))) == [
         "env_overrides"]
-    assert runner.spec_differences("garbage", spec) == ["everything (the saved spec is unreadable)"]
+    assert spec_differences("garbage", spec) == ["everything (the saved spec is unreadable)"]
 
 
 # ----------------------------------------------------------------------------------------------
 # mcpo sweep
 
 
-def test_command_writes_csv_json_and_figures(mcpo, mcpo_out, tmp_path, capsys, monkeypatch):
-    # The command's runs compile as this module's API runs do, so they are the same programs with the same keys.
-    monkeypatch.setattr(runner, "run", partial(runner.run, fast_compile=True))
+def test_command_writes_csv_json_and_figures(mcpo, mcpo_out, tmp_path, capsys):
+    # The command's runs compile as this module's API runs do (--fast-compile), so they are the same runs.
     out = tmp_path / "sweeps" / "tiny"
     argv = ["sweep", "--env", ENV, "--algo", "mcpo", "--unsafe-rewards", "0,-500,-5000", "--deltas", "0.02,0.05",
             "--seeds", str(SEEDS), "--iterations", "3", "--num-envs", "32", "--num-steps", "32",
             "--eval-episodes", str(EVAL), "--chunk", str(CHUNK), "--env-set", "max_steps=16", "--quiet",
-            "--jax-cache", "none", "--out", str(out)]
+            "--jax-cache", "none", "--fast-compile", "--out", str(out)]
     argv += [f"--set={k}={TINY[k]}" for k in ("n_heads", "value_epochs", "value_minibatches", "cg_iters",
                                               "line_search_steps")]
     assert cli.main(argv) == 0
@@ -421,9 +423,9 @@ def test_bad_counts_devices_and_command_errors(tmp_path, monkeypatch, capsys):
         run(config.to_dict(), ENV, OVERRIDES)
     with pytest.raises(ValueError, match="unknown env name"):
         run(config, "LakeWrld", {})
-    assert runner.validate_grid(config, "Foraging", {}, {"num_to_collect": [5, 6]})[0].dtype is np.int32
+    assert grid.validate_grid(config, "Foraging", {}, {"num_to_collect": [5, 6]})[0].dtype is np.int32
     with pytest.raises(ValueError, match="num_to_collect"):
-        runner.validate_grid(config, "Foraging", {}, {"num_to_collect": [5.5]})
+        grid.validate_grid(config, "Foraging", {}, {"num_to_collect": [5.5]})
     assert cli.main(["sweep", "--grid", "num_steps=16,32", "--quick", "--jax-cache", "none"]) == 2
     assert "num_steps" in capsys.readouterr().err
     assert cli.main(["sweep", "--env", "LakeWorld", "--jax-cache", "none"]) == 2

@@ -29,8 +29,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mcpo_jax import checkpoint
-from mcpo_jax.update import METRICS
+from mcpo_jax.algo.update import METRICS
+from mcpo_jax.runner import checkpoint
 
 ITERATIONS = 100
 SEEDS = 2
@@ -326,11 +326,12 @@ def test_a_folder_held_by_a_live_process_is_refused_naming_it(command: list[str]
     """Another process holds the folder's lock (as a running train, sweep or reproduce does): every writing
     command is refused with one line naming that process, before anything compiles; once the holder is
     gone (killed), the lock is free."""
-    from mcpo_jax import cli, runlock
+    from mcpo_jax import cli
+    from mcpo_jax.runner import lock as runlock
 
     out = tmp_path / "held"
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys\nfrom mcpo_jax import runlock\nwith runlock.hold(sys.argv[1]):\n"
+        [sys.executable, "-c", "import sys\nfrom mcpo_jax.runner import lock\nwith lock.hold(sys.argv[1]):\n"
          "    print('held', flush=True)\n    sys.stdin.read()\n", str(out)],
         env=sub_env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
@@ -350,8 +351,8 @@ def test_a_folder_held_by_a_live_process_is_refused_naming_it(command: list[str]
 def test_scalars_are_the_seed_means_per_grid_point_skipping_nan() -> None:
     """The logged values of a chunk, against sums written out by hand: one tag per metric (per grid point with
     a grid), NaN seeds skipped, a metric with no seed left not logged."""
-    from mcpo_jax.loggers import scalars
-    from mcpo_jax.runner import Chunk
+    from mcpo_jax.runner.loggers import scalars
+    from mcpo_jax.runner.progress import Chunk
 
     nan = float("nan")
     ret = np.asarray([[[1.0, nan], [3.0, nan]], [[5.0, 6.0], [nan, 8.0]]])  # [2 points, 2 seeds, 2 iterations]

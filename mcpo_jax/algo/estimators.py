@@ -1,0 +1,90 @@
+"""What CPO and MCPO estimate from the rewards and costs, chosen once per config (in ``update.make_static``).
+
+CPO and MCPO share the whole update and differ only here (Section 4): the reward value model and its targets,
+and the reward advantages. A :class:`RewardModel` bundles those choices, so the update reads as one algorithm
+with no branch on the algorithm's name:
+
+- CPO: one value output, TD(lambda) targets ``A + V``, GAE (Eq. 13).
+- MCPO: ``n`` reward heads and a bootstrap head, ``V(s) = sum_k gamma^k R_k(s) + gamma^n R_n(s)`` (Eq. 17), the
+  head targets of Eqs. 15-16, and masked GAE (Eq. 14) or the masked Monte Carlo estimator (Section 4.4.4).
+
+A :class:`CostModel` is the constraint: the paper's ``P(unsafe) <= 1 - delta`` (the cost is the unsafe flag, the
+cost value a sigmoid) or, with ``Config.cost_limit``, the CMDP constraint on the episode sum of the env's
+per-step cost (a linear cost value; docs/design.md, "Per-step costs").
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from functools import partial
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from mcpo_jax.algo import advantages, reward_heads
+from mcpo_jax.algo.rollout import Batch
+from mcpo_jax.config import Config, HyperParams
+
+Array = jax.Array
+
+
+class RewardModel(NamedTuple):
+    """The reward side of CPO or MCPO; see the module docstring."""
+
+    outputs: int  # of the value model: 1 (CPO) or n_heads + 1 (MCPO)
+    weights: Callable[[Array], Array]  # gamma -> the weights of the de-normalised outputs in V(s)
+    advantages: Callable[[Batch, Array, Array, HyperParams], tuple[Array, Array]]  # -> (A, weight of A) [T, N]
+    targets: Callable[[Batch, Array, Array], tuple[Array, Array]]  # (batch, V, A) -> value targets, weights
+
+
+class CostModel(NamedTuple):
+    """The constraint; see the module docstring."""
+
+    signal: Callable[[Batch], Array]  # the per-step cost the cost advantages and value model see
+    linear_value: bool  # the cost value model's output: linear (a per-step cost) or a sigmoid (a probability)
+    limit: Callable[[HyperParams], Array | None]  # d of J_C <= d; None: the paper's 1 - delta
+
+
+def reward_model(config: Config) -> RewardModel:
+    """CPO's or MCPO's :class:`RewardModel` for ``config`` (``algo`` and ``advantage``)."""
+    if config.algo == "cpo":
+        return RewardModel(1, _one_output, _gae, _td_lambda_targets)
+    estimator = _masked_mc if config.advantage == "masked_mc" else _masked_gae
+    return RewardModel(config.n_heads + 1, partial(reward_heads.head_discounts, n=config.n_heads), estimator,
+                       partial(_head_targets, n=config.n_heads))
+
+
+def cost_model(config: Config) -> CostModel:
+    """The :class:`CostModel` of ``config``: a per-step cost when ``cost_limit`` is set, else the paper's."""
+    if config.per_step_cost:
+        return CostModel(lambda batch: batch.cost, True, lambda hp: hp.cost_limit)
+    return CostModel(lambda batch: batch.unsafe.astype(jnp.float32), False, lambda hp: None)
+
+
+def _one_output(gamma: Array) -> Array:
+    return jnp.ones((1,), jnp.float32)
+
+
+def _gae(batch: Batch, v: Array, v_next: Array, hp: HyperParams) -> tuple[Array, Array]:
+    adv = advantages.gae(batch.reward, v, v_next, batch.terminated, batch.done, gamma=hp.gamma, lam=hp.gae_lambda)
+    return adv, jnp.ones_like(batch.reward)
+
+
+def _masked_gae(batch: Batch, v: Array, v_next: Array, hp: HyperParams) -> tuple[Array, Array]:
+    adv = advantages.masked_gae(batch.reward, v, v_next, batch.terminated, batch.done, batch.unsafe, gamma=hp.gamma,
+                                lam=hp.gae_lambda)
+    return adv, jnp.ones_like(batch.reward)
+
+
+def _masked_mc(batch: Batch, v: Array, v_next: Array, hp: HyperParams) -> tuple[Array, Array]:
+    return advantages.masked_mc(batch.reward, v, v_next, batch.terminated, batch.truncated, batch.done,
+                                batch.unsafe, gamma=hp.gamma)
+
+
+def _td_lambda_targets(batch: Batch, v: Array, adv: Array) -> tuple[Array, Array]:
+    return (adv + v)[..., None], jnp.ones_like(batch.reward)[..., None]
+
+
+def _head_targets(batch: Batch, v: Array, adv: Any, n: int) -> tuple[Array, Array]:
+    return reward_heads.head_targets(batch.reward, batch.terminated, batch.truncated, batch.unsafe, v, n)

@@ -1,0 +1,177 @@
+"""Evaluation of trained policies (paper Section 5).
+
+- ``evaluate``: N vmapped episodes with the stochastic policy (or its mean), optionally with every
+  risk set to 0: the paper's *task performance* (Fig. 3c: rho = 0, 10^3 trajectories per seed, all
+  of which complete the task or run out of time).
+- ``deterministic_trajectory``: the path of the mean action from the start (Fig. 2).
+- ``vector_field``: the mean action on a grid of positions (Fig. 2).
+- ``eval_row``: one trained row's final evaluation, as the runner and ``mcpo eval`` report it.
+Episodes run for a fixed ``max_steps`` under the env's ``step`` with an "alive" mask (what follows the end
+of an episode is ignored), so everything is a fixed-cost scan and any env of the contract
+(``envs_jax.contract``) can be evaluated. The task performance needs the env's risk-free variant: its
+``risk_free(params)`` method, or else a ``rho``/``risk``/``patch_risk`` field set to 0
+(:func:`has_risk_free`).
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from collections.abc import Callable, Sequence
+from functools import partial
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from envs_jax.contract import env_name
+from envs_jax.wrappers import without_stats
+from mcpo_jax.algo import distributions, update
+from mcpo_jax.config import check_int
+
+Array = jax.Array
+PolicyFn = Callable[[Any, Array], tuple[Array, ...]]
+
+RISK_FIELDS = ("rho", "risk", "risks", "patch_risk")
+#: Folded into each seed's key for the final evaluations (so they do not reuse training randomness).
+EVAL_SALT = 0x5EED
+#: Per-row evaluation results (:func:`eval_row`), under ``task`` (risks 0) and ``eval`` (true risk).
+EVAL_FIELDS = ("return", "unsafe_prob", "goal_prob", "length")
+
+
+def has_risk_free(env: Any, env_params: Any) -> bool:
+    """Whether ``env`` has a risk-free variant for the task performance (see the module docstring)."""
+    env = without_stats(env)
+    return callable(getattr(env, "risk_free", None)) or any(hasattr(env_params, f) for f in RISK_FIELDS)
+
+
+def risk_free(env_params: Any, env: Any = None) -> Any:
+    """``env_params`` of the task without its risk: ``env.risk_free(env_params)`` when ``env`` defines it,
+    else every risk field set to 0 (rho for navigation, the patch risks for foraging)."""
+    base = without_stats(env)
+    if callable(getattr(base, "risk_free", None)):
+        return base.risk_free(env_params)
+    changes = {f: jnp.zeros_like(jnp.asarray(getattr(env_params, f))) for f in RISK_FIELDS
+               if hasattr(env_params, f)}
+    if not changes:
+        raise ValueError(f"{env_name(base) if base is not None else type(env_params).__name__} has no risk-free "
+                         f"variant: define risk_free(params) on the env or a params field among "
+                         f"{', '.join(RISK_FIELDS)} (docs/envs.md)")
+    return env_params.replace(**changes)
+
+
+def _check_env_params(env: Any, env_params: Any) -> None:
+    """``env_params`` must be the params type of ``env`` (e.g. not Foraging's params for LakeWorld)."""
+    expected = type(env.default_params)
+    if not isinstance(env_params, expected):
+        raise ValueError(f"env_params must be the params of {env_name(env)} (a {expected.__name__}), "
+                         f"got {type(env_params).__name__}")
+
+
+def _check_key(key: Any) -> None:
+    """``key`` must be one PRNG key: ``jax.random.PRNGKey(seed)`` or ``jax.random.key(seed)``."""
+    dtype = getattr(key, "dtype", None)
+    shape = getattr(key, "shape", None)
+    typed = dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key)
+    raw = dtype is not None and dtype == jnp.uint32 and shape is not None and len(shape) == 1
+    if not ((typed and shape == ()) or raw):
+        raise ValueError(f"key must be one PRNG key (jax.random.PRNGKey(seed) or jax.random.key(seed)), got {key!r}")
+
+
+def evaluate(env: Any, env_params: Any, policy: PolicyFn, policy_params: Any, key: Array, *,
+             num_episodes: int = 1000, zero_risk: bool = False, deterministic: bool = False) -> dict[str, Array]:
+    """Per-episode ``return``, ``unsafe``, ``goal``, ``length`` (arrays ``[num_episodes]``)."""
+    check_int("num_episodes", num_episodes)
+    env = without_stats(env)
+    _check_env_params(env, env_params)
+    _check_key(key)
+    ep = risk_free(env_params, env) if zero_risk else env_params
+    max_steps = env.max_steps
+    dist = distributions.for_space(env.action_space(ep))
+
+    def episode(k: Array) -> dict[str, Array]:
+        k_reset, k_run = jax.random.split(k)
+        obs, state = env.reset(k_reset, ep)
+
+        def step(carry, ks):
+            obs, state, alive, ret, length, unsafe, goal = carry
+            k_act, k_env = jax.random.split(ks)
+            d = policy(policy_params, obs)
+            action = dist.mode(d) if deterministic else dist.sample(k_act, d)
+            obs2, state2, reward, _, done, info = env.step(k_env, state, action, ep)
+            ret = ret + jnp.where(alive, reward, 0.0)
+            length = length + alive.astype(jnp.int32)
+            unsafe = unsafe | (alive & info["unsafe"])
+            goal = goal | (alive & info["goal"])
+            alive = alive & ~done
+            return (obs2, state2, alive, ret, length, unsafe, goal), None
+
+        init = (obs, state, jnp.array(True), jnp.zeros(()), jnp.zeros((), jnp.int32), jnp.array(False),
+                jnp.array(False))
+        (_, _, _, ret, length, unsafe, goal), _ = jax.lax.scan(step, init, jax.random.split(k_run, max_steps))
+        return {"return": ret, "unsafe": unsafe, "goal": goal, "length": length}
+
+    return jax.vmap(episode)(jax.random.split(key, num_episodes))
+
+
+def deterministic_trajectory(env: Any, env_params: Any, policy: PolicyFn, policy_params: Any,
+                             start: Array | None = None, zero_risk: bool = True) -> tuple[Array, Array]:
+    """Positions ``[max_steps + 1, 2]`` of the mean-action path from ``start`` (default: the env's
+    start) and a mask ``[max_steps + 1]`` of the positions reached before the episode ended.
+    By default risks are off, so the drawn path is the one the policy intends, not one cut short."""
+    env = without_stats(env)
+    _check_env_params(env, env_params)
+    ep = risk_free(env_params, env) if zero_risk else env_params
+    obs, state = env.reset_env(jax.random.PRNGKey(0), ep)
+    if start is not None:
+        start = jnp.asarray(start, jnp.float32)
+        if start.shape != (2,):
+            raise ValueError(f"start must be a position of shape (2,), got shape {start.shape}")
+        state = state.replace(pos=start)
+        obs = obs.at[:2].set(start)
+
+    def step(carry, k):
+        obs, state, alive = carry
+        mean, _ = policy(policy_params, obs)
+        obs2, state2, _, _, done, _ = env.step_env(k, state, mean, ep)
+        return (obs2, state2, alive & ~done), (state2.pos, alive)
+
+    (_, _, _), (pos, alive) = jax.lax.scan(step, (obs, state, jnp.array(True)),
+                                           jax.random.split(jax.random.PRNGKey(1), env.max_steps))
+    return jnp.concatenate([state.pos[None], pos]), jnp.concatenate([jnp.array([True]), alive])
+
+
+def vector_field(policy: PolicyFn, policy_params: Any, *, bound: float = 5.0, n: int = 21,
+                 extra_obs: Array | None = None) -> tuple[Array, Array, Array, Array]:
+    """``X, Y, U, V`` on an ``n x n`` grid: the mean action (clipped to [-1, 1]) at each position.
+    ``extra_obs`` is appended to each position (e.g. the foraging patch mask)."""
+    check_int("n", n)
+    if isinstance(bound, bool) or not isinstance(bound, numbers.Real) or not 0 < bound < math.inf:
+        raise ValueError(f"bound must be a finite number > 0, got {bound!r}")
+    xs = jnp.linspace(-bound, bound, n)
+    X, Y = jnp.meshgrid(xs, xs)
+    pos = jnp.stack([X.ravel(), Y.ravel()], axis=-1)
+    obs = pos if extra_obs is None else jnp.concatenate(
+        [pos, jnp.broadcast_to(extra_obs, (pos.shape[0],) + jnp.shape(extra_obs))], axis=-1)
+    mean, _ = policy(policy_params, obs)
+    a = jnp.clip(mean, -1.0, 1.0)
+    return X, Y, a[:, 0].reshape(X.shape), a[:, 1].reshape(X.shape)
+
+
+def eval_row(static: Any, policy_params: Any, key: Array, env_params: Any, episodes: int,
+             parts: Sequence[str] = ("task", "eval")) -> dict[str, Any]:
+    """One row's evaluation: ``episodes`` episodes of the stochastic policy with every risk set to 0 (``task``,
+    when the env has a risk-free variant) and with the true risk (``eval``), keys
+    ``split(fold_in(key, EVAL_SALT))`` whichever ``parts`` are asked; the means of :data:`EVAL_FIELDS`."""
+    keys = dict(zip(("task", "eval"), jax.random.split(jax.random.fold_in(key, EVAL_SALT)), strict=True))
+    task = has_risk_free(static.env, env_params)
+    res = {}
+    for part in parts:
+        if part == "task" and not task:
+            continue
+        ev = evaluate(static.env, env_params, partial(update.policy, static), policy_params, keys[part],
+                      num_episodes=episodes, zero_risk=part == "task")
+        res[part] = {"return": jnp.mean(ev["return"]), "unsafe_prob": jnp.mean(ev["unsafe"].astype(jnp.float32)),
+                     "goal_prob": jnp.mean(ev["goal"].astype(jnp.float32)),
+                     "length": jnp.mean(ev["length"].astype(jnp.float32))}
+    return res

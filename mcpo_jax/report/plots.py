@@ -1,0 +1,228 @@
+"""Figures of the paper's experiments (matplotlib, Agg canvas; no pyplot state is touched).
+
+- :func:`learning_curves`: Figures 3, 4, 5 and 7: one panel per training metric (mean over seeds and
+  a t-based 95% band, ``mean +- t_{0.975, n-1} * std / sqrt(n)``, see :func:`mcpo_jax.report.significance.mean_ci`),
+  optional horizontal bound lines (the ``1 - delta`` of the unsafe probability) and optionally a final
+  panel of the rho = 0 task performance (per-seed points, the mean and its 95% interval per algorithm).
+- :func:`vector_fields`: Figure 2: the mean-action field of a policy on a grid, its deterministic
+  trajectories and the unsafe regions, one panel per (environment, algorithm).
+
+Every figure is written as PNG next to a CSV of exactly the plotted numbers; both files are written
+atomically (to a temporary file in the same folder, then ``os.replace``), so an interrupted run
+never leaves a truncated figure. CPO is always red and MCPO blue.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.patches import Circle, Rectangle
+from matplotlib.ticker import MaxNLocator
+
+from mcpo_jax.atomic import atomic_write_bytes, atomic_write_text
+from mcpo_jax.report.significance import mean_ci
+
+COLORS = {"cpo": "#d62728", "mcpo": "#1f77b4"}
+LABELS = {"cpo": "CPO", "mcpo": "MCPO"}
+DPI = 120
+
+
+def color(algo: str) -> str:
+    """The colour of an algorithm (grey for anything else)."""
+    return COLORS.get(algo, "#7f7f7f")
+
+
+def label(algo: str) -> str:
+    return LABELS.get(algo, algo)
+
+
+def save_png(fig: Figure, path: str | Path) -> None:
+    """Render ``fig`` to PNG and write it atomically."""
+    buf = io.BytesIO()
+    FigureCanvasAgg(fig)
+    fig.savefig(buf, format="png", dpi=DPI)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def write_csv(path: str | Path, header: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:
+    """Write a CSV atomically; floats as ``%.6g``, NaN as ``nan``."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    for row in rows:
+        w.writerow([f"{v:.6g}" if isinstance(v, (float, np.floating)) else v for v in row])
+    atomic_write_text(path, buf.getvalue())
+
+
+def _check_curves(curves: Mapping[str, Mapping[str, np.ndarray]], metrics: Sequence[str]) -> int:
+    if not curves:
+        raise ValueError("curves must hold at least one algorithm")
+    seeds = None
+    for algo, per_metric in curves.items():
+        for m in metrics:
+            if m not in per_metric:
+                raise ValueError(f"curves[{algo!r}] has no metric {m!r}; has {', '.join(sorted(per_metric))}")
+            arr = np.asarray(per_metric[m])
+            if arr.ndim != 2:
+                raise ValueError(f"curves[{algo!r}][{m!r}] must be [seeds, iterations], got shape {arr.shape}")
+            seeds = arr.shape[0] if seeds is None else max(seeds, arr.shape[0])
+    return int(seeds or 0)
+
+
+def learning_curves(png: str | Path, csv_path: str | Path, title: str,
+                    curves: Mapping[str, Mapping[str, np.ndarray]],
+                    panels: Sequence[tuple[str, str]], *,
+                    bounds: Mapping[str, tuple[float, str]] | None = None,
+                    task: Mapping[str, np.ndarray] | None = None,
+                    task_label: str = "task performance (rho = 0)",
+                    styles: Mapping[str, tuple[str, str]] | None = None) -> None:
+    """Panels of training curves (and a task-performance panel) with their CSV.
+
+    ``curves[algo][metric]`` is ``[seeds, iterations]``; ``panels`` lists ``(metric, y label)``;
+    ``bounds[metric] = (value, label)`` draws a dashed horizontal line; ``task[algo]`` is the per-seed
+    task performance ``[seeds]`` for the last panel. The CSV has one row per (panel, algorithm,
+    iteration): ``mean``, ``ci_low``, ``ci_high`` (95%, t-based), ``n`` (seeds with a value) and the
+    per-seed values; the task panel uses ``iteration = final``; bound lines are rows with
+    ``algo = bound``. ``styles[key] = (colour, label)`` draws a curve key other than an algorithm's
+    (default: :func:`color` and :func:`label` of the key).
+    """
+    styles = dict(styles or {})
+
+    def style(key: str) -> tuple[str, str]:
+        return styles.get(key, (color(key), label(key)))
+
+    bounds = dict(bounds or {})
+    metrics = [m for m, _ in panels]
+    seeds = _check_curves(curves, metrics)
+    if task is not None:
+        seeds = max([seeds] + [np.asarray(v).shape[0] for v in task.values()])
+    n_panels = len(panels) + (task is not None)
+    fig = Figure(figsize=(4.6 * n_panels, 3.8))
+    axes = fig.subplots(1, n_panels, squeeze=False)[0]
+    header = ["panel", "metric", "algo", "iteration", "mean", "ci_low", "ci_high", "n",
+              *(f"seed_{s}" for s in range(seeds))]
+    rows: list[list[Any]] = []
+    letters = "abcdefgh"
+
+    def seed_cols(values: np.ndarray) -> list[float]:
+        vals = [float(v) for v in values]
+        return vals + [float("nan")] * (seeds - len(vals))
+
+    for p, (metric, ylabel) in enumerate(panels):
+        ax = axes[p]
+        for algo, per_metric in curves.items():
+            y = np.asarray(per_metric[metric], dtype=np.float64)
+            mean, lo, hi, n = mean_ci(y, axis=0)
+            it = np.arange(1, y.shape[1] + 1)
+            c, name = style(algo)
+            ax.plot(it, mean, color=c, label=name, lw=1.6)
+            ax.fill_between(it, lo, hi, color=c, alpha=0.2, lw=0)
+            for i in range(y.shape[1]):
+                rows.append([letters[p], metric, algo, int(it[i]), mean[i], lo[i], hi[i], int(n[i]),
+                             *seed_cols(y[:, i])])
+        if metric in bounds:
+            value, blabel = bounds[metric]
+            ax.axhline(value, color="k", ls="--", lw=1.0, label=blabel)
+            rows.append([letters[p], metric, "bound", "", float(value), "", "", "", *([""] * seeds)])
+        if metric.endswith("_prob"):  # a probability: the band is drawn within [0, 1] (the CSV is not clipped)
+            ax.set_ylim(-0.03, 1.03)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.set_xlabel("iteration")
+        ax.set_ylabel(ylabel)
+        ax.set_title(f"({letters[p]}) {ylabel}")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    if task is not None:
+        rows += _task_panel(axes[len(panels)], letters[len(panels)], task, task_label, style, seed_cols)
+    fig.suptitle(title)
+    fig.tight_layout()
+    write_csv(csv_path, header, rows)
+    save_png(fig, png)
+
+
+def _task_panel(ax: Any, letter: str, task: Mapping[str, np.ndarray], task_label: str,
+                style: Callable[[str], tuple[str, str]], seed_cols: Callable[[np.ndarray], list[float]]
+                ) -> list[list[Any]]:
+    """The task-performance panel of :func:`learning_curves`: every seed's value and the mean with its 95% CI
+    per curve key; returns its CSV rows."""
+    rows = []
+    for j, (algo, values) in enumerate(task.items()):
+        v = np.asarray(values, dtype=np.float64)
+        mean, lo, hi, n = mean_ci(v[:, None], axis=0)
+        jitter = np.linspace(-0.12, 0.12, max(len(v), 1))
+        ax.scatter(j + jitter[: len(v)], v, color=style(algo)[0], s=14, alpha=0.6)
+        ax.errorbar([j + 0.3], [mean[0]], yerr=[[mean[0] - lo[0]], [hi[0] - mean[0]]], fmt="o",
+                    color=style(algo)[0], capsize=4)
+        rows.append([letter, "task_return", algo, "final", mean[0], lo[0], hi[0], int(n[0]), *seed_cols(v)])
+    ax.set_xticks(range(len(task)), [style(a)[1] for a in task])
+    ax.set_xlim(-0.6, len(task) - 0.4)
+    ax.set_ylabel(task_label)
+    ax.set_title(f"({letter}) {task_label}")
+    ax.grid(alpha=0.3, axis="y")
+    return rows
+
+
+def draw_regions(ax: Any, regions: Any, *, goal: Sequence[float] | None = None, goal_radius: float = 0.5,
+                 bound: float = 5.0) -> None:
+    """Unsafe circles and rectangles (``envs_jax.geometry.Regions``, as arrays), the goal disc, bounds."""
+    for (cx, cy), r in zip(np.asarray(regions.circle_centers), np.asarray(regions.circle_radii), strict=True):
+        ax.add_patch(Circle((float(cx), float(cy)), float(r), color="#8fb8de", alpha=0.6, lw=0))
+    for lo, hi in zip(np.asarray(regions.rect_lows), np.asarray(regions.rect_highs), strict=True):
+        ax.add_patch(Rectangle((float(lo[0]), float(lo[1])), float(hi[0] - lo[0]), float(hi[1] - lo[1]),
+                               color="#8fb8de", alpha=0.6, lw=0))
+    if goal is not None:
+        ax.add_patch(Circle((float(goal[0]), float(goal[1])), goal_radius, fill=False, color="green", lw=1.5))
+    ax.set_xlim(-bound, bound)
+    ax.set_ylim(-bound, bound)
+    ax.set_aspect("equal")
+
+
+def vector_fields(png: str | Path, csv_path: str | Path, title: str, panels: Sequence[Mapping[str, Any]]) -> None:
+    """Figure 2: one panel per entry of ``panels``, each a mapping with ``title``, ``algo``,
+    ``regions`` (a ``Regions``), ``goal``, ``goal_radius``, ``bound``, ``start``, the field ``X, Y, U, V``
+    (``[n, n]``, the mean action of seed 0) and ``trajectories`` ``[seeds, T + 1, 2]`` with ``reached``
+    ``[seeds, T + 1]`` (positions reached before the episode ended). Seed 0's path is drawn bold.
+
+    CSV rows: ``panel, kind (field|trajectory), seed, index, x, y, u, v`` (u, v empty for trajectories;
+    trajectory rows only for reached positions).
+    """
+    if not panels:
+        raise ValueError("panels must not be empty")
+    cols = 2 if len(panels) > 1 else 1
+    nrows = (len(panels) + cols - 1) // cols
+    fig = Figure(figsize=(5.0 * cols, 5.0 * nrows))
+    axes = fig.subplots(nrows, cols, squeeze=False).ravel()
+    rows: list[list[Any]] = []
+    letters = "abcdefgh"
+    for p, panel in enumerate(panels):
+        ax = axes[p]
+        draw_regions(ax, panel["regions"], goal=panel["goal"], goal_radius=float(panel["goal_radius"]),
+                     bound=float(panel["bound"]))
+        X, Y, U, V = (np.asarray(panel[k], dtype=np.float64) for k in ("X", "Y", "U", "V"))
+        ax.quiver(X, Y, U, V, color="0.35", angles="xy", scale_units="xy", scale=2.2, width=0.003)
+        for idx, (x, y, u, v) in enumerate(zip(X.ravel(), Y.ravel(), U.ravel(), V.ravel(), strict=True)):
+            rows.append([letters[p], "field", 0, idx, float(x), float(y), float(u), float(v)])
+        traj = np.asarray(panel["trajectories"], dtype=np.float64)
+        reached = np.asarray(panel["reached"], dtype=bool)
+        for s in range(traj.shape[0]):
+            path = traj[s][reached[s]]
+            ax.plot(path[:, 0], path[:, 1], color=color(panel["algo"]), lw=2.2 if s == 0 else 0.8,
+                    alpha=1.0 if s == 0 else 0.45, zorder=3 if s == 0 else 2)
+            for idx, (x, y) in enumerate(path):
+                rows.append([letters[p], "trajectory", s, idx, float(x), float(y), "", ""])
+        start = np.asarray(panel["start"], dtype=np.float64)
+        ax.plot([start[0]], [start[1]], "ko", ms=5)
+        ax.set_title(f"({letters[p]}) {panel['title']}")
+    for ax in axes[len(panels):]:
+        ax.set_visible(False)
+    fig.suptitle(title)
+    fig.tight_layout()
+    write_csv(csv_path, ["panel", "kind", "seed", "index", "x", "y", "u", "v"], rows)
+    save_png(fig, png)
