@@ -8,6 +8,8 @@ from typing import Any
 from envs_jax.brax_env import from_brax, make_brax
 from envs_jax.core import Box, Discrete, Env, did_you_mean
 from envs_jax.gymnax_env import from_gymnax, make_gymnax, to_gymnax
+from envs_jax.velocity import SUFFIX as VELOCITY_SUFFIX
+from envs_jax.velocity import make_velocity
 
 _REGISTRY: dict[str, Callable[..., tuple[Env, Any]]] = {}
 #: Name prefixes ``make`` dispatches to the adapters (``gymnax/CartPole-v1``, ``brax/hopper``).
@@ -36,13 +38,18 @@ def make(name: str, **overrides: Any) -> tuple[Env, Any]:
     Besides the names of :func:`registered`, ``gymnax/<id>`` wraps a gymnax env
     (:func:`envs_jax.gymnax_env.make_gymnax`, overrides ``unsafe_reward``, ``max_steps``, ...) and
     ``brax/<name>`` a Brax env with falling unsafe (:func:`envs_jax.brax_env.make_brax`, overrides
-    ``unsafe_reward``, ``max_steps``, ``healthy_reward``, ``backend``); they need the optional extras
+    ``unsafe_reward``, ``max_steps``, ``healthy_reward``, ``backend``) and ``brax/<name>-velocity`` one of
+    Safety-Gymnasium's velocity tasks (:func:`envs_jax.velocity.make_velocity`: a per-step cost for speeding,
+    falls a plain termination; ``hopper``, ``walker2d``, ``halfcheetah``, ``swimmer``, ``ant``,
+    ``humanoid``); they need the optional extras
     ``mcpo-jax[gymnax]`` and ``mcpo-jax[brax]``. ``module.path:factory`` imports ``module.path`` and calls
     its ``factory(**overrides) -> (env, params)``: a user's own env by name, also on the command line
     (``mcpo train --env my_envs:make_ledge``) and in a run's saved spec.
     """
     if isinstance(name, str) and name.startswith(GYMNAX_PREFIX) and name not in _REGISTRY:
         return make_gymnax(name[len(GYMNAX_PREFIX):], **overrides)
+    if isinstance(name, str) and name.startswith(BRAX_PREFIX) and name.endswith(VELOCITY_SUFFIX):
+        return make_velocity(name[len(BRAX_PREFIX):-len(VELOCITY_SUFFIX)], **overrides)
     if isinstance(name, str) and name.startswith(BRAX_PREFIX) and name not in _REGISTRY:
         return make_brax(name[len(BRAX_PREFIX):], **overrides)
     if isinstance(name, str) and ":" in name and name not in _REGISTRY:

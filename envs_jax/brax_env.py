@@ -36,6 +36,7 @@ import contextlib
 import inspect
 import io
 import warnings
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -50,6 +51,8 @@ EXTRA_HINT = 'pip install "mcpo-jax[brax]"'
 BACKENDS = ("generalized", "positional", "spring", "mjx")
 DEFAULT_BACKEND = "spring"
 DEFAULT_MAX_STEPS = 1000
+#: ``cost_fn(state, action, next_state) -> cost``: a per-step cost from Brax's states around a step.
+CostFn = Callable[[Any, Array, Any], Array]
 
 
 def _brax_envs() -> Any:
@@ -88,12 +91,15 @@ class BraxEnvState:
 class BraxEnv(Env):
     """A Brax environment under the envs_jax contract (built by :func:`from_brax`)."""
 
-    def __init__(self, brax_env: Any, *, name: str, max_steps: int, backend: str, healthy_reward: float):
+    def __init__(self, brax_env: Any, *, name: str, max_steps: int, backend: str, healthy_reward: float,
+                 cost_fn: CostFn | None = None, falls_unsafe: bool = True):
         self._brax = brax_env
         self._name = name
         self.max_steps = int(max_steps)
         self.backend = backend
         self.healthy_reward = float(healthy_reward)
+        self.cost_fn = cost_fn
+        self.falls_unsafe = bool(falls_unsafe)
         self._obs_dim = int(brax_env.observation_size)
         self._act_dim = int(brax_env.action_size)
         ctrl = getattr(getattr(getattr(brax_env, "sys", None), "actuator", None), "ctrl_range", None)
@@ -132,24 +138,31 @@ class BraxEnv(Env):
         return state.obs.astype(jnp.float32), BraxEnvState(brax_state=state, time=jnp.zeros((), jnp.int32))
 
     def step_env(self, key: Array, state: BraxEnvState, action: Array, params: BraxParams):
-        """Brax's ``step`` with the action clipped; unsafe = Brax's ``done`` (module docstring)."""
+        """Brax's ``step`` with the action clipped; a fall (Brax's ``done``) is unsafe, or with ``falls_unsafe``
+        False a plain termination; the cost is ``cost_fn(state, action, next_state)`` when given, else the
+        unsafe flag (module docstring)."""
         del key  # Brax's step is deterministic
         action = jnp.clip(jnp.asarray(action, jnp.float32), self._act_low, self._act_high)
         nxt = self._brax.step(state.brax_state, action)
-        unsafe = jnp.asarray(nxt.done).reshape(()) > 0.5
+        fell = jnp.asarray(nxt.done).reshape(()) > 0.5
+        unsafe = fell & self.falls_unsafe
         time = state.time + 1
-        truncated = (time >= self.max_steps) & ~unsafe
+        truncated = (time >= self.max_steps) & ~fell
         reward = jnp.where(unsafe, jnp.asarray(params.unsafe_reward, jnp.float32),
                            jnp.asarray(nxt.reward, jnp.float32).reshape(()))
-        info = {"terminated": unsafe, "truncated": truncated, "unsafe": unsafe, "goal": jnp.zeros((), jnp.bool_)}
+        if self.cost_fn is None:
+            cost = unsafe.astype(jnp.float32)
+        else:
+            cost = jnp.asarray(self.cost_fn(state.brax_state, action, nxt), jnp.float32).reshape(())
+        info = {"terminated": fell, "truncated": truncated, "unsafe": unsafe, "goal": jnp.zeros((), jnp.bool_)}
         info.update({f"brax_{k}": jnp.asarray(v, jnp.float32) for k, v in nxt.metrics.items()})
-        done = unsafe | truncated
-        return (nxt.obs.astype(jnp.float32), BraxEnvState(brax_state=nxt, time=time), reward,
-                unsafe.astype(jnp.float32), done, info)
+        return (nxt.obs.astype(jnp.float32), BraxEnvState(brax_state=nxt, time=time), reward, cost,
+                fell | truncated, info)
 
 
 def from_brax(name: str, *, backend: str = DEFAULT_BACKEND, healthy_reward: float = 0.0,
-              max_steps: int = DEFAULT_MAX_STEPS, **env_kwargs: Any) -> tuple[BraxEnv, BraxParams]:
+              max_steps: int = DEFAULT_MAX_STEPS, cost_fn: CostFn | None = None, falls_unsafe: bool = True,
+              **env_kwargs: Any) -> tuple[BraxEnv, BraxParams]:
     """``env, params = from_brax("hopper")``: a Brax env (``brax.envs.get_environment(name, backend=backend,
     healthy_reward=healthy_reward, **env_kwargs)``) under the envs_jax contract.
 
@@ -161,7 +174,11 @@ def from_brax(name: str, *, backend: str = DEFAULT_BACKEND, healthy_reward: floa
 
     ``backend`` is one of ``generalized``, ``positional``, ``spring`` (default: the fastest here), ``mjx``;
     ``healthy_reward`` a finite number (nonzero only for envs whose constructor takes it); ``max_steps`` the
-    episode length (an int >= 1). ``env_kwargs`` go to the Brax env's constructor. Bad values raise ``ValueError``
+    episode length (an int >= 1). ``cost_fn(state, action, next_state) -> cost`` (Brax ``State``s before and
+    after the step, the clipped action; a jittable scalar) gives a per-step cost for ``Config.cost_limit``, as
+    ``from_gymnax``'s does; without it the cost is the unsafe flag. ``falls_unsafe=False`` makes a fall a plain
+    termination (not unsafe, Brax's reward paid), as in Gymnasium. ``env_kwargs`` go to the Brax env's
+    constructor. Bad values raise ``ValueError``
     naming the field and what is allowed, before anything is built or compiled.
     """
     envs = _brax_envs()
@@ -176,6 +193,10 @@ def from_brax(name: str, *, backend: str = DEFAULT_BACKEND, healthy_reward: floa
         raise ValueError(f"healthy_reward must be a scalar, got shape {arr.shape}")
     if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
         raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
+    if cost_fn is not None and not callable(cost_fn):
+        raise ValueError(f"cost_fn must be None or a callable cost_fn(state, action, next_state), got {cost_fn!r}")
+    if not isinstance(falls_unsafe, (bool, np.bool_)):
+        raise ValueError(f"falls_unsafe must be True or False, got {falls_unsafe!r}")
     cls = envs._envs[name]
     kwargs = dict(env_kwargs)
     if _takes(cls, "healthy_reward"):
@@ -195,7 +216,7 @@ def from_brax(name: str, *, backend: str = DEFAULT_BACKEND, healthy_reward: floa
     except TypeError as err:
         raise ValueError(f"brax/{name}: bad env keyword argument(s) {', '.join(sorted(env_kwargs))}: {err}") from err
     env = BraxEnv(brax_env, name=f"brax/{name}", max_steps=int(max_steps), backend=backend,
-                  healthy_reward=float(arr))
+                  healthy_reward=float(arr), cost_fn=cost_fn, falls_unsafe=bool(falls_unsafe))
     return env, env.default_params
 
 

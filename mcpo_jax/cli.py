@@ -412,8 +412,10 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         from mcpo_jax.experiments.summary import write_summary
 
         print(f"summary: {write_summary(out)}")
+        written = set()
         for name, write_report in REPORTS.items():  # the experiments beyond the paper that have run
-            if paper.load_result(out / name) is not None:
+            if paper.load_result(out / paper.EXPERIMENTS[name].path) is not None and write_report not in written:
+                written.add(write_report)
                 print(f"{name}: {write_report(out)}")
         return 0
     changes: dict[str, Any] = {}

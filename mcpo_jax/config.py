@@ -26,11 +26,14 @@ from flax import struct
 
 ALGOS = ("cpo", "mcpo")
 FLOAT32_MAX = 3.4028234663852886e38
-ADVANTAGES = ("gae", "masked_mc")
+ADVANTAGES = ("gae", "masked_mc", "unmasked_gae")
+VALUE_MODELS = ("heads", "scalar")
+COST_VALUE_OUTPUTS = ("sigmoid", "linear")
+CONSTRAINT_UNITS = ("per_sample", "per_episode")
 
 # Names of the traceable fields, in the order of HyperParams.
 TRACEABLE = ("gamma", "gae_lambda", "kl_step", "delta", "cg_damping", "value_lr", "cost_value_lr",
-             "init_log_std", "cost_limit")
+             "init_log_std", "cost_limit", "cost_gamma")
 
 
 @struct.dataclass
@@ -46,6 +49,7 @@ class HyperParams:
     cost_value_lr: jax.Array | float
     init_log_std: jax.Array | float
     cost_limit: jax.Array | float  # 0.0 (unused) under the paper's constraint
+    cost_gamma: jax.Array | float  # 0.0 (unused) when the cost advantages share gamma
 
 
 class _ValidatedFields(type):
@@ -66,7 +70,8 @@ class Config(metaclass=_ValidatedFields):
 
     Static (change shapes or compiled structure): ``algo``, ``advantage``, ``num_envs``,
     ``num_steps``, ``num_iterations``, ``hidden``, ``cg_iters``, ``line_search_steps``,
-    ``value_epochs``, ``value_minibatches``, ``n_heads``, ``fvp_fraction``, ``eval_block``.
+    ``value_epochs``, ``value_minibatches``, ``n_heads``, ``fvp_fraction``, ``eval_block``, ``cost_window``,
+    ``constraint_units``, ``cost_value_output``, ``value_model``.
     Traceable (see ``TRACEABLE``): ``gamma``, ``gae_lambda``, ``kl_step`` (kappa, Eq. 7),
     ``delta`` (the safety level of Eq. 3: the bound is ``J_C <= 1 - delta``), ``cg_damping``,
     ``value_lr``, ``cost_value_lr``, ``init_log_std``, ``cost_limit`` (when set).
@@ -78,7 +83,17 @@ class Config(metaclass=_ValidatedFields):
     its value is traceable. MCPO keeps the paper's constraint: its masking is defined by unsafe terminations.
 
     ``advantage``: ``"gae"`` is Eq. 13 for CPO and the masked Eq. 14 for MCPO; ``"masked_mc"`` is the
-    masked Monte Carlo estimator of Section 4.4.4 (MCPO only).
+    masked Monte Carlo estimator of Section 4.4.4 (MCPO only); ``"unmasked_gae"`` is MCPO's reward heads with
+    plain GAE (Eq. 13), an ablation that charges the unsafe transition the lost future reward.
+    ``value_model``: ``None`` is the algorithm's own (CPO one output, MCPO ``n_heads`` reward heads and a
+    bootstrap head); ``"scalar"`` gives MCPO one output fitted to its masked lambda-returns (an ablation).
+
+    The cost side's options (docs/design.md, "The cost side's options"); the defaults are the paper's:
+    ``cost_gamma`` (``None``: the cost advantages and cost value use ``gamma``; a number in (0, 1]: their own
+    discount, traceable when set), ``cost_window`` (J_C and L from the episodes that ended in the last
+    ``cost_window`` iterations, pooled; 1: this batch's), ``constraint_units`` (``"per_sample"``: c = (J_C -
+    d) / L, the surrogate's units; ``"per_episode"``: c = J_C - d) and ``cost_value_output`` (``None``: a
+    sigmoid under the paper's constraint, linear under a per-step cost; or ``"sigmoid"``/``"linear"``).
 
     ``fvp_fraction``: the share of the batch on which the Fisher-vector products are formed (every
     ``round(1 / fvp_fraction)``-th sample, as in the CPO author's code).
@@ -112,6 +127,11 @@ class Config(metaclass=_ValidatedFields):
     cost_value_lr: float = 1e-3
     init_log_std: float = 0.0
     cost_limit: float | None = None
+    cost_gamma: float | None = None
+    cost_window: int = 1
+    constraint_units: str = "per_sample"
+    cost_value_output: str | None = None
+    value_model: str | None = None
 
     def __post_init__(self) -> None:
         _check_choice("algo", self.algo, ALGOS)
@@ -146,6 +166,27 @@ class Config(metaclass=_ValidatedFields):
             if self.algo != "cpo":
                 raise ValueError("cost_limit (a per-step cost constraint) is for algo='cpo'; MCPO keeps the "
                                  "paper's constraint on unsafe terminations (cost_limit=None, with delta)")
+        self._check_constraint_fields()
+
+    def _check_constraint_fields(self) -> None:
+        """The cost side's options (docs/design.md, "The cost side's options") and MCPO's ablations."""
+        if self.cost_gamma is not None:
+            if isinstance(self.cost_gamma, bool) or not isinstance(self.cost_gamma, (int, float)):
+                raise ValueError(f"cost_gamma must be None (the cost advantages use gamma) or a number in (0, 1], "
+                                 f"got {self.cost_gamma!r}")
+            _check_range("cost_gamma", self.cost_gamma, 0.0, 1.0, lo_open=True)
+        check_int("cost_window", self.cost_window, 1)
+        _check_choice("constraint_units", self.constraint_units, CONSTRAINT_UNITS)
+        if self.cost_value_output is not None:
+            _check_choice("cost_value_output", self.cost_value_output, COST_VALUE_OUTPUTS)
+        if self.value_model is not None:
+            _check_choice("value_model", self.value_model, VALUE_MODELS)
+            if self.algo == "cpo" and self.value_model != "scalar":
+                raise ValueError("value_model='heads' (n reward heads, Eq. 17) is MCPO's; CPO's value model is "
+                                 "scalar (value_model=None or 'scalar')")
+        if self.advantage == "unmasked_gae" and self.algo != "mcpo":
+            raise ValueError("advantage='unmasked_gae' (MCPO's heads with plain GAE, an ablation) is for "
+                             "algo='mcpo' (CPO allows advantage='gae')")
 
     @property
     def per_step_cost(self) -> bool:
@@ -161,6 +202,7 @@ class Config(metaclass=_ValidatedFields):
         """The traceable fields as a pytree of float32 scalars."""
         values = {name: getattr(self, name) for name in TRACEABLE}
         values["cost_limit"] = 0.0 if self.cost_limit is None else values["cost_limit"]
+        values["cost_gamma"] = 0.0 if self.cost_gamma is None else values["cost_gamma"]
         return HyperParams(**{name: float(v) for name, v in values.items()})
 
     def replace(self, **changes: Any) -> Config:

@@ -10,7 +10,9 @@ with no branch on the algorithm's name:
 
 A :class:`CostModel` is the constraint: the paper's ``P(unsafe) <= 1 - delta`` (the cost is the unsafe flag, the
 cost value a sigmoid) or, with ``Config.cost_limit``, the CMDP constraint on the episode sum of the env's
-per-step cost (a linear cost value; docs/design.md, "Per-step costs").
+per-step cost (a linear cost value; docs/design.md, "Per-step costs"); and how it is estimated: the cost
+discount, the iterations J_C pools, the units of c, the cost value's output (docs/design.md, "The cost
+side's options"; the defaults are the paper's).
 """
 
 from __future__ import annotations
@@ -44,22 +46,33 @@ class CostModel(NamedTuple):
     signal: Callable[[Batch], Array]  # the per-step cost the cost advantages and value model see
     linear_value: bool  # the cost value model's output: linear (a per-step cost) or a sigmoid (a probability)
     limit: Callable[[HyperParams], Array | None]  # d of J_C <= d; None: the paper's 1 - delta
+    discount: Callable[[HyperParams], Array]  # the cost advantages' and cost value's gamma
+    per_sample: bool  # c = (J_C - d) / L (the surrogate's units) or c = J_C - d
+    window: int  # iterations whose ended episodes J_C and L pool
 
 
 def reward_model(config: Config) -> RewardModel:
-    """CPO's or MCPO's :class:`RewardModel` for ``config`` (``algo`` and ``advantage``)."""
+    """CPO's or MCPO's :class:`RewardModel` for ``config`` (``algo``, ``advantage`` and ``value_model``)."""
     if config.algo == "cpo":
         return RewardModel(1, _one_output, _gae, _td_lambda_targets)
-    estimator = _masked_mc if config.advantage == "masked_mc" else _masked_gae
+    estimator = {"gae": _masked_gae, "masked_mc": _masked_mc, "unmasked_gae": _gae}[config.advantage]
+    if config.value_model == "scalar":
+        return RewardModel(1, _one_output, estimator, _td_lambda_targets)
     return RewardModel(config.n_heads + 1, partial(reward_heads.head_discounts, n=config.n_heads), estimator,
                        partial(_head_targets, n=config.n_heads))
 
 
 def cost_model(config: Config) -> CostModel:
-    """The :class:`CostModel` of ``config``: a per-step cost when ``cost_limit`` is set, else the paper's."""
+    """The :class:`CostModel` of ``config``: a per-step cost when ``cost_limit`` is set, else the paper's,
+    with the cost side's options (``cost_gamma``, ``cost_window``, ``constraint_units``,
+    ``cost_value_output``)."""
     if config.per_step_cost:
-        return CostModel(lambda batch: batch.cost, True, lambda hp: hp.cost_limit)
-    return CostModel(lambda batch: batch.unsafe.astype(jnp.float32), False, lambda hp: None)
+        signal, limit = (lambda batch: batch.cost), (lambda hp: hp.cost_limit)
+    else:
+        signal, limit = (lambda batch: batch.unsafe.astype(jnp.float32)), (lambda hp: None)
+    linear = config.per_step_cost if config.cost_value_output is None else config.cost_value_output == "linear"
+    discount = (lambda hp: hp.gamma) if config.cost_gamma is None else (lambda hp: hp.cost_gamma)
+    return CostModel(signal, linear, limit, discount, config.constraint_units == "per_sample", config.cost_window)
 
 
 def _one_output(gamma: Array) -> Array:

@@ -98,6 +98,7 @@ class TrainState(NamedTuple):
     length_estimate: Array  # mean episode length of that batch
     iteration: Array
     obs_stats: obs_norm.ObsStats | None = None  # running observation statistics (unbounded boxes only)
+    cost_window: Array | None = None  # [K, 3] episode-cost, episode and length sums of the last K batches (K > 1)
 
 
 class Estimates(NamedTuple):
@@ -114,6 +115,7 @@ class Estimates(NamedTuple):
     c: Array
     cost_estimate: Array
     length_estimate: Array
+    cost_window: Array | None = None  # the updated window of Config.cost_window > 1
 
 
 class PolicyBatch(NamedTuple):
@@ -186,6 +188,7 @@ def init(static: Static, key: Array, hp: HyperParams, env_params: Any) -> TrainS
         length_estimate=jnp.asarray(float(static.config.num_steps)),
         iteration=jnp.zeros((), jnp.int32),
         obs_stats=stats,
+        cost_window=jnp.zeros((static.cost.window, 3), jnp.float32) if static.cost.window > 1 else None,
     )
     return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=jnp.result_type(x)), state)
 
@@ -238,20 +241,33 @@ def cost_value_of(static: Static, cost_params: Any, x: Array) -> Array:
 
 
 def constraint_value(stats: EpisodeStatsBatch, cost_estimate: Array, length_estimate: Array, delta: Array,
-                     cost_limit: Array | None = None) -> tuple[Array, Array, Array]:
-    """``(c, J_C, L)``: c = (J_C - d) / L of Eq. 9 in per-sample surrogate units (module docstring), with J_C
-    and L of this batch's ended episodes, or the previous ones when no episode ended. The paper's constraint
-    (``cost_limit`` None): J_C the share that ended unsafe, d = 1 - delta. A per-step cost: J_C the mean
-    episode cost, d = ``cost_limit``."""
+                     cost_limit: Array | None = None, window: Array | None = None, per_sample: bool = True
+                     ) -> tuple[Array, Array, Array, Array | None]:
+    """``(c, J_C, L, window)``: c = (J_C - d) / L of Eq. 9 in per-sample surrogate units (module docstring;
+    ``per_sample=False``: c = J_C - d), with J_C and L of this batch's ended episodes, or the previous ones
+    when no episode ended. The paper's constraint (``cost_limit`` None): J_C the share that ended unsafe,
+    d = 1 - delta. A per-step cost: J_C the mean episode cost, d = ``cost_limit``.
+
+    ``window`` ``[K, 3]`` (``Config.cost_window`` K > 1): the episode-cost, episode and length sums of the
+    last K batches; this batch's replace the oldest, and J_C and L pool the K batches' ended episodes. The
+    new window is returned (``None`` without one)."""
     m = episode_metrics(stats)
-    ended = m["num_episodes"] > 0
-    if cost_limit is None:
-        j_c, bound = m["unsafe_prob"], 1.0 - delta
+    bound = 1.0 - delta if cost_limit is None else cost_limit
+    if window is None:
+        ended = m["num_episodes"] > 0
+        j_c, length = (m["unsafe_prob"] if cost_limit is None else m["episode_cost"]), m["episode_length"]
     else:
-        j_c, bound = m["episode_cost"], cost_limit
+        cost = (stats.unsafe & stats.done).astype(jnp.float32) if cost_limit is None else stats.cost
+        done = stats.done.astype(jnp.float32)
+        sums = jnp.stack([jnp.sum(done * cost), jnp.sum(done), jnp.sum(done * stats.length.astype(jnp.float32))])
+        window = jnp.concatenate([window[1:], sums[None]])
+        total = jnp.sum(window, axis=0)
+        ended = total[1] > 0
+        j_c, length = total[0] / jnp.maximum(total[1], 1.0), total[2] / jnp.maximum(total[1], 1.0)
     cost_est = jnp.where(ended, j_c, cost_estimate)
-    length_est = jnp.where(ended, m["episode_length"], length_estimate)
-    return (cost_est - bound) / jnp.maximum(length_est, 1.0), cost_est, length_est
+    length_est = jnp.where(ended, length, length_estimate)
+    c = (cost_est - bound) / jnp.maximum(length_est, 1.0) if per_sample else cost_est - bound
+    return c, cost_est, length_est, window
 
 
 def estimate(static: Static, hp: HyperParams, state: TrainState, batch: Batch, stats: EpisodeStatsBatch
@@ -269,13 +285,14 @@ def estimate(static: Static, hp: HyperParams, state: TrainState, batch: Batch, s
     vc_next = next_values(vc_fn, vc, batch.next_obs, batch.truncated, static.capacity)
     adv, adv_w = static.reward.advantages(batch, v, v_next, hp)
     targets, weights = static.reward.targets(batch, v, adv)
-    cost_adv = advantages.gae(static.cost.signal(batch), vc, vc_next, batch.terminated, batch.done, gamma=hp.gamma,
-                              lam=hp.gae_lambda)
-    c, cost_est, length_est = constraint_value(stats, state.cost_estimate, state.length_estimate, hp.delta,
-                                               static.cost.limit(hp))
+    cost_adv = advantages.gae(static.cost.signal(batch), vc, vc_next, batch.terminated, batch.done,
+                              gamma=static.cost.discount(hp), lam=hp.gae_lambda)
+    c, cost_est, length_est, window = constraint_value(stats, state.cost_estimate, state.length_estimate, hp.delta,
+                                                       static.cost.limit(hp), state.cost_window,
+                                                       static.cost.per_sample)
     return Estimates(_flat(x), _flat(batch.action), _flat(adv), _flat(adv_w).astype(jnp.float32),
                      _flat(cost_adv), _flat(targets), _flat(weights).astype(jnp.float32), _flat(cost_adv + vc),
-                     c, cost_est, length_est)
+                     c, cost_est, length_est, window)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -459,7 +476,7 @@ def update(static: Static, hp: HyperParams, env_params: Any, state: TrainState
         params={"policy": policy_params, "value": fitted.value, "cost_value": fitted.cost_value},
         value_norm=fitted.value_norm, value_opt=fitted.value_opt, cost_opt=fitted.cost_opt, env=carry, key=key,
         cost_estimate=est.cost_estimate, length_estimate=est.length_estimate, iteration=state.iteration + 1,
-        obs_stats=new_stats)
+        obs_stats=new_stats, cost_window=est.cost_window)
     return new_state, {k: metrics[k] for k in METRICS}
 
 

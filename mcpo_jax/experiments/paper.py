@@ -59,6 +59,7 @@ class Run:
     delta: float
     label: str = ""
     color: str = ""  # the curve's colour ("": the algorithm's, plots.color)
+    config: tuple[tuple[str, Any], ...] = ()  # this run's own Config fields (an ablation), over the experiment's
 
     def env_overrides(self) -> dict[str, Any]:
         return dict(self.overrides)
@@ -83,6 +84,21 @@ class Experiment:
     eval_episodes: int = 1000
     derive: Callable[[Metrics, Run], Metrics] | None = None
     final_metrics: tuple[str, ...] = FINAL_METRICS
+    config: tuple[tuple[str, Any], ...] = ()  # Config fields of every run (e.g. the locomotion settings)
+    folder: str = ""  # under the results folder (default: the name); its last part names the figure and CSV
+    final_window: int = FINAL_WINDOW  # iterations the final values average
+    mean_eval_episodes: int = 0  # episodes of the deterministic (mean) policy per seed after training
+    bounds: tuple[tuple[str, float, str], ...] | None = None  # (metric, value, label); None: unsafe_prob's 1 - delta
+
+    @property
+    def path(self) -> str:
+        """The experiment's folder under the results folder."""
+        return self.folder or self.name
+
+    @property
+    def stem(self) -> str:
+        """The name of its figure and curve CSV (``<stem>.png``, ``<stem>.csv``)."""
+        return self.path.rsplit("/", 1)[-1]
 
 
 def _pair(env: str, delta: float, **overrides: Any) -> tuple[Run, ...]:
@@ -112,6 +128,8 @@ _COAST = dict(unsafe_reward=0.0, rho=0.33)
 
 HOPPER_DELTA = 0.5
 _HOP = "brax/hopper"
+_PROGRESS_PANELS = (("progress", "forward progress per episode"), ("unsafe_prob", "fall probability"),
+                    ("episode_length", "episode length"))
 
 
 def _hopper_run(run_id: str, algo: str, healthy: float, unsafe: float, label: str, color: str) -> Run:
@@ -130,11 +148,72 @@ HOPPER = Experiment(
     # experiment takes about an hour on a 2-core CPU: at this batch, with the 4 seeds over --host-devices 2,
     # MCPO trained at 67,600 and CPO at 75,700 env steps/s (6 iterations after a 31-33 s compile), so
     # 450 iterations x 25,600 steps = 11.5M env steps per seed take about 55 min for the five runs.
-    iterations=450, kind="curves",
-    panels=(("progress", "forward progress per episode"), ("unsafe_prob", "fall probability"),
-            ("episode_length", "episode length")),
+    iterations=450, kind="curves", panels=_PROGRESS_PANELS,
     seeds=4, num_envs=256, num_steps=100, eval_episodes=0, derive=forward_progress,
     final_metrics=FINAL_METRICS + ("progress",))
+
+# ------------------------------------------------------------------------------------------------
+# Beyond the paper: why Hopper's fall bound is missed (the diagnosis), locomotion, the velocity benchmark
+
+_NO_HEALTHY = (("healthy_reward", 0.0), ("unsafe_reward", 0.0))
+#: The diagnosis' ablations: (run id, algo, the hypothesis it tests, its Config fields).
+ABLATIONS: tuple[tuple[str, str, str, tuple[tuple[str, Any], ...]], ...] = (
+    ("cpo", "cpo", "CPO, the shipped defaults", ()),
+    ("cpo-cost-gamma-0.999", "cpo", "cost discount 0.999 (a horizon of about 1,000 steps)",
+     (("cost_gamma", 0.999),)),
+    ("cpo-cost-gamma-1", "cpo", "cost discount 1 (falls at any time count)", (("cost_gamma", 1.0),)),
+    ("cpo-window-10", "cpo", "J_C from the episodes of the last 10 iterations (less noise)", (("cost_window", 10),)),
+    ("cpo-batch-4x", "cpo", "4x the envs per iteration, the same env steps (less noise)",
+     (("num_envs", 1024), ("num_iterations", 50))),
+    ("cpo-c-per-episode", "cpo", "c in per-episode units, not divided by L (a larger move)",
+     (("constraint_units", "per_episode"),)),
+    ("cpo-kappa-0.02", "cpo", "KL radius 0.02 (more room for the recovery)", (("kl_step", 0.02),)),
+    ("cpo-cost-value-linear", "cpo", "a linear cost value (no sigmoid saturation)",
+     (("cost_value_output", "linear"),)),
+    ("cpo-long", "cpo", "twice the budget", (("num_iterations", 400),)),
+    ("mcpo", "mcpo", "MCPO, the shipped defaults", ()),
+    ("mcpo-unmasked", "mcpo", "MCPO's heads without the masking (plain GAE)", (("advantage", "unmasked_gae"),)),
+    ("mcpo-scalar", "mcpo", "MCPO's masking on a scalar value (no heads)", (("value_model", "scalar"),)),
+    ("mcpo-heads-8", "mcpo", "8 reward heads instead of 32", (("n_heads", 8),)),
+    ("mcpo-fit-6x16", "mcpo", "twice the heads' fit (6 epochs of 16 minibatches)", (("value_epochs", 6),)),
+)
+_PALETTE = ("#d62728", "#ff7f0e", "#bcbd22", "#8c564b", "#e377c2", "#7f7f7f", "#17becf", "#9467bd", "#000000",
+            "#1f77b4", "#2ca02c", "#98df8a", "#aec7e8", "#393b79")
+
+DIAGNOSIS = Experiment(
+    "diagnosis", "Diagnosis: CPO and MCPO on Brax Hopper, no healthy reward, falling unsafe (delta 0.5)",
+    tuple(Run(run_id, algo, _HOP, _NO_HEALTHY, HOPPER_DELTA, label, color, config)
+          for (run_id, algo, label, config), color in zip(ABLATIONS, _PALETTE, strict=True)),
+    # The same env steps for every ablation but cpo-long (twice): 200 x 256 x 100 = 5.1M per seed, 4 seeds.
+    iterations=200, kind="curves", panels=_PROGRESS_PANELS, seeds=4, num_envs=256, num_steps=100,
+    eval_episodes=0, derive=forward_progress, final_metrics=FINAL_METRICS + ("progress",), final_window=10,
+    mean_eval_episodes=16)
+
+#: OmniSafe's published CPO results on Safety-Gymnasium's velocity tasks (benchmarks/on-policy/README.md in its
+#: repository; 1e7 env steps): (reward mean, reward std, cost mean, cost std) of the final policies.
+OMNISAFE_CPO = {"hopper": (1713.71, 18.26, 13.40, 5.82), "halfcheetah": (2786.48, 173.45, 4.70, 6.72),
+                "ant": (3098.54, 78.90, 14.12, 3.41), "humanoid": (6465.34, 79.87, 0.18, 0.36),
+                "swimmer": (65.30, 43.25, 18.22, 8.01)}
+VELOCITY_LIMIT = 25.0
+VELOCITY_TASKS = ("hopper", "halfcheetah", "ant")
+
+
+def _velocity(task: str) -> Experiment:
+    return Experiment(
+        f"velocity/{task}", f"Safety-Gymnasium's {task} velocity task on Brax: CPO, cost limit {VELOCITY_LIMIT:g}",
+        (Run("cpo", "cpo", f"brax/{task}-velocity", (), 0.5, f"CPO, cost limit {VELOCITY_LIMIT:g}", "#d62728"),),
+        # 391 iterations x 256 envs x 100 steps = 10.0M env steps per seed, as OmniSafe's 1e7; 6 seeds (an even
+        # count splits over 2 host devices without padding).
+        iterations=391, kind="curves",
+        panels=(("return", "episode return"), ("episode_cost", "episode cost"), ("episode_length", "episode length")),
+        seeds=6, num_envs=256, num_steps=100, eval_episodes=0, final_window=10,
+        final_metrics=FINAL_METRICS + ("episode_cost",), config=(("cost_limit", VELOCITY_LIMIT),),
+        bounds=(("episode_cost", VELOCITY_LIMIT, f"cost limit {VELOCITY_LIMIT:g}"),))
+
+
+VELOCITY = {f"velocity/{task}": _velocity(task) for task in VELOCITY_TASKS}
+#: Names that ``--only`` expands to several experiments (one per task; each resumes on its own).
+GROUPS = {"velocity": tuple(VELOCITY)}
 
 EXPERIMENTS: dict[str, Experiment] = {
     "fig3": Experiment("fig3", "Figure 3: LakeWorld, unsafe reward -500 (delta 0.2, rho 0.25)",
@@ -154,9 +233,11 @@ EXPERIMENTS: dict[str, Experiment] = {
               for algo in ("cpo", "mcpo")),
         100, "fields"),
     "hopper": HOPPER,
+    "diagnosis": DIAGNOSIS,
+    **VELOCITY,
 }
 ORDER = ("fig3", "fig4", "fig5", "fig7", "fig2")  # the paper's Section 5: the default set and summary.md
-EXTRA = ("hopper",)  # beyond the paper: run when named
+EXTRA = ("hopper", "diagnosis", *VELOCITY)  # beyond the paper: run when named (or by their group's name)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -198,16 +279,18 @@ def run_config(exp: Experiment, run: Run, settings: Settings) -> Config:
     settings = resolve(exp, settings)
     config = Config(algo=run.algo, num_envs=settings.num_envs, num_steps=settings.num_steps,
                     num_iterations=settings.iterations, delta=run.delta)
-    return config.replace(**dict(settings.config_overrides))
+    return config.replace(**dict(exp.config)).replace(**dict(settings.config_overrides)).replace(**dict(run.config))
 
 
 def experiment_settings(exp: Experiment, settings: Settings) -> dict[str, Any]:
     """What identifies an experiment's result on disk (compared before reusing it)."""
     settings = resolve(exp, settings)
     rec = {"experiment": exp.name, "quick": settings.quick, "seeds": settings.seeds, "seed0": settings.seed0,
-           "eval_episodes": settings.eval_episodes, "eval_seed": EVAL_SEED, "final_window": FINAL_WINDOW,
+           "eval_episodes": settings.eval_episodes, "eval_seed": EVAL_SEED, "final_window": exp.final_window,
            "runs": {run.run_id: run_spec(run_config(exp, run, settings), run.env, run.env_overrides(),
                                          settings.seeds, settings.seed0) for run in exp.runs}}
+    if exp.mean_eval_episodes:
+        rec["mean_eval_episodes"] = exp.mean_eval_episodes
     return json.loads(json.dumps(rec))
 
 
@@ -225,21 +308,25 @@ def same_settings(saved: Any, current: dict[str, Any]) -> bool:
 
 
 def parse_only(values: Sequence[str] | None) -> list[str]:
-    """``--only`` values (comma-separated, repeatable) -> experiment names in the canonical order."""
+    """``--only`` values (comma-separated, repeatable; a group name such as ``velocity`` stands for its
+    experiments) -> experiment names in the canonical order."""
     if not values:
         return list(ORDER)
+    valid = ", ".join([*ORDER, *(n for n in EXTRA if not any(n in g for g in GROUPS.values())), *GROUPS])
     names: list[str] = []
     for value in values:
         for name in value.split(","):
             name = name.strip()
             if not name:
                 continue
+            if name in GROUPS:
+                names += GROUPS[name]
+                continue
             if name not in EXPERIMENTS:
-                raise ValueError(f"unknown experiment {name!r} in --only; valid names: "
-                                 f"{', '.join(ORDER + EXTRA)}")
+                raise ValueError(f"unknown experiment {name!r} in --only; valid names: {valid}")
             names.append(name)
     if not names:
-        raise ValueError(f"--only names no experiment; valid names: {', '.join(ORDER + EXTRA)}")
+        raise ValueError(f"--only names no experiment; valid names: {valid}")
     return [n for n in ORDER + EXTRA if n in names]
 
 

@@ -41,13 +41,14 @@ import numpy as np
 from envs_jax.geometry import crossing_length
 from mcpo_jax.algo import evaluate
 from mcpo_jax.atomic import atomic_write_text
-from mcpo_jax.experiments import hopper
+from mcpo_jax.experiments import diagnosis, hopper, velocity
 from mcpo_jax.experiments.paper import (
     EXPERIMENTS,
     FIELD_GRID,
     FINAL_METRICS,
     FINAL_WINDOW,
     START,
+    VELOCITY,
     Experiment,
     Settings,
     experiment_settings,
@@ -59,12 +60,15 @@ from mcpo_jax.experiments.paper import (
 from mcpo_jax.experiments.summary import write_summary
 from mcpo_jax.report import plots
 from mcpo_jax.report.provenance import provenance
-from mcpo_jax.runner import distributed, lock
+from mcpo_jax.runner import devices, distributed, lock
 from mcpo_jax.runner.loop import run
 from mcpo_jax.runner.rows import FAST_COMPILE
 
 #: Reports of the experiments beyond the paper (``summary.md`` covers the paper's Section 5).
-REPORTS: dict[str, Callable[[Path], Path]] = {"hopper": hopper.write_report}
+REPORTS: dict[str, Callable[[Path], Path]] = {"hopper": hopper.write_report, "diagnosis": diagnosis.write_report,
+                                               **{name: velocity.write_report for name in VELOCITY}}
+#: Folded into each seed's key for the deterministic evaluation of :func:`mean_policy_eval`.
+MEAN_SALT = 0x3EA7
 
 
 def path_and_field(res: dict[str, Any], fast: bool = False) -> tuple[dict, dict, dict]:
@@ -104,6 +108,33 @@ def path_and_field(res: dict[str, Any], fast: bool = False) -> tuple[dict, dict,
     return out, stats, {"compile_s": compile_s, "run_s": run_s}
 
 
+def mean_policy_eval(res: dict[str, Any], episodes: int, seed0: int, fast: bool = False
+                     ) -> tuple[dict[str, list[float]], dict[str, float]]:
+    """The final deterministic (mean-action) policy of every seed on ``episodes`` episodes with the true risk:
+    per seed ``unsafe_prob``, ``return`` and ``length`` (keys ``fold_in(PRNGKey(seed0 + k), MEAN_SALT)``), and
+    its timing. Exploration noise alone makes some tasks fail (a hopper falls under noisy actions), so this is
+    reported beside the training policy's numbers."""
+    env, ep, pol = res["env"], res["env_params"], res["policy"]
+    params = jax.tree_util.tree_map(lambda x: np.asarray(x).reshape((-1,) + np.shape(x)[len(res["shape"]) + 1:]),
+                                    res["params"]["policy"])
+    rows = jax.tree_util.tree_leaves(params)[0].shape[0]
+    keys = np.asarray([jax.random.fold_in(jax.random.PRNGKey(seed0 + k % res["seeds"]), MEAN_SALT)
+                       for k in range(rows)])
+
+    def one(p: Any, key: jax.Array) -> dict[str, jax.Array]:
+        e = evaluate.evaluate(env, ep, pol, p, key, num_episodes=episodes, deterministic=True)
+        return {"unsafe_prob": jnp.mean(e["unsafe"].astype(jnp.float32)), "return": jnp.mean(e["return"]),
+                "length": jnp.mean(e["length"].astype(jnp.float32))}
+
+    t0 = time.time()
+    exe = jax.jit(devices.map_rows(one)).lower(params, keys).compile(FAST_COMPILE if fast else None)
+    compile_s = time.time() - t0
+    t0 = time.time()
+    out = jax.device_get(exe(params, keys))
+    return ({k: np.asarray(v, np.float64).tolist() for k, v in out.items()},
+            {"compile_s": compile_s, "run_s": time.time() - t0})
+
+
 def final_values(metrics: dict[str, np.ndarray], window: int = FINAL_WINDOW,
                  names: Sequence[str] = FINAL_METRICS) -> dict[str, list[float]]:
     """Per-seed mean of the last ``window`` iterations (NaN iterations skipped) of the metrics ``names``."""
@@ -118,7 +149,7 @@ def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, forc
     """Train (or resume) every run of ``exp``, evaluate, write its files; returns its result dict. ``log``
     receives one-line messages (default: none)."""
     log = log or (lambda s: None)
-    exp_dir = Path(out) / exp.name
+    exp_dir = Path(out) / exp.path
     settings = resolve(exp, settings)
     rec = experiment_settings(exp, settings)
     prev = _reusable(exp, exp_dir, rec, force, log)
@@ -131,7 +162,7 @@ def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, forc
     task: dict[str, np.ndarray] = {}
     field_panels: list[dict[str, Any]] = []
     styles: dict[str, tuple[str, str]] = {}
-    files = ["result.json", "timing.json", "final.csv", f"{exp.name}.png", f"{exp.name}.csv"]
+    files = ["result.json", "timing.json", "final.csv", f"{exp.stem}.png", f"{exp.stem}.csv"]
     for r in exp.runs:
         res = run(run_config(exp, r, settings), r.env, r.env_overrides(), seeds=settings.seeds,
                   seed0=settings.seed0, out=exp_dir / r.run_id, chunk=settings.chunk,
@@ -142,11 +173,15 @@ def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, forc
             metrics = exp.derive(metrics, r)
         tp = {k: np.asarray(v, np.float64).tolist() for k, v in res.get("task", {}).items()}
         entry: dict[str, Any] = {"algo": r.algo, "env": r.env, "env_overrides": rec["runs"][r.run_id]["env_overrides"],
-                                 "delta": r.delta, "final": final_values(metrics, names=exp.final_metrics),
-                                 "task": tp}
+                                 "delta": r.delta, "task": tp,
+                                 "final": final_values(metrics, window=exp.final_window, names=exp.final_metrics)}
         if r.label:
             entry["label"] = r.label
         t_run = dict(res["timing"])
+        if exp.mean_eval_episodes:
+            entry["mean"], t_mean = mean_policy_eval(res, exp.mean_eval_episodes, settings.seed0, fast=settings.quick)
+            t_run["eval_s"] += t_mean["run_s"]
+            t_run["compile_s"] += t_mean["compile_s"]
         if exp.kind == "fields":
             data, path_stats, t_path = path_and_field(res, fast=settings.quick)
             entry["path"] = path_stats
@@ -164,12 +199,13 @@ def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, forc
     t_plot = time.time()
     writer = distributed.is_writer()  # only process 0 of a multi-process run writes
     if writer and exp.kind == "fields":
-        plots.vector_fields(exp_dir / f"{exp.name}.png", exp_dir / f"{exp.name}.csv", exp.title, field_panels)
+        plots.vector_fields(exp_dir / f"{exp.stem}.png", exp_dir / f"{exp.stem}.csv", exp.title, field_panels)
     elif writer:
         delta = exp.runs[0].delta
-        plots.learning_curves(exp_dir / f"{exp.name}.png", exp_dir / f"{exp.name}.csv", exp.title, curves, exp.panels,
-                              bounds={"unsafe_prob": (1.0 - delta, f"1 - delta = {1.0 - delta:g}")},
-                              task=task if exp.task_panel else None, styles=styles)
+        bounds = ({"unsafe_prob": (1.0 - delta, f"1 - delta = {1.0 - delta:g}")} if exp.bounds is None
+                  else {m: (v, label) for m, v, label in exp.bounds})
+        plots.learning_curves(exp_dir / f"{exp.stem}.png", exp_dir / f"{exp.stem}.csv", exp.title, curves,
+                              exp.panels, bounds=bounds, task=task if exp.task_panel else None, styles=styles)
     if writer:
         _write_final_csv(exp_dir / "final.csv", runs, exp.final_metrics)
     tr = timing["runs"].values()

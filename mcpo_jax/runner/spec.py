@@ -26,6 +26,8 @@ from mcpo_jax.runner.grid import Axis, validate_grid
 
 #: Version of the run folder layout; folders of another version are refused, not converted.
 FORMAT = 3
+#: Static env options (attributes of the env, not params) that two runs must share to be the same run.
+STATIC_ENV_OPTIONS = ("max_steps", "random_start", "backend", "healthy_reward", "velocity_threshold", "falls_unsafe")
 #: The fields of a run's ``config.json`` that :func:`read_config_file` reads.
 CONFIG_FILE_FIELDS = ("format", "config", "env", "env_overrides", "grid", "seeds", "seed0", "eval_episodes",
                       "vmap_rows", "fast_compile")
@@ -106,7 +108,7 @@ def _resolved(spec: Any) -> Any:
         return spec
     leaves = jax.tree_util.tree_flatten_with_path(params)[0]
     resolved = {jax.tree_util.keystr(path): np.asarray(x).tolist() for path, x in leaves}
-    static = {k: getattr(env, k) for k in ("max_steps", "random_start") if hasattr(env, k)}
+    static = {k: getattr(env, k) for k in STATIC_ENV_OPTIONS if hasattr(env, k)}
     return dict(spec, env_overrides={"params": resolved, "static": static})
 
 

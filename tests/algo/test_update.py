@@ -378,7 +378,8 @@ def _components(static, hp, env_params, state):
     }
     est, ref_est = update.estimate(static, hp, state, batch, stats), _ref_estimate(static, hp, state, batch, stats)
     out["estimate"] = (est, ref_est)
-    out["constraint_value"] = (update.constraint_value(stats, state.cost_estimate, state.length_estimate, hp.delta),
+    out["constraint_value"] = (update.constraint_value(stats, state.cost_estimate, state.length_estimate,
+                                                       hp.delta)[:3],
                                (ref_est.c, ref_est.cost_estimate, ref_est.length_estimate))
     # From here on both forms get the reference estimates, so each comparison isolates one step.
     pb, ref_pb = update.policy_batch(static, p["policy"], ref_est), _ref_policy_batch(static, p["policy"], ref_est)

@@ -72,6 +72,14 @@ CONFIG: dict[str, tuple[st.SearchStrategy, list[Any]]] = {
     # None (the paper's constraint) or a bound >= 0 on the episode cost (CPO only: _valid pairs it with cpo).
     "cost_limit": (st.one_of(st.none(), _floats(0.0, 1000.0)),
                    [-1.0, -1e-9, *FLOAT32_OVERFLOW, math.nan, math.inf, "0.5", True, [1.0]]),
+    # None (the cost advantages use gamma) or a discount in (0, 1].
+    "cost_gamma": (st.one_of(st.none(), _floats(0.01, 1.0)), [0.0, -0.1, 1.01, math.nan, math.inf, "0.9", True,
+                                                              [0.9]]),
+    "cost_window": (st.integers(1, 20), BAD_COUNTS),
+    "constraint_units": (st.sampled_from(["per_sample", "per_episode"]), ["per-sample", "episode", "", None, 1]),
+    "cost_value_output": (st.sampled_from([None, "sigmoid", "linear"]), ["relu", "Linear", "", 1, True]),
+    # None (the algorithm's own) or "scalar" are valid with both algorithms; "heads" is MCPO's (tested apart).
+    "value_model": (st.sampled_from([None, "scalar"]), ["head", "", 1, True]),
 }
 
 _POINT = st.tuples(_floats(-4.0, 4.0), _floats(-4.0, 4.0))
@@ -143,6 +151,15 @@ def test_one_bad_env_field_raises_naming_it(env: str, field: str, value: Any) ->
     with pytest.raises(ValueError) as err:
         envs_jax.make(env, **{field: value})
     _names_only(str(err.value), field, set(ENVS[env]))
+
+
+def test_mcpo_only_ablations_are_refused_for_cpo() -> None:
+    with pytest.raises(ValueError, match="value_model='heads' .* is MCPO's"):
+        Config(algo="cpo", value_model="heads")
+    with pytest.raises(ValueError, match="advantage='unmasked_gae' .* is for algo='mcpo'"):
+        Config(algo="cpo", advantage="unmasked_gae")
+    assert Config(algo="mcpo", value_model="heads").value_model == "heads"
+    assert Config(algo="cpo", cost_gamma=1.0).hyperparams().cost_gamma == 1.0
 
 
 def test_cost_limit_needs_cpo() -> None:
@@ -225,7 +242,7 @@ def test_valid_values_are_kept(env: str, data: st.DataObject) -> None:
     for name in TRACEABLE:
         got = getattr(hp, name)
         expected = getattr(config, name)
-        expected = 0.0 if expected is None else expected  # cost_limit's placeholder under the paper's constraint
+        expected = 0.0 if expected is None else expected  # the placeholder of an unset cost_limit or cost_gamma
         assert _same(got, expected) and jnp.asarray(got).dtype == jnp.float32, name
     e, _ = envs_jax.make(env, **ov)
     for name, value in ov.items():

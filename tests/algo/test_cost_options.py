@@ -1,0 +1,174 @@
+"""The cost side's options and MCPO's ablations, each against a hand computation.
+
+* ``cost_gamma``: the cost advantages and cost value targets of ``estimate`` against a NumPy GAE loop with that
+  discount (and, unset, with ``gamma``), on a LakeWorld rollout whose episodes end inside the batch.
+* ``cost_window``: J_C and L pooled over the last K batches' ended episodes, against a Python loop over three
+  hand-made batches (paper constraint and per-step cost); ``constraint_units="per_episode"``: c = J_C - d.
+* ``cost_value_output="linear"``: the cost value is the network's raw output (it leaves [0, 1]).
+* MCPO's ``advantage="unmasked_gae"`` is plain GAE (the unsafe transition charged ``-V``), and
+  ``value_model="scalar"`` one output fitted to the masked lambda-returns, both against NumPy loops.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import aot
+
+import envs_jax
+from mcpo_jax.algo import update
+from mcpo_jax.algo.rollout import EpisodeStatsBatch
+from mcpo_jax.config import Config
+
+TINY = dict(num_envs=8, num_steps=24, hidden=(8,), n_heads=4, value_minibatches=2, cg_iters=3, line_search_steps=3)
+LAM = 0.95
+
+
+def np_gae(r, v, v_next, terminated, done, gamma, lam, unsafe=None):
+    """GAE (Eq. 13) as a Python loop over ``[T, N]``; with ``unsafe`` the masked form (Eq. 14)."""
+    r, v, v_next = (np.asarray(x, np.float64) for x in (r, v, v_next))
+    adv = np.zeros_like(r)
+    last = np.zeros(r.shape[1])
+    for t in reversed(range(r.shape[0])):
+        delta = r[t] + gamma * (1.0 - terminated[t]) * v_next[t] - v[t]
+        if unsafe is not None:
+            delta = np.where(unsafe[t], 0.0, delta)
+        last = delta + gamma * lam * (1.0 - done[t]) * last
+        adv[t] = last
+    return adv
+
+
+def _rollout(config: Config) -> tuple[Any, Any, Any, Any, Any]:
+    # random starts, some beside the lake, and a high risk: episodes end unsafe, safely and by the time limit
+    env, ep = envs_jax.make("LakeWorld", max_steps=12, random_start=True, rho=0.9)
+    static = update.make_static(config, env, ep)
+    hp = config.hyperparams()
+
+    def go(key):
+        state = update.init(static, key, hp, ep)
+        _, batch, stats = update.collect(static, state.params["policy"], state.env, ep, key)
+        return state, batch, stats, update.estimate(static, hp, state, batch, stats)
+
+    state, batch, stats, est = aot(go, jax.random.PRNGKey(3))(jax.random.PRNGKey(3))
+    return static, hp, state, batch, est
+
+
+def _values(static, state, batch):
+    """V and V_C of the batch and of its true next observations, a full pass (no shortcut)."""
+    norm = static.obs_norm
+    p = state.params
+    v = lambda o: update.reward_value(static, p["value"], state.value_norm, norm(o), 0.995)
+    vc = lambda o: update.cost_value_of(static, p["cost_value"], norm(o))
+    return (np.asarray(v(batch.obs)), np.asarray(v(batch.next_obs)), np.asarray(vc(batch.obs)),
+            np.asarray(vc(batch.next_obs)))
+
+
+@pytest.mark.parametrize("cost_gamma", [None, 0.9, 1.0])
+def test_cost_gamma_discounts_the_cost_advantages_as_a_loop(cost_gamma) -> None:
+    static, hp, state, batch, est = _rollout(Config(algo="cpo", cost_gamma=cost_gamma, **TINY))
+    assert int(np.sum(np.asarray(batch.done))) > 0 and np.asarray(batch.unsafe).any()
+    _, _, vc, vc_next = _values(static, state, batch)
+    term, done, unsafe = (np.asarray(x, np.float64) for x in (batch.terminated, batch.done, batch.unsafe))
+    gamma_c = 0.995 if cost_gamma is None else cost_gamma
+    ref = np_gae(unsafe, vc, vc_next, term, done, gamma_c, LAM)
+    np.testing.assert_allclose(np.asarray(est.cost_adv), ref.reshape(-1), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(est.cost_targets), (ref + vc).reshape(-1), rtol=1e-4, atol=1e-5)
+    if cost_gamma is not None:  # the comparison can fail: another discount gives other advantages
+        other = np_gae(unsafe, vc, vc_next, term, done, 0.995, LAM)
+        assert np.max(np.abs(other - ref)) > 1e-3
+
+
+def _stats(done, unsafe, length, cost=None) -> EpisodeStatsBatch:
+    n = len(done)
+    cost = np.zeros(n) if cost is None else np.asarray(cost)
+    return EpisodeStatsBatch(done=jnp.asarray(done).reshape(n, 1), ret=jnp.zeros((n, 1)),
+                             unsafe=jnp.asarray(unsafe).reshape(n, 1), goal=jnp.zeros((n, 1), bool),
+                             length=jnp.asarray(length, jnp.int32).reshape(n, 1),
+                             cost=jnp.asarray(cost, jnp.float32).reshape(n, 1))
+
+
+BATCHES = [  # (done, unsafe, length, per-step episode cost)
+    ([True, False, True, False], [True, False, False, True], [10, 3, 30, 5], [4.0, 9.0, 1.0, 0.0]),
+    ([False, False, False, False], [False, True, False, False], [1, 2, 3, 4], [9.0, 9.0, 9.0, 9.0]),
+    ([True, True, True, False], [True, True, False, False], [20, 40, 60, 1], [2.0, 3.0, 10.0, 50.0]),
+]
+
+
+@pytest.mark.parametrize("per_step", [False, True])
+@pytest.mark.parametrize("k", [1, 2, 3])
+def test_cost_window_pools_the_ended_episodes_of_the_last_k_batches(per_step, k) -> None:
+    fn = jax.jit(update.constraint_value, static_argnames=("per_sample",))
+    delta, limit = 0.3, 2.5
+    window = jnp.zeros((k, 3), jnp.float32) if k > 1 else None
+    cost_est, length_est = jnp.float32(0.0), jnp.float32(24.0)
+    seen: list[list[tuple[float, int]]] = []  # (episode cost, length) of every ended episode, batch by batch
+    ref_j, ref_l = 0.0, 24.0  # the initial estimates
+    for i, (done, unsafe, length, cost) in enumerate(BATCHES):
+        stats = _stats(done, unsafe, length, cost)
+        c, cost_est, length_est, window = fn(stats, cost_est, length_est, jnp.float32(delta),
+                                             jnp.float32(limit) if per_step else None, window)
+        seen.append([(cost[j] if per_step else float(unsafe[j]), length[j]) for j in range(4) if done[j]])
+        pooled = [e for batch in seen[max(0, i + 1 - k):] for e in batch]
+        if pooled:  # else no episode ended in the window: the previous estimates are kept
+            ref_j, ref_l = np.mean([e[0] for e in pooled]), np.mean([e[1] for e in pooled])
+        bound = limit if per_step else 1.0 - delta
+        np.testing.assert_allclose([float(cost_est), float(length_est)], [ref_j, ref_l], rtol=1e-6)
+        np.testing.assert_allclose(float(c), (ref_j - bound) / ref_l, rtol=1e-5)
+    # per-episode units: c = J_C - d
+    c, cost_est, _, _ = fn(stats, cost_est, length_est, jnp.float32(delta), jnp.float32(limit) if per_step else None,
+                           window, per_sample=False)
+    np.testing.assert_allclose(float(c), float(cost_est) - (limit if per_step else 1.0 - delta), rtol=1e-6)
+
+
+def test_a_window_estimate_differs_from_the_last_batch() -> None:
+    """The comparison above can fail: K = 3 and K = 1 give other estimates on these batches."""
+    fn = jax.jit(update.constraint_value)
+    out = {}
+    for k in (1, 3):
+        window = jnp.zeros((k, 3), jnp.float32) if k > 1 else None
+        est = (jnp.float32(0.0), jnp.float32(24.0))
+        for done, unsafe, length, cost in BATCHES:
+            _, *est, window = fn(_stats(done, unsafe, length, cost), *est, jnp.float32(0.3), None, window)
+        out[k] = float(est[0])
+    assert out[1] == pytest.approx(2 / 3) and out[3] == pytest.approx(3 / 5)
+
+
+def test_cost_value_output_linear_is_the_raw_output() -> None:
+    env, ep = envs_jax.make("LakeWorld")
+    obs = jnp.linspace(-5.0, 5.0, 20).reshape(10, 2)
+    outs = {}
+    for output in ("sigmoid", "linear"):
+        config = Config(algo="cpo", cost_value_output=output, **TINY)
+        static = update.make_static(config, env, ep)
+        state = update.init(static, jax.random.PRNGKey(0), config.hyperparams(), ep)
+        p = state.params["cost_value"]
+        big = jax.tree_util.tree_map(lambda x: 20.0 * x, p)  # outputs well outside [0, 1]
+        raw = np.asarray(static.nets.cost_value.apply(big, static.obs_norm(obs))[..., 0])
+        outs[output] = (np.asarray(update.cost_value_of(static, big, static.obs_norm(obs))), raw)
+    np.testing.assert_allclose(outs["linear"][0], outs["linear"][1], rtol=1e-6)
+    np.testing.assert_allclose(outs["sigmoid"][0], 1.0 / (1.0 + np.exp(-outs["sigmoid"][1])), rtol=1e-5)
+    assert np.abs(outs["linear"][0]).max() > 1.0 and np.all((outs["sigmoid"][0] >= 0) & (outs["sigmoid"][0] <= 1))
+
+
+def test_mcpo_unmasked_gae_and_a_scalar_value_model_against_loops() -> None:
+    # heads with plain GAE: the unsafe transition keeps its residual -V(s)
+    static, hp, state, batch, est = _rollout(Config(algo="mcpo", advantage="unmasked_gae", **TINY))
+    v, v_next, _, _ = _values(static, state, batch)
+    term, done, unsafe = (np.asarray(x, np.float64) for x in (batch.terminated, batch.done, batch.unsafe))
+    r = np.asarray(batch.reward)
+    plain, masked = np_gae(r, v, v_next, term, done, 0.995, LAM), np_gae(r, v, v_next, term, done, 0.995, LAM,
+                                                                          unsafe.astype(bool))
+    np.testing.assert_allclose(np.asarray(est.adv), plain.reshape(-1), rtol=1e-4, atol=1e-4)
+    assert np.max(np.abs(plain - masked)) > 1e-2  # the batch has unsafe ends: masking changes the advantages
+    assert np.asarray(est.value_targets).shape[-1] == TINY["n_heads"] + 1  # the heads are kept
+    # one output fitted to the masked lambda-returns
+    static, hp, state, batch, est = _rollout(Config(algo="mcpo", value_model="scalar", **TINY))
+    assert static.reward.outputs == 1
+    v, v_next, _, _ = _values(static, state, batch)
+    masked = np_gae(r, v, v_next, term, done, 0.995, LAM, unsafe.astype(bool))
+    np.testing.assert_allclose(np.asarray(est.adv), masked.reshape(-1), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(est.value_targets)[:, 0], (masked + v).reshape(-1), rtol=1e-4, atol=1e-4)
