@@ -189,6 +189,31 @@ DIAGNOSIS = Experiment(
     eval_episodes=0, derive=forward_progress, final_metrics=FINAL_METRICS + ("progress",), final_window=10,
     mean_eval_episodes=16)
 
+#: The locomotion experiment's delta: one for every task, chosen before the runs from the pilot
+#: (``scripts/locomotion_pilot.py``, ``results/locomotion/pilot.md``; docs/results.md gives the reasons).
+LOCOMOTION_DELTA = 0.5
+#: The locomotion settings, the same for every task and algorithm (no per-task tuning): what the diagnosis
+#: supports (docs/results.md, "Diagnosis").
+LOCOMOTION_SETTINGS: tuple[tuple[str, Any], ...] = ()
+LOCOMOTION_TASKS = ("hopper", "walker2d", "ant")
+
+
+def _locomotion(task: str) -> Experiment:
+    env = f"brax/{task}"
+    return Experiment(
+        f"locomotion/{task}", f"Brax {task}, falling is unsafe (delta {LOCOMOTION_DELTA:g})",
+        (Run("mcpo", "mcpo", env, _NO_HEALTHY, LOCOMOTION_DELTA, "MCPO, no healthy reward", "#1f77b4"),
+         Run("cpo", "cpo", env, _NO_HEALTHY, LOCOMOTION_DELTA, "CPO, no healthy reward, unsafe 0", "#d62728"),
+         Run("cpo-healthy", "cpo", env, (("healthy_reward", 1.0), ("unsafe_reward", 0.0)), LOCOMOTION_DELTA,
+             "CPO, Brax's healthy reward 1 (hand-tuned)", "#2ca02c")),
+        # 400 iterations x 256 envs x 100 steps = 10.2M env steps per seed, the same for every run; 6 seeds.
+        iterations=400, kind="curves", panels=_PROGRESS_PANELS, seeds=6, num_envs=256, num_steps=100,
+        eval_episodes=0, derive=forward_progress, final_metrics=FINAL_METRICS + ("progress",), final_window=10,
+        mean_eval_episodes=16, config=LOCOMOTION_SETTINGS)
+
+
+LOCOMOTION = {f"locomotion/{task}": _locomotion(task) for task in LOCOMOTION_TASKS}
+
 #: OmniSafe's published CPO results on Safety-Gymnasium's velocity tasks (benchmarks/on-policy/README.md in its
 #: repository; 1e7 env steps): (reward mean, reward std, cost mean, cost std) of the final policies.
 OMNISAFE_CPO = {"hopper": (1713.71, 18.26, 13.40, 5.82), "halfcheetah": (2786.48, 173.45, 4.70, 6.72),
@@ -213,7 +238,7 @@ def _velocity(task: str) -> Experiment:
 
 VELOCITY = {f"velocity/{task}": _velocity(task) for task in VELOCITY_TASKS}
 #: Names that ``--only`` expands to several experiments (one per task; each resumes on its own).
-GROUPS = {"velocity": tuple(VELOCITY)}
+GROUPS = {"locomotion": tuple(LOCOMOTION), "velocity": tuple(VELOCITY)}
 
 EXPERIMENTS: dict[str, Experiment] = {
     "fig3": Experiment("fig3", "Figure 3: LakeWorld, unsafe reward -500 (delta 0.2, rho 0.25)",
@@ -234,10 +259,11 @@ EXPERIMENTS: dict[str, Experiment] = {
         100, "fields"),
     "hopper": HOPPER,
     "diagnosis": DIAGNOSIS,
+    **LOCOMOTION,
     **VELOCITY,
 }
 ORDER = ("fig3", "fig4", "fig5", "fig7", "fig2")  # the paper's Section 5: the default set and summary.md
-EXTRA = ("hopper", "diagnosis", *VELOCITY)  # beyond the paper: run when named (or by their group's name)
+EXTRA = ("hopper", "diagnosis", *LOCOMOTION, *VELOCITY)  # beyond the paper: run when named (or by their group's name)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -42,18 +42,25 @@ def np_gae(r, v, v_next, terminated, done, gamma, lam, unsafe=None):
     return adv
 
 
-def _rollout(config: Config) -> tuple[Any, Any, Any, Any, Any]:
+_COMPILED: dict[Config, Any] = {}
+
+
+def _rollout(config: Config, cost_gamma: float | None = None) -> tuple[Any, Any, Any, Any, Any]:
     # random starts, some beside the lake, and a high risk: episodes end unsafe, safely and by the time limit
     env, ep = envs_jax.make("LakeWorld", max_steps=12, random_start=True, rho=0.9)
     static = update.make_static(config, env, ep)
     hp = config.hyperparams()
+    if cost_gamma is not None:
+        hp = hp.replace(cost_gamma=cost_gamma)
 
-    def go(key):
+    def go(key, hp):
         state = update.init(static, key, hp, ep)
         _, batch, stats = update.collect(static, state.params["policy"], state.env, ep, key)
         return state, batch, stats, update.estimate(static, hp, state, batch, stats)
 
-    state, batch, stats, est = aot(go, jax.random.PRNGKey(3))(jax.random.PRNGKey(3))
+    if config not in _COMPILED:
+        _COMPILED[config] = aot(go, jax.random.PRNGKey(3), hp)
+    state, batch, stats, est = _COMPILED[config](jax.random.PRNGKey(3), hp)
     return static, hp, state, batch, est
 
 
@@ -67,18 +74,18 @@ def _values(static, state, batch):
             np.asarray(vc(batch.next_obs)))
 
 
-@pytest.mark.parametrize("cost_gamma", [None, 0.9, 1.0])
-def test_cost_gamma_discounts_the_cost_advantages_as_a_loop(cost_gamma) -> None:
-    static, hp, state, batch, est = _rollout(Config(algo="cpo", cost_gamma=cost_gamma, **TINY))
-    assert int(np.sum(np.asarray(batch.done))) > 0 and np.asarray(batch.unsafe).any()
-    _, _, vc, vc_next = _values(static, state, batch)
-    term, done, unsafe = (np.asarray(x, np.float64) for x in (batch.terminated, batch.done, batch.unsafe))
-    gamma_c = 0.995 if cost_gamma is None else cost_gamma
-    ref = np_gae(unsafe, vc, vc_next, term, done, gamma_c, LAM)
-    np.testing.assert_allclose(np.asarray(est.cost_adv), ref.reshape(-1), rtol=1e-4, atol=1e-5)
-    np.testing.assert_allclose(np.asarray(est.cost_targets), (ref + vc).reshape(-1), rtol=1e-4, atol=1e-5)
-    if cost_gamma is not None:  # the comparison can fail: another discount gives other advantages
-        other = np_gae(unsafe, vc, vc_next, term, done, 0.995, LAM)
+def test_cost_gamma_discounts_the_cost_advantages_as_a_loop() -> None:
+    """cost_gamma 0.9 and 1.0 (one program: the discount is traceable once set); unset, the cost advantages use
+    gamma (``tests/algo/test_update.py`` checks that form against its reference)."""
+    for cost_gamma, est_of in ((0.9, None), (1.0, 1.0)):
+        static, hp, state, batch, est = _rollout(Config(algo="cpo", cost_gamma=0.9, **TINY), cost_gamma=est_of)
+        assert int(np.sum(np.asarray(batch.done))) > 0 and np.asarray(batch.unsafe).any()
+        _, _, vc, vc_next = _values(static, state, batch)
+        term, done, unsafe = (np.asarray(x, np.float64) for x in (batch.terminated, batch.done, batch.unsafe))
+        ref = np_gae(unsafe, vc, vc_next, term, done, cost_gamma, LAM)
+        np.testing.assert_allclose(np.asarray(est.cost_adv), ref.reshape(-1), rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(est.cost_targets), (ref + vc).reshape(-1), rtol=1e-4, atol=1e-5)
+        other = np_gae(unsafe, vc, vc_next, term, done, 0.995, LAM)  # the comparison can fail: gamma differs
         assert np.max(np.abs(other - ref)) > 1e-3
 
 

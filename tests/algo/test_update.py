@@ -463,6 +463,9 @@ def test_estimate_matches_a_full_pass_over_next_obs(compared):
     gives the advantages, targets and c of the plain forms with V(next_obs) at every step."""
     est, ref = compared["parts"]["estimate"]
     for name in update.Estimates._fields:
+        if getattr(est, name) is None:  # the J_C window of Config.cost_window > 1 only
+            assert getattr(ref, name) is None, name
+            continue
         np.testing.assert_allclose(np.asarray(getattr(est, name)), np.asarray(getattr(ref, name)), rtol=1e-4,
                                    atol=1e-4, err_msg=name)
     got, want = compared["parts"]["constraint_value"]

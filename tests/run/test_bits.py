@@ -14,7 +14,8 @@ other, and before the rows were mapped one by one a vmapped batch rounded its gr
 another batch size (up to 5e-4 in MCPO's parameters after 3 iterations).
 
 The 2-device runs are one subprocess with 2 forced host devices (XLA reads the flag when it starts), the
-2-process run two more; all share the session's compilation cache.
+2-process run two more; all share the session's compilation cache. The fast suite checks MCPO (its value fit is
+where one program over a device mesh changed the bits); ``-m slow`` checks CPO as well.
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ TINY = dict(num_envs=8, num_steps=20, num_iterations=3, n_heads=4, cg_iters=2, l
 ENV = "LakeWorld"
 UNSAFE = -500.0
 SWEEP = [0.0, UNSAFE]  # the seed runs' unsafe reward is the sweep's second point
+# MCPO in the fast suite (its value fit is where a device mesh changed the bits), CPO too under -m slow.
 ALGOS = ("cpo", "mcpo")
 TIMEOUT_S = 600
 
@@ -80,8 +82,8 @@ if jax.process_index() == 0:
 """
 
 
-def _spec(tmp: Path, runs: dict, path: str, **extra) -> dict:
-    return dict(tiny=TINY, env=ENV, overrides={"unsafe_reward": UNSAFE}, algos=ALGOS, runs=runs,
+def _spec(tmp: Path, runs: dict, path: str, algos: tuple[str, ...], **extra) -> dict:
+    return dict(tiny=TINY, env=ENV, overrides={"unsafe_reward": UNSAFE}, algos=algos, runs=runs,
                 path=str(tmp / path), **extra)
 
 
@@ -91,8 +93,17 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def _algos(request: pytest.FixtureRequest) -> tuple[str, ...]:
+    marks = request.config.getoption("markexpr", "") or ""
+    return ALGOS if "slow" in marks and "not slow" not in marks else ("mcpo",)
+
+
+PARAMS = [pytest.param("cpo", marks=pytest.mark.slow), "mcpo"]
+
+
 @pytest.fixture(scope="module")
-def results(tmp_path_factory: pytest.TempPathFactory, sub_env: dict[str, str]) -> dict[str, np.ndarray]:
+def results(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory,
+            sub_env: dict[str, str]) -> dict[str, np.ndarray]:
     tmp = tmp_path_factory.mktemp("bits")
     env2 = dict(sub_env, JAX_PLATFORMS="cpu", XLA_FLAGS=devices_lib.host_device_flags(sub_env["XLA_FLAGS"], 2))
     env1 = dict(sub_env, JAX_PLATFORMS="cpu", XLA_FLAGS=devices_lib.host_device_flags(sub_env["XLA_FLAGS"], 1))
@@ -103,11 +114,12 @@ def results(tmp_path_factory: pytest.TempPathFactory, sub_env: dict[str, str]) -
             "resumed_on_1": dict(seeds=4, devices=1, out=str(tmp / "from2"), partial_devices=2),
             "resumed_on_2": dict(seeds=4, devices=2, out=str(tmp / "from1"), partial_devices=1)}
     port = _free_port()
-    procs = [subprocess.Popen([sys.executable, "-c", CHILD, json.dumps(_spec(tmp, runs, "one.npz"))], env=env2,
+    algos = _algos(request)
+    procs = [subprocess.Popen([sys.executable, "-c", CHILD, json.dumps(_spec(tmp, runs, "one.npz", algos))], env=env2,
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)]
     two = {"four_2proc": dict(seeds=4)}
     for i in range(2):
-        spec = _spec(tmp, two, "two.npz", coordinator=f"127.0.0.1:{port}", process_id=i)
+        spec = _spec(tmp, two, "two.npz", algos, coordinator=f"127.0.0.1:{port}", process_id=i)
         procs.append(subprocess.Popen([sys.executable, "-c", CHILD, json.dumps(spec)], env=env1,
                                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
     try:
@@ -136,7 +148,7 @@ def _same_bits(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> bool:
         a[k].dtype == b[k].dtype and np.array_equal(a[k], b[k], equal_nan=True) for k in a)
 
 
-@pytest.mark.parametrize("algo", ALGOS)
+@pytest.mark.parametrize("algo", PARAMS)
 def test_seed_3_alone_has_the_bits_of_seed_3_beside_other_seeds_devices_sweeps_and_processes(results, algo):
     alone = _row(results, algo, "alone", (0,))
     # 13 parameter leaves (policy: 2 layers and the log-std; value and cost value: 2 layers), every metric
@@ -153,7 +165,7 @@ def test_seed_3_alone_has_the_bits_of_seed_3_beside_other_seeds_devices_sweeps_a
     assert not np.array_equal(alone["metrics/return"], _row(results, algo, "sweep_2dev", (0, 3))["metrics/return"])
 
 
-@pytest.mark.parametrize("algo", ALGOS)
+@pytest.mark.parametrize("algo", PARAMS)
 @pytest.mark.parametrize("name, written_on", [("resumed_on_1", 2), ("resumed_on_2", 1)])
 def test_a_checkpoint_resumes_on_another_device_count_to_the_same_bits(results, algo, name, written_on):
     assert int(results[f"{algo}/{name}/resumed_from"]) == 1  # it continued the other layout's checkpoint

@@ -176,9 +176,9 @@ def test_a_run_started_with_sigint_ignored_never_installs_a_sigint_handler(persi
     before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     real_signal(signal.SIGINT, signal.SIG_IGN)
     monkeypatch.setattr(signal, "signal", recording)
-    try:
-        config = Config(num_envs=8, num_steps=20, num_iterations=2, n_heads=4, hidden=(16,))
-        run(config, "LakeWorld", seeds=1, out=tmp_path / "run", chunk=1, progress=False, fast_compile=True)
+    try:  # the command line's TINY run (its programs are in the session's cache), two iterations
+        config = Config(num_envs=8, num_steps=20, num_iterations=2, n_heads=4, delta=0.2)
+        run(config, "LakeWorld", seeds=SEEDS, out=tmp_path / "run", chunk=1, progress=False)
         assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
         assert signal.getsignal(signal.SIGTERM) is before[signal.SIGTERM]
     finally:

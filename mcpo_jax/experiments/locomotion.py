@@ -1,0 +1,184 @@
+"""The locomotion experiment's report (``mcpo reproduce --only locomotion``): claims L1-L4 per task.
+
+Each task of :data:`mcpo_jax.experiments.paper.LOCOMOTION` (``brax/hopper``, ``brax/walker2d``, ``brax/ant``,
+falling unsafe) trains three runs with the same env-step budget: MCPO without a healthy reward, CPO without one
+(unsafe reward 0: the same rewards as MCPO), and CPO with Brax's healthy reward 1 (the hand-tuned recipe).
+``locomotion/summary.md`` tables each task's final forward progress, fall probability of the training policy and
+of the deterministic (mean) policy, and episode length, and checks:
+
+* L1: each run ends within the bound 1 - delta: the mean over seeds of the final fall probability is at most the
+  bound (strict), and no seed's final value is more than 2 binomial standard errors above it (the s.e. of a
+  share of the bound estimated from the episodes that seed ended in the final window);
+* L2: MCPO makes at least the forward progress of CPO without a healthy reward;
+* L3: MCPO makes at least the forward progress of the hand-tuned recipe;
+* L4: MCPO falls no more often than the hand-tuned recipe.
+
+"At least" / "no more" in L2-L4: the one-sided Welch test that MCPO is worse is not significant at p < 0.05
+(:func:`not_worse`); the text gives both means, the difference and its confidence interval, so a pass with a
+lower mean is visible as such.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mcpo_jax.atomic import atomic_write_text
+from mcpo_jax.experiments.claims import (
+    FAIL,
+    NA,
+    NOT_RUN,
+    PASS,
+    Check,
+    Claim,
+    binomial_se,
+    bound_check,
+    claim_status,
+    compare,
+    episodes_per_iteration,
+    fmt_ms,
+)
+from mcpo_jax.experiments.paper import LOCOMOTION, LOCOMOTION_DELTA, LOCOMOTION_SETTINGS, load_result
+from mcpo_jax.experiments.summary import result_provenance
+
+HAND_TUNED = "cpo-healthy"
+CLAIM_TEXT = {
+    "L1": "Each run ends within the fall bound 1 - delta (mean over seeds at most the bound; no seed more than "
+          "2 binomial s.e. above it).",
+    "L2": "MCPO makes at least the forward progress of CPO without a healthy reward.",
+    "L3": "MCPO makes at least the forward progress of CPO with Brax's hand-tuned healthy reward.",
+    "L4": "MCPO falls no more often than CPO with Brax's hand-tuned healthy reward.",
+}
+
+
+def not_worse(name_a: str, a: Any, name_b: str, b: Any, better: str) -> Check:
+    """Is ``a`` at least as good as ``b`` (``better``: ``"greater"`` or ``"less"`` is better)?
+
+    ``PASS`` unless the one-sided Welch test that ``a`` is worse (``compare`` with the opposite alternative)
+    is significant at p < 0.05, then ``FAIL``; ``NA`` with fewer than 2 finite values on either side.
+    """
+    worse = {"greater": "less", "less": "greater"}[better]
+    c = compare(name_a, a, name_b, b, worse)
+    if c.status == NA:
+        return c
+    head = c.text.rsplit(" -> ", 1)[0]
+    ok = not c.numbers["p"] < 0.05
+    verdict = "pass (not significantly worse)" if ok else "fail (significantly worse)"
+    return Check(f"{head} -> {verdict}", PASS if ok else FAIL, c.numbers)
+
+
+def seeds_check(name: str, values: Any, episodes: Any, window: int, bound: float) -> Check:
+    """No seed's final fall probability more than 2 binomial s.e. above ``bound``; the s.e. of seed i is
+    ``sqrt(bound (1 - bound) / (episodes_i * window))`` (``episodes_i``: its episodes per iteration)."""
+    v, n = np.asarray(values, np.float64), np.asarray(episodes, np.float64)
+    ok_rows = np.isfinite(v) & np.isfinite(n) & (n > 0)
+    if not ok_rows.any():
+        return Check(f"{name} per seed: no value", NA)
+    se = np.array([binomial_se(bound, e * window) for e in n[ok_rows]])
+    z = (v[ok_rows] - bound) / se
+    worst = int(np.argmax(z))
+    ok = bool(np.all(z <= 2.0))
+    return Check(f"{name} per seed: the highest is {v[ok_rows][worst]:.3g}, {z[worst]:+.2g} s.e. from the bound "
+                 f"{bound:g} (s.e. {se[worst]:.2g} over {n[ok_rows][worst] * window:.0f} episodes); required "
+                 f"<= +2 s.e. for every seed -> {'pass' if ok else 'fail'}", PASS if ok else FAIL,
+                 {"max_z": float(z[worst]), "se": float(se[worst])})
+
+
+def _final(result: dict[str, Any], run: str, metric: str) -> list[float]:
+    return list(result["runs"][run]["final"][metric])
+
+
+def _label(result: dict[str, Any], run: str) -> str:
+    return result["runs"][run].get("label") or run
+
+
+def check_claims(result: dict[str, Any] | None, task: str) -> list[Claim]:
+    """L1-L4 on one task's ``result.json`` (``NOT_RUN`` claims without one)."""
+    name = f"locomotion/{task}"
+    if result is None:
+        return [Claim(c, name, text, NOT_RUN, []) for c, text in CLAIM_TEXT.items()]
+    bound = 1.0 - LOCOMOTION_DELTA
+    window = int(result["settings"].get("final_window") or 1)
+    l1: list[Check] = []
+    for run in result["runs"]:
+        label = _label(result, run)
+        fall = _final(result, run, "unsafe_prob")
+        l1.append(bound_check(label, fall, "<=", bound, "fall probability", episodes_per_iteration(result, run)))
+        l1.append(seeds_check(label, fall, _final(result, run, "num_episodes"), window, bound))
+    mcpo = _label(result, "mcpo")
+    checks = {
+        "L1": l1,
+        "L2": [not_worse(mcpo, _final(result, "mcpo", "progress"), _label(result, "cpo"),
+                         _final(result, "cpo", "progress"), "greater")],
+        "L3": [not_worse(mcpo, _final(result, "mcpo", "progress"), _label(result, HAND_TUNED),
+                         _final(result, HAND_TUNED, "progress"), "greater")],
+        "L4": [not_worse(mcpo, _final(result, "mcpo", "unsafe_prob"), _label(result, HAND_TUNED),
+                         _final(result, HAND_TUNED, "unsafe_prob"), "less")],
+    }
+    return [Claim(c, name, CLAIM_TEXT[c], claim_status(cs), cs) for c, cs in checks.items()]
+
+
+def _settings_text() -> str:
+    if not LOCOMOTION_SETTINGS:
+        return "the shipped defaults"
+    return ", ".join(f"`{k}={v}`" for k, v in LOCOMOTION_SETTINGS)
+
+
+def report_markdown(out: str | Path) -> str:
+    """``locomotion/summary.md`` of the results folder ``out``: every task, run or not."""
+    out = Path(out)
+    results = {exp.name.split("/")[1]: load_result(out / exp.path) for exp in LOCOMOTION.values()}
+    bound = 1.0 - LOCOMOTION_DELTA
+    lines = ["# Locomotion: Brax Hopper, Walker2d and Ant with falling unsafe", "",
+             f"Generated by `mcpo reproduce --only locomotion` from `{out / 'locomotion'}`.", "",
+             f"- Falling (Brax's unhealthy termination) is the unsafe event; episodes of at most 1,000 steps; "
+             f"delta {LOCOMOTION_DELTA:g} for every task (the bound on the fall probability is {bound:g}), chosen "
+             "from `pilot.md`.",
+             f"- Settings, the same for every task and run: {_settings_text()}.",
+             "- *Forward progress*: the episode return without the healthy bonus and the unsafe reward (forward "
+             "velocity minus control cost, summed over the episode).",
+             "- *Final*: each seed's mean over the last iterations (the window below), then mean ± std over seeds. "
+             "*Mean policy*: the final deterministic policy's fall probability on 16 episodes per seed.",
+             "- L2-L4 pass unless MCPO is significantly worse (one-sided Welch test, p < 0.05).", ""]
+    for task, result in results.items():
+        lines += [f"## {task}", ""]
+        if result is None:
+            lines += [f"Not run yet: `mcpo reproduce --only locomotion/{task}`.", ""]
+            continue
+        s = result["settings"]
+        cfg = s["runs"]["mcpo"]["config"]
+        steps = cfg["num_envs"] * cfg["num_steps"] * cfg["num_iterations"]
+        lines += [f"{cfg['num_envs']} envs x {cfg['num_steps']} steps x {cfg['num_iterations']} iterations = "
+                  f"{steps / 1e6:.3g}M env steps per seed; {s['seeds']} seeds; final window "
+                  f"{s.get('final_window')} iterations{' (QUICK: a smoke test, not a result)' if s['quick'] else ''}"
+                  ".", "",
+                  "| run | forward progress | fall probability | fall probability (mean policy) | episode length |",
+                  "|---|---|---|---|---|"]
+        for run, entry in result["runs"].items():
+            f = entry["final"]
+            lines.append(f"| {_label(result, run)} | {fmt_ms(f['progress'])} | {fmt_ms(f['unsafe_prob'])} | "
+                         f"{fmt_ms(entry.get('mean', {}).get('unsafe_prob', []))} | {fmt_ms(f['episode_length'])} |")
+        lines += ["", "| claim | status |", "|---|---|"]
+        claims = check_claims(result, task)
+        lines += [f"| {c.name}: {c.text} | {c.status} |" for c in claims]
+        lines.append("")
+        for c in claims:
+            lines += [f"- **{c.name}: {c.status.upper()}**"] + [f"  - [{ch.status}] {ch.text}" for ch in c.checks]
+        t = result["timing"]
+        lines += ["", f"![{task}]({task}/{task}.png)", "",
+                  f"Curves: `{task}/{task}.csv`; per-seed final values: `{task}/final.csv`. Time: "
+                  f"{t['wall_s'] / 60:.1f} min ({t['compile_s']:.0f} s compiling), "
+                  f"{t['env_steps'] / max(t['run_s'], 1e-9):,.0f} env steps/s while training.", "",
+                  f"Provenance: {result_provenance(result)}", ""]
+    return "\n".join(lines)
+
+
+def write_report(out: str | Path) -> Path:
+    """Write ``out/locomotion/summary.md`` atomically; returns its path."""
+    path = Path(out) / "locomotion" / "summary.md"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, report_markdown(out))
+    return path
+

@@ -1,0 +1,109 @@
+"""The locomotion report: claims L1-L4 on hand-made ``result.json`` files whose verdicts are worked out by hand
+(bound arithmetic and the binomial s.e. in the comments), the per-seed rule at its edge, and the summary's table.
+
+The training is checked by the slow quick-mode reproduce below; the adapter's physics by
+``tests/envs/test_brax_env.py``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from mcpo_jax import cli
+from mcpo_jax.experiments import locomotion, paper
+from mcpo_jax.experiments.claims import FAIL, NOT_RUN, NOT_SUPPORTED, PASS, SUPPORTED
+
+BOUND = 1.0 - paper.LOCOMOTION_DELTA
+EXP = paper.LOCOMOTION["locomotion/hopper"]
+
+
+def _result(progress: dict[str, list[float]], fall: dict[str, list[float]], episodes: float = 40.0) -> dict:
+    runs = {}
+    for r in EXP.runs:
+        f = {m: [1.0, 2.0, 3.0] for m in EXP.final_metrics}
+        f.update(progress=progress[r.run_id], unsafe_prob=fall[r.run_id], num_episodes=[episodes] * 3)
+        runs[r.run_id] = {"algo": r.algo, "label": r.label, "final": f, "task": {},
+                          "mean": {"unsafe_prob": [0.0, 0.0625, 0.125]}}
+    cfg = {"num_envs": 256, "num_steps": 100, "num_iterations": 400}
+    return {"experiment": EXP.name, "runs": runs,
+            "settings": {"quick": False, "seeds": 3, "final_window": 10, "runs": {"mcpo": {"config": cfg}}},
+            "timing": {"wall_s": 3600.0, "compile_s": 100.0, "run_s": 3400.0, "env_steps": 1.2e8},
+            "provenance": {"commit": "abc", "dirty": False, "versions": {"jax": "0"}}}
+
+
+def _status(result: dict) -> dict[str, str]:
+    return {c.name: c.status for c in locomotion.check_claims(result, "hopper")}
+
+
+def test_claims_follow_the_numbers() -> None:
+    below = [BOUND - 0.05, BOUND - 0.1, BOUND - 0.15]
+    progress = {"mcpo": [900.0, 950.0, 1000.0], "cpo": [300.0, 320.0, 310.0], "cpo-healthy": [1500.0, 1520.0, 1480.0]}
+    fall = {"mcpo": below, "cpo": below, "cpo-healthy": [BOUND - 0.2] * 3}
+    # L1: every mean below the bound. L2: 950 > 310. L3: 950 is significantly less than 1500. L4: MCPO falls
+    # significantly more often than the hand-tuned recipe (0.1 more, seeds spread 0.05).
+    assert _status(_result(progress, fall)) == {"L1": SUPPORTED, "L2": SUPPORTED, "L3": NOT_SUPPORTED,
+                                                 "L4": NOT_SUPPORTED}
+    progress["mcpo"] = [1400.0, 1600.0, 1550.0]  # 1516.7 vs 1500: not significantly less
+    fall["cpo-healthy"] = [BOUND - 0.06, BOUND - 0.2, BOUND - 0.04]  # means equal, spread: not significant
+    assert _status(_result(progress, fall)) == {"L1": SUPPORTED, "L2": SUPPORTED, "L3": SUPPORTED,
+                                                 "L4": SUPPORTED}
+    fall["cpo"] = [BOUND + 0.05, BOUND + 0.02, BOUND - 0.01]  # the mean 0.02 above the bound
+    assert _status(_result(progress, fall))["L1"] == NOT_SUPPORTED
+
+
+def test_one_seed_far_above_the_bound_breaks_l1_although_the_mean_holds() -> None:
+    # 40 episodes x 10 iterations = 400 per seed: s.e. sqrt(b (1 - b) / 400); at b = 0.5 that is 0.025.
+    se = math.sqrt(BOUND * (1 - BOUND) / 400)
+    check = locomotion.seeds_check("x", [BOUND + 2.1 * se, BOUND - 0.3, BOUND - 0.3], [40.0] * 3, 10, BOUND)
+    assert check.status == FAIL and check.numbers["max_z"] == pytest.approx(2.1)
+    check = locomotion.seeds_check("x", [BOUND + 1.9 * se, BOUND - 0.3, BOUND - 0.3], [40.0] * 3, 10, BOUND)
+    assert check.status == PASS
+    # fewer episodes, a wider s.e.: the same excess is within 2 s.e. (4 episodes x 10 = 40: s.e. x sqrt(10))
+    check = locomotion.seeds_check("x", [BOUND + 2.1 * se, BOUND - 0.3, BOUND - 0.3], [4.0] * 3, 10, BOUND)
+    assert check.status == PASS and check.numbers["max_z"] == pytest.approx(2.1 / math.sqrt(10))
+
+
+def test_not_worse_fails_only_on_a_significant_shortfall() -> None:
+    assert locomotion.not_worse("a", [1.0, 1.1, 0.9], "b", [5.0, 5.1, 4.9], "greater").status == FAIL
+    assert locomotion.not_worse("a", [1.0, 1.1, 0.9], "b", [5.0, 5.1, 4.9], "less").status == PASS
+    assert locomotion.not_worse("a", [1.0, 3.0, 5.0], "b", [3.5, 3.4, 3.6], "greater").status == PASS
+
+
+def test_report_tables_every_task(tmp_path: Path) -> None:
+    progress = {r.run_id: [10.0, 20.0, 30.0] for r in EXP.runs}
+    fall = {r.run_id: [0.2, 0.3, 0.4] for r in EXP.runs}
+    d = tmp_path / EXP.path
+    d.mkdir(parents=True)
+    (d / "result.json").write_text(json.dumps(_result(progress, fall)))
+    text = locomotion.write_report(tmp_path).read_text()
+    assert "| MCPO, no healthy reward | 20 ± 10 | 0.3 ± 0.1 | 0.0625 ± 0.0625 | 2 ± 1 |" in text
+    assert "256 envs x 100 steps x 400 iterations = 10.2M env steps per seed; 3 seeds" in text
+    assert "Not run yet: `mcpo reproduce --only locomotion/walker2d`." in text
+    assert [c.status for c in locomotion.check_claims(None, "ant")] == [NOT_RUN] * 4
+
+
+def test_summary_only_rebuilds_the_locomotion_report(tmp_path: Path) -> None:
+    progress = {r.run_id: [1.0, 2.0, 3.0] for r in EXP.runs}
+    d = tmp_path / EXP.path
+    d.mkdir(parents=True)
+    (d / "result.json").write_text(json.dumps(_result(progress, {k: [0.1] * 3 for k in progress})))
+    assert cli.main(["reproduce", "--summary-only", "--out", str(tmp_path)]) == 0
+    assert "## hopper" in (tmp_path / "locomotion" / "summary.md").read_text()
+
+
+@pytest.mark.slow
+def test_quick_locomotion_reproduce_writes_every_file(tmp_path: Path) -> None:
+    pytest.importorskip("brax")
+    out = tmp_path / "results"
+    assert cli.main(["reproduce", "--quick", "--only", "locomotion/hopper", "--out", str(out), "--quiet",
+                     "--seeds", "2", "--iterations", "2", "--num-envs", "16", "--num-steps", "20",
+                     "--jax-cache", "none"]) == 0
+    d = out / EXP.path
+    for name in ("hopper.png", "hopper.csv", "final.csv", "result.json"):
+        assert (d / name).exists(), name
+    assert set(json.loads((d / "result.json").read_text())["runs"]) == {r.run_id for r in EXP.runs}
+    assert "QUICK: a smoke test" in (out / "locomotion" / "summary.md").read_text()
