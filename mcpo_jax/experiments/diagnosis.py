@@ -17,7 +17,7 @@ import numpy as np
 
 from mcpo_jax.atomic import atomic_write_text
 from mcpo_jax.experiments.claims import compare, fmt_ms
-from mcpo_jax.experiments.paper import DIAGNOSIS, HOPPER_DELTA, Run, load_result
+from mcpo_jax.experiments.paper import DIAGNOSIS, DIAGNOSIS_DELTA, Run, load_result
 from mcpo_jax.experiments.summary import result_provenance
 
 #: Flags of ``mcpo train`` for the Config fields an ablation sets (the others go through ``--set``).
@@ -54,8 +54,8 @@ def report_markdown(out: str | Path) -> str:
     cfg = s["runs"]["cpo"]["config"]
     lines += [
         f"- Env: `brax/hopper` (spring pipeline), no healthy reward, unsafe reward 0, episodes of at most 1,000 "
-        f"steps; a fall is the unsafe event; delta {HOPPER_DELTA:g} (the bound on the fall probability is "
-        f"{1.0 - HOPPER_DELTA:g}).",
+        f"steps; a fall is the unsafe event; delta {DIAGNOSIS_DELTA:g} (the bound on the fall probability is "
+        f"{1.0 - DIAGNOSIS_DELTA:g}).",
         f"- Budget: {cfg['num_envs']} envs x {cfg['num_steps']} steps x {cfg['num_iterations']} iterations = "
         f"{cfg['num_envs'] * cfg['num_steps'] * cfg['num_iterations'] / 1e6:.3g}M env steps per seed (the batch "
         f"ablation: the same steps in fewer, larger iterations; `cpo-long`: twice), {seeds} seeds"

@@ -10,12 +10,16 @@ n = 32 reward heads; everything else is the ``Config`` default.
 - ``fig2``: LakeWorld (-500) and CoastWorld trained from random starts (100 iterations): mean-action
   fields and deterministic paths.
 
-Beyond the paper (``EXTRA``, run only when named, e.g. ``mcpo reproduce --only hopper``):
+Beyond the paper (``EXTRA``, run only when named, e.g. ``mcpo reproduce --only locomotion``):
 
-- ``hopper``: Brax Hopper (``brax/hopper``, spring pipeline) with falling as the unsafe event: MCPO without a
-  healthy reward against CPO without one (unsafe rewards 0, -10, -100) and CPO with Brax's hand-tuned
-  healthy reward 1.0; delta 0.5 (at most half of the episodes may end in a fall); 4 seeds. Its report is
-  ``hopper/summary.md`` (``mcpo_jax.experiments.hopper``).
+- ``diagnosis``: ablations on Brax Hopper (falling unsafe, no healthy reward, delta 0.5), each testing one
+  reason why the fall bound was missed (``diagnosis/summary.md``, ``mcpo_jax.experiments.diagnosis``).
+- ``locomotion/<task>`` for hopper, walker2d and ant (the group ``locomotion``): MCPO without a healthy reward,
+  CPO without one, and CPO with Brax's hand-tuned healthy reward 1, falling unsafe, one delta for all
+  (``locomotion/summary.md``, ``mcpo_jax.experiments.locomotion``).
+- ``velocity/<task>`` for hopper, halfcheetah and ant (the group ``velocity``): CPO with ``cost_limit`` 25 on
+  Safety-Gymnasium's velocity tasks, beside OmniSafe's table (``velocity/summary.md``,
+  ``mcpo_jax.experiments.velocity``).
 
 Each experiment carries its own sizes (seeds, envs x steps, iterations, evaluation episodes); a ``Settings``
 field left ``None`` takes the experiment's (:func:`resolve`), so ``PAPER`` is each experiment at its own size.
@@ -68,14 +72,14 @@ class Run:
 @dataclasses.dataclass(frozen=True)
 class Experiment:
     """An experiment at its own size. ``derive(metrics, run)`` adds metrics computed from the trainer's
-    (``[seeds, iterations]`` arrays; e.g. the hopper's forward progress), which panels and final values may
+    (``[seeds, iterations]`` arrays; e.g. the locomotion tasks' forward progress), which panels and final values may
     name."""
 
     name: str
     title: str
     runs: tuple[Run, ...]
     iterations: int
-    kind: str  # "curves" (Figs. 3-5, 7, hopper) or "fields" (Fig. 2)
+    kind: str  # "curves" (Figs. 3-5, 7 and the experiments beyond the paper) or "fields" (Fig. 2)
     panels: tuple[tuple[str, str], ...] = ()
     task_panel: bool = False
     seeds: int = 10
@@ -126,31 +130,12 @@ def forward_progress(metrics: Metrics, run: Run) -> Metrics:
 _LAKE = dict(unsafe_reward=-500.0, rho=0.25)
 _COAST = dict(unsafe_reward=0.0, rho=0.33)
 
-HOPPER_DELTA = 0.5
+#: The diagnosis' delta: the bound 0.5 on Hopper's fall probability that no run kept before it.
+DIAGNOSIS_DELTA = 0.5
 _HOP = "brax/hopper"
 _PROGRESS_PANELS = (("progress", "forward progress per episode"), ("unsafe_prob", "fall probability"),
                     ("episode_length", "episode length"))
 
-
-def _hopper_run(run_id: str, algo: str, healthy: float, unsafe: float, label: str, color: str) -> Run:
-    return Run(run_id, algo, _HOP, (("healthy_reward", healthy), ("unsafe_reward", unsafe)), HOPPER_DELTA, label,
-               color)
-
-
-HOPPER = Experiment(
-    "hopper", "Beyond the paper: Brax Hopper, falling is unsafe (delta 0.5)",
-    (_hopper_run("mcpo", "mcpo", 0.0, 0.0, "MCPO, no healthy reward", "#1f77b4"),
-     _hopper_run("cpo-u0", "cpo", 0.0, 0.0, "CPO, no healthy reward, unsafe 0", "#d62728"),
-     _hopper_run("cpo-u10", "cpo", 0.0, -10.0, "CPO, no healthy reward, unsafe -10", "#ff7f0e"),
-     _hopper_run("cpo-u100", "cpo", 0.0, -100.0, "CPO, no healthy reward, unsafe -100", "#8c564b"),
-     _hopper_run("cpo-healthy", "cpo", 1.0, 0.0, "CPO, healthy reward 1 (hand-tuned)", "#2ca02c")),
-    # The budget, the same for every run, is chosen from the measured training throughput so that the whole
-    # experiment takes about an hour on a 2-core CPU: at this batch, with the 4 seeds over --host-devices 2,
-    # MCPO trained at 67,600 and CPO at 75,700 env steps/s (6 iterations after a 31-33 s compile), so
-    # 450 iterations x 25,600 steps = 11.5M env steps per seed take about 55 min for the five runs.
-    iterations=450, kind="curves", panels=_PROGRESS_PANELS,
-    seeds=4, num_envs=256, num_steps=100, eval_episodes=0, derive=forward_progress,
-    final_metrics=FINAL_METRICS + ("progress",))
 
 # ------------------------------------------------------------------------------------------------
 # Beyond the paper: why Hopper's fall bound is missed (the diagnosis), locomotion, the velocity benchmark
@@ -182,7 +167,7 @@ _PALETTE = ("#d62728", "#ff7f0e", "#bcbd22", "#8c564b", "#e377c2", "#7f7f7f", "#
 
 DIAGNOSIS = Experiment(
     "diagnosis", "Diagnosis: CPO and MCPO on Brax Hopper, no healthy reward, falling unsafe (delta 0.5)",
-    tuple(Run(run_id, algo, _HOP, _NO_HEALTHY, HOPPER_DELTA, label, color, config)
+    tuple(Run(run_id, algo, _HOP, _NO_HEALTHY, DIAGNOSIS_DELTA, label, color, config)
           for (run_id, algo, label, config), color in zip(ABLATIONS, _PALETTE, strict=True)),
     # The same env steps for every ablation but cpo-long (twice): 200 x 256 x 100 = 5.1M per seed, 4 seeds.
     iterations=200, kind="curves", panels=_PROGRESS_PANELS, seeds=4, num_envs=256, num_steps=100,
@@ -257,13 +242,12 @@ EXPERIMENTS: dict[str, Experiment] = {
               for short, env, ov, delta in (("lake", "LakeWorld", _LAKE, 0.2), ("coast", "CoastWorld", _COAST, 0.1))
               for algo in ("cpo", "mcpo")),
         100, "fields"),
-    "hopper": HOPPER,
     "diagnosis": DIAGNOSIS,
     **LOCOMOTION,
     **VELOCITY,
 }
 ORDER = ("fig3", "fig4", "fig5", "fig7", "fig2")  # the paper's Section 5: the default set and summary.md
-EXTRA = ("hopper", "diagnosis", *LOCOMOTION, *VELOCITY)  # beyond the paper: run when named (or by their group's name)
+EXTRA = ("diagnosis", *LOCOMOTION, *VELOCITY)  # beyond the paper: run when named (or by their group's name)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -41,7 +41,7 @@ import numpy as np
 from envs_jax.geometry import crossing_length
 from mcpo_jax.algo import evaluate
 from mcpo_jax.atomic import atomic_write_text
-from mcpo_jax.experiments import diagnosis, hopper, locomotion, velocity
+from mcpo_jax.experiments import diagnosis, locomotion, velocity
 from mcpo_jax.experiments.paper import (
     EXPERIMENTS,
     FIELD_GRID,
@@ -66,7 +66,7 @@ from mcpo_jax.runner.loop import run
 from mcpo_jax.runner.rows import FAST_COMPILE
 
 #: Reports of the experiments beyond the paper (``summary.md`` covers the paper's Section 5).
-REPORTS: dict[str, Callable[[Path], Path]] = {"hopper": hopper.write_report, "diagnosis": diagnosis.write_report,
+REPORTS: dict[str, Callable[[Path], Path]] = {"diagnosis": diagnosis.write_report,
                                                **{name: locomotion.write_report for name in LOCOMOTION},
                                                **{name: velocity.write_report for name in VELOCITY}}
 #: Folded into each seed's key for the deterministic evaluation of :func:`mean_policy_eval`.

@@ -1,4 +1,5 @@
-"""The locomotion report: claims L1-L4 on hand-made ``result.json`` files whose verdicts are worked out by hand
+"""The locomotion experiment: its forward-progress metric against episodes built by hand, and its report:
+claims L1-L4 on hand-made ``result.json`` files whose verdicts are worked out by hand
 (bound arithmetic and the binomial s.e. in the comments), the per-seed rule at its edge, and the summary's table.
 
 The training is checked by the slow quick-mode reproduce below; the adapter's physics by
@@ -11,6 +12,7 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from mcpo_jax import cli
@@ -19,6 +21,33 @@ from mcpo_jax.experiments.claims import FAIL, NOT_RUN, NOT_SUPPORTED, PASS, SUPP
 
 BOUND = 1.0 - paper.LOCOMOTION_DELTA
 EXP = paper.LOCOMOTION["locomotion/hopper"]
+
+
+@pytest.mark.parametrize(("h", "u"), [(0.0, 0.0), (1.0, 0.0), (0.0, -100.0), (1.0, -10.0)])
+def test_forward_progress_recovers_the_task_reward_of_hand_built_episodes(h: float, u: float) -> None:
+    """Episodes paid as the Brax adapter pays them (h + task reward on every step but the fall, u instead on
+    the fall): the progress of the batch means is the mean of the task rewards summed over each episode,
+    the fall step's task reward excluded (it is not paid)."""
+    rng = np.random.default_rng(0)
+    iters, per_iter = 6, 9
+    ret, length, fell, task = (np.zeros((1, iters)) for _ in range(4))
+    for it in range(iters):
+        rows = []
+        for _ in range(per_iter):
+            n = int(rng.integers(1, 60))
+            f = bool(rng.random() < 0.5)
+            r_task = rng.normal(0.3, 1.0, n)
+            paid = h + r_task
+            if f:
+                paid[-1] = u  # the fall pays the unsafe reward instead
+            rows.append((paid.sum(), n, float(f), r_task[:-1].sum() if f else r_task.sum()))
+        a = np.asarray(rows)
+        ret[0, it], length[0, it], fell[0, it], task[0, it] = a.mean(axis=0)
+    run = paper.Run("x", "cpo", "brax/hopper", (("healthy_reward", h), ("unsafe_reward", u)), 0.5)
+    m = paper.forward_progress({"return": ret, "episode_length": length, "unsafe_prob": fell}, run)
+    np.testing.assert_allclose(m["progress"], task, rtol=1e-12, atol=1e-9)
+    if h or u:
+        assert not np.allclose(m["return"], task)  # the bonus and the unsafe reward were removed
 
 
 def _result(progress: dict[str, list[float]], fall: dict[str, list[float]], episodes: float = 40.0) -> dict:

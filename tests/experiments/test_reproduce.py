@@ -217,7 +217,8 @@ def test_parse_only_orders_and_dedups() -> None:
     assert paper.parse_only(None) == ["fig3", "fig4", "fig5", "fig7", "fig2"]
     assert paper.parse_only(["fig5,fig3", "fig5"]) == ["fig3", "fig5"]
     assert paper.parse_only(["fig3,"]) == ["fig3"]
-    assert paper.parse_only(["hopper,fig3"]) == ["fig3", "hopper"]  # hopper only when named
+    assert paper.parse_only(["diagnosis,fig3"]) == ["fig3", "diagnosis"]  # beyond the paper only when named
+    assert paper.parse_only(["locomotion"]) == list(paper.LOCOMOTION)  # a group: one experiment per task
 
 
 def test_the_command_selects_the_quick_and_paper_settings(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -230,8 +231,8 @@ def test_the_command_selects_the_quick_and_paper_settings(tmp_path: Path, monkey
     assert names == list(paper.ORDER) and settings == paper.PAPER
     own = paper.resolve(paper.EXPERIMENTS["fig3"], settings)  # PAPER is each experiment at its own size
     assert (own.seeds, own.num_envs, own.num_steps, own.eval_episodes, own.iterations) == (10, 500, 100, 1000, 100)
-    hop = paper.resolve(paper.EXPERIMENTS["hopper"], settings)
-    assert (hop.seeds, hop.eval_episodes) == (4, 0) and hop.iterations == paper.HOPPER.iterations
+    hop = paper.resolve(paper.EXPERIMENTS["locomotion/hopper"], settings)
+    assert (hop.seeds, hop.eval_episodes, hop.iterations) == (6, 0, 400)
     assert quick_names == ["fig3", "fig5"]
     assert quick.quick and quick.seeds == 3 and quick.num_envs == 32 and quick.num_steps == 50 and quick.iterations == 4
     assert quick.config_overrides == (("n_heads", 4),)
