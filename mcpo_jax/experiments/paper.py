@@ -175,7 +175,10 @@ DIAGNOSIS = Experiment(
     mean_eval_episodes=16)
 
 #: The locomotion experiment's delta: one for every task, chosen before the runs from the pilot
-#: (``scripts/locomotion_pilot.py``, ``results/locomotion/pilot.md``; docs/results.md gives the reasons).
+#: (``scripts/locomotion_pilot.py``, ``results/locomotion/pilot.md``; docs/results.md gives the reasons). The
+#: bound 0.5 is broken by every unconstrained policy with the runs' rewards (falls 1.00, 1.00, 0.79 after 100
+#: iterations), is above what standing still reaches on Hopper (0.37) and Ant (0.00), and is below the hand-tuned
+#: recipe's 1.00 on Hopper and 0.99 on Walker2d after 100 iterations (0.29 on Ant).
 LOCOMOTION_DELTA = 0.5
 #: The locomotion settings, the same for every task and algorithm (no per-task tuning): what the diagnosis
 #: supports (docs/results.md, "Diagnosis").
@@ -191,8 +194,12 @@ def _locomotion(task: str) -> Experiment:
          Run("cpo", "cpo", env, _NO_HEALTHY, LOCOMOTION_DELTA, "CPO, no healthy reward, unsafe 0", "#d62728"),
          Run("cpo-healthy", "cpo", env, (("healthy_reward", 1.0), ("unsafe_reward", 0.0)), LOCOMOTION_DELTA,
              "CPO, Brax's healthy reward 1 (hand-tuned)", "#2ca02c")),
-        # 400 iterations x 256 envs x 100 steps = 10.2M env steps per seed, the same for every run; 6 seeds.
-        iterations=400, kind="curves", panels=_PROGRESS_PANELS, seeds=6, num_envs=256, num_steps=100,
+        # 391 iterations x 256 envs x 100 steps = 10.0M env steps per seed (OmniSafe's 1e7), the same for every
+        # run; 6 seeds (at least 5, and an even count splits over 2 host devices). The pilot's throughput (2
+        # seeds, CPO, 2 host devices: hopper 99k-104k, walker2d 54k-56k, ant 19k-21k env steps/s) puts the three
+        # runs of a task at about 0.5 h, 0.9 h and 2.4 h: the least the experiment can be (5 seeds cost as much
+        # as 6 on 2 devices) takes about 4 h here, Ant's physics most of it.
+        iterations=391, kind="curves", panels=_PROGRESS_PANELS, seeds=6, num_envs=256, num_steps=100,
         eval_episodes=0, derive=forward_progress, final_metrics=FINAL_METRICS + ("progress",), final_window=10,
         mean_eval_episodes=16, config=LOCOMOTION_SETTINGS)
 

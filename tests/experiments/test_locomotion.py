@@ -57,7 +57,7 @@ def _result(progress: dict[str, list[float]], fall: dict[str, list[float]], epis
         f.update(progress=progress[r.run_id], unsafe_prob=fall[r.run_id], num_episodes=[episodes] * 3)
         runs[r.run_id] = {"algo": r.algo, "label": r.label, "final": f, "task": {},
                           "mean": {"unsafe_prob": [0.0, 0.0625, 0.125]}}
-    cfg = {"num_envs": 256, "num_steps": 100, "num_iterations": 400}
+    cfg = {"num_envs": 256, "num_steps": 100, "num_iterations": 391}
     return {"experiment": EXP.name, "runs": runs,
             "settings": {"quick": False, "seeds": 3, "final_window": 10, "runs": {"mcpo": {"config": cfg}}},
             "timing": {"wall_s": 3600.0, "compile_s": 100.0, "run_s": 3400.0, "env_steps": 1.2e8},
@@ -110,7 +110,7 @@ def test_report_tables_every_task(tmp_path: Path) -> None:
     (d / "result.json").write_text(json.dumps(_result(progress, fall)))
     text = locomotion.write_report(tmp_path).read_text()
     assert "| MCPO, no healthy reward | 20 ± 10 | 0.3 ± 0.1 | 0.0625 ± 0.0625 | 2 ± 1 |" in text
-    assert "256 envs x 100 steps x 400 iterations = 10.2M env steps per seed; 3 seeds" in text
+    assert "256 envs x 100 steps x 391 iterations = 10M env steps per seed; 3 seeds" in text
     assert "Not run yet: `mcpo reproduce --only locomotion/walker2d`." in text
     assert [c.status for c in locomotion.check_claims(None, "ant")] == [NOT_RUN] * 4
 
