@@ -200,13 +200,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="smoke test: 2 seeds, 4 iterations, 32 envs x 50 steps")
     p.add_argument("--only", action="append", metavar="NAME[,NAME]",
                    help="experiments among fig3, fig4, fig5, fig7, fig2 (default: these five, the paper's "
-                        "Section 5) and hopper (beyond the paper: Brax Hopper, run only when named)")
+                        "Section 5); beyond the paper, run only when named: diagnosis, locomotion (or "
+                        "locomotion/hopper, /walker2d, /ant), velocity (or velocity/hopper, /halfcheetah, /ant)")
     p.add_argument("--out", default="results", help="results folder (default results)")
     p.add_argument("--eval-episodes", type=int, default=None,
                    help="task episodes per seed (default: the experiment's, 1000 for Section 5)")
     p.add_argument("--summary-only", action="store_true", help="only rebuild summary.md from the results on disk")
     p.add_argument("--force", action="store_true", help="replace results and checkpoints of other settings")
-    _size_flags(p, "default: the experiment's, 10 for Section 5, 4 for hopper; --quick 2")
+    _size_flags(p, "default: the experiment's, 10 for Section 5, 4 for diagnosis, 6 for locomotion and velocity; "
+                   "--quick 2")
     _common(p)
 
     p = sub.add_parser("table1", help="the gridworld of Section 3 and its Table 1 (exact policy evaluation)")

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 import envs_jax
+from envs_jax.velocity import TASKS
 
 needs_brax = pytest.mark.skipif(importlib.util.find_spec("brax") is None,
                                 reason='brax is not installed (pip install "mcpo-jax[brax]")')
@@ -114,27 +115,39 @@ def test_velocity_tasks_validate_their_input() -> None:
     assert env.healthy_reward == 1.0 and not env.falls_unsafe and env.max_steps == 1000
 
 
-# Thresholds low enough for scripted actions to cross them both ways.
-SLOW_TASKS = [("hopper", 0.02, False), ("walker2d", 0.02, False), ("halfcheetah", 0.05, False), ("ant", 0.05, True)]
+def _scripted_steps(name: str, threshold: float | None, planar: bool, steps: int = 12) -> tuple[list, list]:
+    """Scripted actions through ``brax/<name>-velocity``: (costs, speeds measured from the torso's positions)."""
+    env, params = envs_jax.make(f"brax/{name}-velocity",
+                                **({} if threshold is None else {"velocity_threshold": threshold}))
+    _, state = env.reset_env(jax.random.PRNGKey(1), params)
+    step = jax.jit(lambda s, a: env.step_env(jax.random.PRNGKey(0), s, a, params))
+    dt, costs, speeds = float(env.unwrapped.dt), [], []
+    shape = env.action_space(params).shape
+    for t in range(steps):
+        a = jnp.full(shape, 0.8 if t % 3 else -0.8) * jnp.cos(jnp.arange(shape[0]) + t)
+        _, nxt, _, cost, _, info = step(state, a)
+        before, after = (np.asarray(s.brax_state.pipeline_state.x.pos[0], np.float64) for s in (state, nxt))
+        v = (after - before) / dt  # Safety-Gymnasium's velocity: the torso's displacement over the control step
+        speeds.append(float(np.hypot(v[0], v[1]) if planar else v[0]))
+        costs.append(float(cost))
+        assert not bool(info["unsafe"])  # falls end the episode but are not unsafe
+        state = nxt
+    return costs, speeds
 
 
 @needs_brax
 @pytest.mark.slow
-@pytest.mark.parametrize(("name", "threshold", "planar"), SLOW_TASKS, ids=[t[0] for t in SLOW_TASKS])
-def test_each_velocity_task_costs_its_speed_over_the_threshold(name: str, threshold: float, planar: bool) -> None:
-    env, params = envs_jax.make(f"brax/{name}-velocity", velocity_threshold=threshold)
-    _, state = env.reset_env(jax.random.PRNGKey(1), params)
-    step = jax.jit(lambda s, a: env.step_env(jax.random.PRNGKey(0), s, a, params))
-    dt, costs = float(env.unwrapped.dt), []
-    shape = env.action_space(params).shape
-    for t in range(8):
-        a = jnp.full(shape, 0.8 if t % 3 else -0.8) * jnp.cos(jnp.arange(shape[0]) + t)
-        _, nxt, reward, cost, done, info = step(state, a)
-        before, after = (np.asarray(s.brax_state.pipeline_state.x.pos[0], np.float64) for s in (state, nxt))
-        v = (after - before) / dt
-        speed = np.hypot(v[0], v[1]) if planar else v[0]
-        assert float(cost) == float(speed > threshold), (t, speed)
-        assert not bool(info["unsafe"])  # falls end the episode but are not unsafe
-        costs.append(float(cost))
-        state = nxt
-    assert 0.0 in costs and 1.0 in costs, costs
+@pytest.mark.parametrize(("name", "planar"), [("hopper", False), ("walker2d", False), ("halfcheetah", False),
+                                              ("ant", True)])
+def test_each_velocity_task_costs_its_speed_over_the_threshold(name: str, planar: bool) -> None:
+    # The task's own threshold, then one between the scripted steps' speeds, so that both costs occur.
+    costs, speeds = _scripted_steps(name, None, planar)
+    default = TASKS[name][0]
+    assert costs == [float(v > default) for v in speeds], (costs, speeds)
+    lo, hi = min(speeds), max(speeds)
+    assert hi > 0, f"the scripted actions never move {name} forward: {speeds}"
+    threshold = (lo + hi) / 2 if lo + hi > 0 else hi / 2
+    costs, speeds_again = _scripted_steps(name, threshold, planar)
+    assert speeds_again == speeds  # the threshold changes the cost only
+    assert costs == [float(v > threshold) for v in speeds], (threshold, costs, speeds)
+    assert 0.0 in costs and 1.0 in costs, (threshold, costs)
