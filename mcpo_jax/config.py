@@ -30,6 +30,7 @@ ADVANTAGES = ("gae", "masked_mc", "unmasked_gae")
 VALUE_MODELS = ("heads", "scalar")
 COST_VALUE_OUTPUTS = ("sigmoid", "linear")
 CONSTRAINT_UNITS = ("per_sample", "per_episode")
+COST_ESTIMATORS = ("episodes", "life_table")
 
 # Names of the traceable fields, in the order of HyperParams.
 TRACEABLE = ("gamma", "gae_lambda", "kl_step", "delta", "cg_damping", "value_lr", "cost_value_lr",
@@ -71,7 +72,7 @@ class Config(metaclass=_ValidatedFields):
     Static (change shapes or compiled structure): ``algo``, ``advantage``, ``num_envs``,
     ``num_steps``, ``num_iterations``, ``hidden``, ``cg_iters``, ``line_search_steps``,
     ``value_epochs``, ``value_minibatches``, ``n_heads``, ``fvp_fraction``, ``eval_block``, ``cost_window``,
-    ``constraint_units``, ``cost_value_output``, ``value_model``.
+    ``cost_estimator``, ``life_table_bins``, ``constraint_units``, ``cost_value_output``, ``value_model``.
     Traceable (see ``TRACEABLE``): ``gamma``, ``gae_lambda``, ``kl_step`` (kappa, Eq. 7),
     ``delta`` (the safety level of Eq. 3: the bound is ``J_C <= 1 - delta``), ``cg_damping``,
     ``value_lr``, ``cost_value_lr``, ``init_log_std``, ``cost_limit`` (when set).
@@ -91,9 +92,13 @@ class Config(metaclass=_ValidatedFields):
     The cost side's options (docs/design.md, "The cost side's options"); the defaults are the paper's:
     ``cost_gamma`` (``None``: the cost advantages and cost value use ``gamma``; a number in (0, 1]: their own
     discount, traceable when set), ``cost_window`` (J_C and L from the episodes that ended in the last
-    ``cost_window`` iterations, pooled; 1: this batch's), ``constraint_units`` (``"per_sample"``: c = (J_C -
-    d) / L, the surrogate's units; ``"per_episode"``: c = J_C - d) and ``cost_value_output`` (``None``: a
-    sigmoid under the paper's constraint, linear under a per-step cost; or ``"sigmoid"``/``"linear"``).
+    ``cost_window`` iterations, pooled; 1: this batch's), ``cost_estimator`` (``"episodes"``: J_C and L from
+    ended episodes, the paper's; ``"life_table"``: from the per-age termination and cost rates of every step of
+    this batch, composed over the env's ``max_steps`` in ``life_table_bins`` age bins, so that J_C is the current
+    policy's and not that of the policies which started the episodes now ending), ``constraint_units``
+    (``"per_sample"``: c = (J_C - d) / L, the surrogate's units; ``"per_episode"``: c = J_C - d) and
+    ``cost_value_output`` (``None``: a sigmoid under the paper's constraint, linear under a per-step cost; or
+    ``"sigmoid"``/``"linear"``).
 
     ``fvp_fraction``: the share of the batch on which the Fisher-vector products are formed (every
     ``round(1 / fvp_fraction)``-th sample, as in the CPO author's code).
@@ -129,6 +134,8 @@ class Config(metaclass=_ValidatedFields):
     cost_limit: float | None = None
     cost_gamma: float | None = None
     cost_window: int = 1
+    cost_estimator: str = "episodes"
+    life_table_bins: int = 20
     constraint_units: str = "per_sample"
     cost_value_output: str | None = None
     value_model: str | None = None
@@ -176,6 +183,11 @@ class Config(metaclass=_ValidatedFields):
                                  f"got {self.cost_gamma!r}")
             _check_range("cost_gamma", self.cost_gamma, 0.0, 1.0, lo_open=True)
         check_int("cost_window", self.cost_window, 1)
+        _check_choice("cost_estimator", self.cost_estimator, COST_ESTIMATORS)
+        check_int("life_table_bins", self.life_table_bins, 1)
+        if self.cost_estimator == "life_table" and self.cost_window > 1:
+            raise ValueError("cost_window > 1 pools ended episodes (cost_estimator='episodes'); "
+                             "cost_estimator='life_table' uses every step of this batch: set cost_window=1")
         _check_choice("constraint_units", self.constraint_units, CONSTRAINT_UNITS)
         if self.cost_value_output is not None:
             _check_choice("cost_value_output", self.cost_value_output, COST_VALUE_OUTPUTS)

@@ -49,6 +49,7 @@ class CostModel(NamedTuple):
     discount: Callable[[HyperParams], Array]  # the cost advantages' and cost value's gamma
     per_sample: bool  # c = (J_C - d) / L (the surrogate's units) or c = J_C - d
     window: int  # iterations whose ended episodes J_C and L pool
+    life_table: tuple[int, int] | None  # (horizon, age bins) of the life-table J_C and L; None: ended episodes
 
 
 def reward_model(config: Config) -> RewardModel:
@@ -62,17 +63,25 @@ def reward_model(config: Config) -> RewardModel:
                        partial(_head_targets, n=config.n_heads))
 
 
-def cost_model(config: Config) -> CostModel:
+def cost_model(config: Config, max_steps: int | None = None) -> CostModel:
     """The :class:`CostModel` of ``config``: a per-step cost when ``cost_limit`` is set, else the paper's,
-    with the cost side's options (``cost_gamma``, ``cost_window``, ``constraint_units``,
-    ``cost_value_output``)."""
+    with the cost side's options (``cost_gamma``, ``cost_window``, ``cost_estimator``, ``constraint_units``,
+    ``cost_value_output``). ``max_steps`` (the env's episode limit) is the horizon of the life-table
+    estimator."""
     if config.per_step_cost:
         signal, limit = (lambda batch: batch.cost), (lambda hp: hp.cost_limit)
     else:
         signal, limit = (lambda batch: batch.unsafe.astype(jnp.float32)), (lambda hp: None)
     linear = config.per_step_cost if config.cost_value_output is None else config.cost_value_output == "linear"
     discount = (lambda hp: hp.gamma) if config.cost_gamma is None else (lambda hp: hp.cost_gamma)
-    return CostModel(signal, linear, limit, discount, config.constraint_units == "per_sample", config.cost_window)
+    life_table = None
+    if config.cost_estimator == "life_table":
+        if max_steps is None or config.life_table_bins > max_steps:
+            raise ValueError(f"life_table_bins must be <= the env's max_steps ({max_steps}), "
+                             f"got {config.life_table_bins}")
+        life_table = (int(max_steps), config.life_table_bins)
+    return CostModel(signal, linear, limit, discount, config.constraint_units == "per_sample", config.cost_window,
+                     life_table)
 
 
 def _one_output(gamma: Array) -> Array:

@@ -38,6 +38,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from envs_jax.contract import check_env
@@ -157,7 +158,7 @@ def make_static(config: Config, env: Any, env_params: Any) -> Static:
         obs_dim=obs_box.shape[0],
         act_dim=act_dim,
         reward=reward,
-        cost=cost_model(config),
+        cost=cost_model(config, getattr(base, "max_steps", None)),
         fvp_stride=max(1, round(1.0 / config.fvp_fraction)),
         capacity=truncation_capacity(config.num_envs, config.num_steps, getattr(base, "max_steps", None)),
         opt=optax.scale_by_adam(),
@@ -270,6 +271,46 @@ def constraint_value(stats: EpisodeStatsBatch, cost_estimate: Array, length_esti
     return c, cost_est, length_est, window
 
 
+def life_table(age: Array, cost: Array, terminated: Array, horizon: int, bins: int) -> tuple[Array, Array]:
+    """``(J_C, L)``: the expected episode cost and length over ``horizon`` steps of the policy that collected
+    the batch, from every step's age ``age`` (1 at an episode's first step), per-step cost and termination.
+
+    Ages ``1..horizon`` fall into ``bins`` bins of (near) equal width; in bin ``b`` the per-step termination rate
+    is ``h_b`` (terminations / steps at those ages) and the mean per-step cost ``m_b``. An episode alive at an
+    age of bin ``b`` is alive at the next with probability ``1 - h_b``, so with ``S_b`` the probability of
+    reaching the bin and ``G_b = sum_{j < w_b} (1 - h_b)^j`` its expected steps there: ``J_C = sum_b S_b m_b G_b``
+    and ``L = sum_b S_b G_b``. Under the paper's constraint (the cost is the unsafe flag of the terminal step)
+    J_C is the probability of ending unsafe within the horizon. A bin with no step takes the rates of the
+    nearest observed younger bin (the oldest ages are reached last), or of the youngest observed one.
+    Truncations are not terminations: the horizon ends the episode."""
+    edges = np.round(np.linspace(0, horizon, bins + 1)).astype(np.int64)
+    width = jnp.asarray(np.diff(edges), jnp.float32)
+    b = jnp.clip(jnp.searchsorted(jnp.asarray(edges[1:-1]), age.reshape(-1), side="left"), 0, bins - 1)
+    onehot = (b[:, None] == jnp.arange(bins)).astype(jnp.float32)
+    n = jnp.sum(onehot, axis=0)
+    rates = onehot.T @ jnp.stack([terminated.reshape(-1).astype(jnp.float32), cost.reshape(-1)], axis=-1)
+    rates = rates / jnp.maximum(n, 1.0)[:, None]
+    seen = jnp.where(n > 0, jnp.arange(bins), -1)
+    src = jax.lax.cummax(seen)
+    src = jnp.where(src >= 0, src, jnp.argmax(n > 0))
+    h, m = rates[src, 0], rates[src, 1]
+    log_q = jnp.log1p(-jnp.minimum(h, 1.0))  # -inf where every step terminates
+    stay = -jnp.expm1(width * log_q)  # 1 - (1 - h)^w: the chance of terminating in the bin
+    steps = jnp.where(h > 0, stay / jnp.where(h > 0, h, 1.0), width)  # G_b
+    reach = jnp.concatenate([jnp.ones((1,)), jnp.cumprod(1.0 - stay)[:-1]])  # S_b
+    return jnp.sum(reach * m * steps), jnp.sum(reach * steps)
+
+
+def life_table_value(age: Array, cost: Array, terminated: Array, horizon: int, bins: int, delta: Array,
+                     cost_limit: Array | None = None, per_sample: bool = True) -> tuple[Array, Array, Array, None]:
+    """``(c, J_C, L, None)`` of Eq. 9 as :func:`constraint_value`, with J_C and L from :func:`life_table`
+    (``Config.cost_estimator="life_table"``)."""
+    j_c, length = life_table(age, cost, terminated, horizon, bins)
+    bound = 1.0 - delta if cost_limit is None else cost_limit
+    c = (j_c - bound) / jnp.maximum(length, 1.0) if per_sample else j_c - bound
+    return c, j_c, length, None
+
+
 def estimate(static: Static, hp: HyperParams, state: TrainState, batch: Batch, stats: EpisodeStatsBatch
              ) -> Estimates:
     """Advantages (Eqs. 13/14), cost advantages (Eq. 13), value targets (Eqs. 15-17) and c (Eq. 9)."""
@@ -287,9 +328,14 @@ def estimate(static: Static, hp: HyperParams, state: TrainState, batch: Batch, s
     targets, weights = static.reward.targets(batch, v, adv)
     cost_adv = advantages.gae(static.cost.signal(batch), vc, vc_next, batch.terminated, batch.done,
                               gamma=static.cost.discount(hp), lam=hp.gae_lambda)
-    c, cost_est, length_est, window = constraint_value(stats, state.cost_estimate, state.length_estimate, hp.delta,
-                                                       static.cost.limit(hp), state.cost_window,
-                                                       static.cost.per_sample)
+    if static.cost.life_table is None:
+        c, cost_est, length_est, window = constraint_value(stats, state.cost_estimate, state.length_estimate,
+                                                           hp.delta, static.cost.limit(hp), state.cost_window,
+                                                           static.cost.per_sample)
+    else:
+        c, cost_est, length_est, window = life_table_value(stats.length, static.cost.signal(batch),
+                                                           batch.terminated, *static.cost.life_table, hp.delta,
+                                                           static.cost.limit(hp), static.cost.per_sample)
     return Estimates(_flat(x), _flat(batch.action), _flat(adv), _flat(adv_w).astype(jnp.float32),
                      _flat(cost_adv), _flat(targets), _flat(weights).astype(jnp.float32), _flat(cost_adv + vc),
                      c, cost_est, length_est, window)

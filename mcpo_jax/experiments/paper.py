@@ -156,6 +156,8 @@ ABLATIONS: tuple[tuple[str, str, str, tuple[tuple[str, Any], ...]], ...] = (
     ("cpo-cost-value-linear", "cpo", "a linear cost value (no sigmoid saturation)",
      (("cost_value_output", "linear"),)),
     ("cpo-long", "cpo", "twice the budget", (("num_iterations", 400),)),
+    ("cpo-life-table", "cpo", "J_C and L from a life table of the batch's steps (the current policy's)",
+     (("cost_estimator", "life_table"),)),
     ("mcpo", "mcpo", "MCPO, the shipped defaults", ()),
     ("mcpo-unmasked", "mcpo", "MCPO's heads without the masking (plain GAE)", (("advantage", "unmasked_gae"),)),
     ("mcpo-scalar", "mcpo", "MCPO's masking on a scalar value (no heads)", (("value_model", "scalar"),)),
@@ -163,7 +165,7 @@ ABLATIONS: tuple[tuple[str, str, str, tuple[tuple[str, Any], ...]], ...] = (
     ("mcpo-fit-6x16", "mcpo", "twice the heads' fit (6 epochs of 16 minibatches)", (("value_epochs", 6),)),
 )
 _PALETTE = ("#d62728", "#ff7f0e", "#bcbd22", "#8c564b", "#e377c2", "#7f7f7f", "#17becf", "#9467bd", "#000000",
-            "#1f77b4", "#2ca02c", "#98df8a", "#aec7e8", "#393b79")
+            "#1f77b4", "#2ca02c", "#98df8a", "#aec7e8", "#393b79", "#637939")
 
 DIAGNOSIS = Experiment(
     "diagnosis", "Diagnosis: CPO and MCPO on Brax Hopper, no healthy reward, falling unsafe (delta 0.5)",

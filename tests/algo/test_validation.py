@@ -76,6 +76,8 @@ CONFIG: dict[str, tuple[st.SearchStrategy, list[Any]]] = {
     "cost_gamma": (st.one_of(st.none(), _floats(0.01, 1.0)), [0.0, -0.1, 1.01, math.nan, math.inf, "0.9", True,
                                                               [0.9]]),
     "cost_window": (st.integers(1, 20), BAD_COUNTS),
+    "cost_estimator": (st.sampled_from(["episodes", "life_table"]), ["life-table", "episode", "", None, 1]),
+    "life_table_bins": (st.integers(1, 5), BAD_COUNTS),  # <= max_steps: make_static (test_life_table.py)
     "constraint_units": (st.sampled_from(["per_sample", "per_episode"]), ["per-sample", "episode", "", None, 1]),
     "cost_value_output": (st.sampled_from([None, "sigmoid", "linear"]), ["relu", "Linear", "", 1, True]),
     # None (the algorithm's own) or "scalar" are valid with both algorithms; "heads" is MCPO's (tested apart).
@@ -192,6 +194,8 @@ def _valid(draw: st.DrawFn, table: dict[str, tuple[st.SearchStrategy, list[Any]]
     values = {n: draw(table[n][0]) for n in names}
     if values.get("cost_limit") is not None:  # a per-step cost limit is valid with CPO only
         values["algo"] = "cpo"
+    if values.get("cost_estimator") == "life_table":  # the life table uses this batch: no cost window
+        values["cost_window"] = 1
     return values
 
 
