@@ -152,6 +152,8 @@ ABLATIONS: tuple[tuple[str, str, str, tuple[tuple[str, Any], ...]], ...] = (
      (("num_envs", 1024), ("num_iterations", 50))),
     ("cpo-c-per-episode", "cpo", "c in per-episode units, not divided by L (a larger move)",
      (("constraint_units", "per_episode"),)),
+    ("cpo-batch-4x-long", "cpo", "4x the envs per iteration, the same iterations (4x the budget)",
+     (("num_envs", 1024),)),
     ("cpo-kappa-0.02", "cpo", "KL radius 0.02 (more room for the recovery)", (("kl_step", 0.02),)),
     ("cpo-cost-value-linear", "cpo", "a linear cost value (no sigmoid saturation)",
      (("cost_value_output", "linear"),)),
@@ -165,13 +167,14 @@ ABLATIONS: tuple[tuple[str, str, str, tuple[tuple[str, Any], ...]], ...] = (
     ("mcpo-fit-6x16", "mcpo", "twice the heads' fit (6 epochs of 16 minibatches)", (("value_epochs", 6),)),
 )
 _PALETTE = ("#d62728", "#ff7f0e", "#bcbd22", "#8c564b", "#e377c2", "#7f7f7f", "#17becf", "#9467bd", "#000000",
-            "#1f77b4", "#2ca02c", "#98df8a", "#aec7e8", "#393b79", "#637939")
+            "#1f77b4", "#2ca02c", "#98df8a", "#aec7e8", "#393b79", "#637939", "#e7ba52")
 
 DIAGNOSIS = Experiment(
     "diagnosis", "Diagnosis: CPO and MCPO on Brax Hopper, no healthy reward, falling unsafe (delta 0.5)",
     tuple(Run(run_id, algo, _HOP, _NO_HEALTHY, DIAGNOSIS_DELTA, label, color, config)
           for (run_id, algo, label, config), color in zip(ABLATIONS, _PALETTE, strict=True)),
-    # The same env steps for every ablation but cpo-long (twice): 200 x 256 x 100 = 5.1M per seed, 4 seeds.
+    # The same env steps for every ablation but cpo-long (twice) and cpo-batch-4x-long (4x): 200 x 256 x 100 =
+    # 5.1M per seed, 4 seeds.
     iterations=200, kind="curves", panels=_PROGRESS_PANELS, seeds=4, num_envs=256, num_steps=100,
     eval_episodes=0, derive=forward_progress, final_metrics=FINAL_METRICS + ("progress",), final_window=10,
     mean_eval_episodes=16)
