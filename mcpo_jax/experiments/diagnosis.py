@@ -62,17 +62,19 @@ def report_markdown(out: str | Path) -> str:
         f"{' (QUICK: a smoke test, not a result)' if s['quick'] else ''}.",
         f"- *Final*: the mean over the last {result['settings']['final_window']} iterations of each seed, then "
         f"mean ± std over seeds. *Mean policy*: the final deterministic policy on "
-        f"{s.get('mean_eval_episodes', 0)} episodes per seed. *p*: one-sided Welch test that the ablation falls "
-        "less often than the defaults of its algorithm.", "",
+        f"{s.get('mean_eval_episodes', 0)} episodes per seed. *p*: one-sided Welch tests against the defaults of "
+        "the ablation's algorithm, that it falls less often (beside the fall probability) and that it makes more "
+        "forward progress (beside the progress).", "",
         "| run | hypothesis | fall probability (training) | p | fall probability (mean policy) | forward progress "
-        "| episode length |", "|---|---|---|---|---|---|---|"]
+        "| p | episode length |", "|---|---|---|---|---|---|---|---|"]
     for r in DIAGNOSIS.runs:
         f = runs[r.run_id]["final"]
         base = r.algo
-        p = "" if r.run_id == base else _p(compare(r.run_id, f["unsafe_prob"], base,
-                                                    runs[base]["final"]["unsafe_prob"], "less").numbers)
-        lines.append(f"| `{r.run_id}` | {r.label} | {fmt_ms(f['unsafe_prob'])} | {p} | "
-                     f"{fmt_ms(_mean_fall(runs[r.run_id]))} | {fmt_ms(f['progress'])} | "
+        p_fall, p_prog = ("", "") if r.run_id == base else (
+            _p(compare(r.run_id, f[m], base, runs[base]["final"][m], side).numbers)
+            for m, side in (("unsafe_prob", "less"), ("progress", "greater")))
+        lines.append(f"| `{r.run_id}` | {r.label} | {fmt_ms(f['unsafe_prob'])} | {p_fall} | "
+                     f"{fmt_ms(_mean_fall(runs[r.run_id]))} | {fmt_ms(f['progress'])} | {p_prog} | "
                      f"{fmt_ms(f['episode_length'])} |")
     lines += ["", "## Commands", "", "Each ablation alone (the same bits as its run here):", "", "```"]
     lines += [command(r, seeds, cfg["num_envs"], cfg["num_steps"], cfg["num_iterations"]) for r in DIAGNOSIS.runs]
