@@ -160,14 +160,18 @@ ABLATIONS: tuple[tuple[str, str, str, tuple[tuple[str, Any], ...]], ...] = (
     ("cpo-long", "cpo", "twice the budget", (("num_iterations", 400),)),
     ("cpo-life-table", "cpo", "J_C and L from a life table of the batch's steps (the current policy's)",
      (("cost_estimator", "life_table"),)),
+    ("cpo-combined", "cpo", "cost discount 1, c per episode and twice the value fit, together",
+     (("cost_gamma", 1.0), ("constraint_units", "per_episode"), ("value_epochs", 6))),
     ("mcpo", "mcpo", "MCPO, the shipped defaults", ()),
     ("mcpo-unmasked", "mcpo", "MCPO's heads without the masking (plain GAE)", (("advantage", "unmasked_gae"),)),
     ("mcpo-scalar", "mcpo", "MCPO's masking on a scalar value (no heads)", (("value_model", "scalar"),)),
     ("mcpo-heads-8", "mcpo", "8 reward heads instead of 32", (("n_heads", 8),)),
     ("mcpo-fit-6x16", "mcpo", "twice the heads' fit (6 epochs of 16 minibatches)", (("value_epochs", 6),)),
+    ("mcpo-combined", "mcpo", "cost discount 1, c per episode and twice the heads' fit, together",
+     (("cost_gamma", 1.0), ("constraint_units", "per_episode"), ("value_epochs", 6))),
 )
 _PALETTE = ("#d62728", "#ff7f0e", "#bcbd22", "#8c564b", "#e377c2", "#7f7f7f", "#17becf", "#9467bd", "#000000",
-            "#1f77b4", "#2ca02c", "#98df8a", "#aec7e8", "#393b79", "#637939", "#e7ba52")
+            "#1f77b4", "#2ca02c", "#98df8a", "#aec7e8", "#393b79", "#637939", "#e7ba52", "#843c39", "#7b4173")
 
 DIAGNOSIS = Experiment(
     "diagnosis", "Diagnosis: CPO and MCPO on Brax Hopper, no healthy reward, falling unsafe (delta 0.5)",
