@@ -190,8 +190,12 @@ DIAGNOSIS = Experiment(
 #: recipe's 1.00 on Hopper and 0.99 on Walker2d after 100 iterations (0.29 on Ant).
 LOCOMOTION_DELTA = 0.5
 #: The locomotion settings, the same for every task and algorithm (no per-task tuning): what the diagnosis
-#: supports (docs/results.md, "Diagnosis").
-LOCOMOTION_SETTINGS: tuple[tuple[str, Any], ...] = ()
+#: supports (docs/results.md, "Diagnosis: Brax Hopper"). Alone, a cost discount of 1 (falls late in an episode
+#: count) and c per episode (a larger move) gave the lowest fall probabilities of CPO (0.48 and 0.50 against
+#: 0.56), and twice the value fit gave MCPO back CPO's forward progress (1124 against 704); together
+#: (``cpo-combined``) CPO ended at 0.50 with more progress than its defaults.
+LOCOMOTION_SETTINGS: tuple[tuple[str, Any], ...] = (("cost_gamma", 1.0), ("constraint_units", "per_episode"),
+                                                    ("value_epochs", 6))
 LOCOMOTION_TASKS = ("hopper", "walker2d", "ant")
 
 
