@@ -266,10 +266,12 @@ def _summary(m: dict[str, Any]) -> str:
     return f"final return {means['return']:.2f}  unsafe_prob {means['unsafe_prob']:.3f}  safe_return {safe}"
 
 
-def _run_settings(args: argparse.Namespace, sizes: dict[str, Any], file: dict[str, Any]
+def _run_settings(args: argparse.Namespace, sizes: dict[str, Any], file: dict[str, Any], algo: str | None = None
                   ) -> tuple[str, Config, dict[str, Any], dict[str, Any]]:
     """``(env name, config, env overrides, runner keyword arguments)`` from the shared run flags: the flags
-    override ``--config FILE``, which overrides ``sizes`` (the command's defaults)."""
+    override ``--config FILE``, which overrides ``sizes`` (the command's defaults). ``algo`` (``--algo``) is set
+    in the same step as the flags, so that a field valid only for it (``--set cost_limit=25`` for CPO) is checked
+    against it, not against the default algorithm."""
     env_name = _pick(args.env, file.get("env", "LakeWorld"))
     _check_env(env_name)
     if "config" in file:
@@ -283,6 +285,7 @@ def _run_settings(args: argparse.Namespace, sizes: dict[str, Any], file: dict[st
             raise ValueError(f"set {name} with --{name}, not --set")
     flags = {"advantage": args.advantage, "num_envs": args.num_envs, "num_steps": args.num_steps,
              "num_iterations": args.iterations, "delta": args.delta}
+    flags["algo"] = algo
     config = config.replace(**{k: v for k, v in flags.items() if v is not None}, **sets)
     overrides: dict[str, Any] = dict(file.get("env_overrides", {}))
     overrides.update(_assignments(args.env_set, "--env-set"))
@@ -318,9 +321,7 @@ def _config_of(args: argparse.Namespace, allow_grid: bool) -> dict[str, Any]:
 def cmd_train(args: argparse.Namespace) -> int:
     """``mcpo train``: one ``runner.loop.run`` without a grid; prints the final metrics and timing."""
     file = _config_of(args, allow_grid=False)
-    env_name, config, overrides, kwargs = _run_settings(args, SIZES, file)
-    if args.algo is not None:
-        config = config.replace(algo=args.algo)
+    env_name, config, overrides, kwargs = _run_settings(args, SIZES, file, args.algo)
     log_names = _log_names(args)
     from mcpo_jax.runner import loggers
     from mcpo_jax.runner.loop import run
@@ -373,9 +374,10 @@ def _sweep_grid(args: argparse.Namespace, file: dict[str, Any]) -> dict[str, lis
 def cmd_sweep(args: argparse.Namespace) -> int:
     """``mcpo sweep``: ``runner.sweep.sweep``, one run per algorithm over the grid, then its tables."""
     file = _config_of(args, allow_grid=True)
-    env_name, config, overrides, kwargs = _run_settings(args, QUICK_SWEEP if args.quick else
-                                                        dict(SIZES, eval_episodes=1000), file)
     algos = _names(args.algo)
+    env_name, config, overrides, kwargs = _run_settings(args, QUICK_SWEEP if args.quick else
+                                                        dict(SIZES, eval_episodes=1000), file,
+                                                        algos[0] if len(algos) == 1 else None)
     if not algos:
         raise ValueError(f"--algo needs at least one of {', '.join(ALGOS)}")
     configs = {a: config.replace(algo=a, advantage=config.advantage if a == "mcpo" else "gae") for a in algos}

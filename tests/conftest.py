@@ -25,6 +25,30 @@ def pytest_configure(config: pytest.Config) -> None:
         os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_XLA_FLAGS}".strip()
 
 
+# The test files that take longest (compilations and subprocesses; ``pytest --durations=0``), run first: with
+# ``--dist loadfile`` the two workers take files in this order, so the long ones do not start last and leave one
+# worker running alone at the end (longest first is the classic rule for balancing a fixed set of jobs).
+LONGEST_FIRST = ("tests/run/test_runner.py", "tests/run/test_streaming.py", "tests/run/test_bits.py",
+                 "tests/run/test_run_folders.py", "tests/algo/test_update.py", "tests/algo/test_value_fit.py",
+                 "tests/run/test_cli.py", "tests/envs/test_foraging.py", "tests/envs/test_navigation.py")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Order the test files longest first (``LONGEST_FIRST``), the others after them as collected; the tests of
+    a file stay together and in their order (the sort is stable)."""
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    root = Path(str(config.rootpath))
+
+    def key(item: pytest.Item) -> int:
+        try:
+            name = Path(str(item.path)).relative_to(root).as_posix()
+        except ValueError:
+            return len(rank)
+        return rank.get(name, len(rank))
+
+    items.sort(key=key)
+
+
 def aot(fn: Any, *args: Any) -> Any:
     """``jax.jit(fn)`` compiled ahead of time for ``args`` (with the suite's XLA flags; a call with other shapes
     or dtypes raises instead of compiling again)."""

@@ -242,8 +242,23 @@ def _velocity(task: str) -> Experiment:
 
 
 VELOCITY = {f"velocity/{task}": _velocity(task) for task in VELOCITY_TASKS}
+#: Why CPO rides above its limit on Hopper: (run id, what it tests, its Config fields), each beside
+#: ``velocity/hopper``'s own run (the defaults) at the same sizes and seeds. An episode lasts about 10 iterations,
+#: so the J_C of an iteration (the cost of the episodes that ended in it) is mostly the cost of older policies.
+VELOCITY_LAG_RUNS: tuple[tuple[str, str, tuple[tuple[str, Any], ...]], ...] = (
+    ("cpo-life-table", "J_C from a life table of the batch's steps (the current policy's), not from the episodes "
+     "that ended in the batch", (("cost_estimator", "life_table"),)),
+    ("cpo-limit-20", f"a margin: cost_limit 20 instead of {VELOCITY_LIMIT:g}", (("cost_limit", 20.0),)),
+)
+# 2 seeds (a seed's bits do not depend on the seeds beside it, so they are compared with seeds 0-1 of
+# velocity/hopper's run): about 5 min per run here.
+VELOCITY_LAG = dataclasses.replace(
+    VELOCITY["velocity/hopper"], name="velocity-lag", folder="velocity/hopper-lag", seeds=2,
+    title="Why CPO rides above its limit on Hopper's velocity task",
+    runs=tuple(Run(run_id, "cpo", "brax/hopper-velocity", (), 0.5, label, color, config)
+               for (run_id, label, config), color in zip(VELOCITY_LAG_RUNS, ("#1f77b4", "#2ca02c"), strict=True)))
 #: Names that ``--only`` expands to several experiments (one per task; each resumes on its own).
-GROUPS = {"locomotion": tuple(LOCOMOTION), "velocity": tuple(VELOCITY)}
+GROUPS = {"locomotion": tuple(LOCOMOTION), "velocity": (*VELOCITY, VELOCITY_LAG.name)}
 
 EXPERIMENTS: dict[str, Experiment] = {
     "fig3": Experiment("fig3", "Figure 3: LakeWorld, unsafe reward -500 (delta 0.2, rho 0.25)",
@@ -265,9 +280,11 @@ EXPERIMENTS: dict[str, Experiment] = {
     "diagnosis": DIAGNOSIS,
     **LOCOMOTION,
     **VELOCITY,
+    VELOCITY_LAG.name: VELOCITY_LAG,
 }
 ORDER = ("fig3", "fig4", "fig5", "fig7", "fig2")  # the paper's Section 5: the default set and summary.md
-EXTRA = ("diagnosis", *LOCOMOTION, *VELOCITY)  # beyond the paper: run when named (or by their group's name)
+# Beyond the paper: run when named (or by their group's name).
+EXTRA = ("diagnosis", *LOCOMOTION, *VELOCITY, VELOCITY_LAG.name)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -47,9 +47,9 @@ from mcpo_jax.experiments.paper import (
     FIELD_GRID,
     FINAL_METRICS,
     FINAL_WINDOW,
+    GROUPS,
     LOCOMOTION,
     START,
-    VELOCITY,
     Experiment,
     Settings,
     experiment_settings,
@@ -68,7 +68,7 @@ from mcpo_jax.runner.rows import FAST_COMPILE
 #: Reports of the experiments beyond the paper (``summary.md`` covers the paper's Section 5).
 REPORTS: dict[str, Callable[[Path], Path]] = {"diagnosis": diagnosis.write_report,
                                                **{name: locomotion.write_report for name in LOCOMOTION},
-                                               **{name: velocity.write_report for name in VELOCITY}}
+                                               **{name: velocity.write_report for name in GROUPS["velocity"]}}
 #: Folded into each seed's key for the deterministic evaluation of :func:`mean_policy_eval`.
 MEAN_SALT = 0x3EA7
 

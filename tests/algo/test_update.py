@@ -69,7 +69,9 @@ def _member(tree: Any, i: int) -> Any:
 # Programs (one set per algorithm, compiled once per module)
 
 
-@pytest.fixture(scope="module", params=["cpo", "mcpo"])
+# CPO's programs differ from MCPO's only in the reward estimator (GAE on a scalar value, tested against loops in
+# test_advantages.py and test_value_fit.py): the fast suite compares MCPO's update, ``-m slow`` CPO's as well.
+@pytest.fixture(scope="module", params=[pytest.param("cpo", marks=pytest.mark.slow), "mcpo"])
 def setup(request) -> dict[str, Any]:
     """The config, env, static bundle, hyperparameters, keys; ``train`` (vmapped over seeds, compiled) and
     ``step`` (one seed, ``run_updates`` of one iteration, compiled; env params and hyperparameters are

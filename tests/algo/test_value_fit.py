@@ -42,8 +42,11 @@ def _arrays(rng, dtype, n=40):
     return one(()), one((2,)), one((3, 4))
 
 
-@pytest.mark.parametrize("dtype", [jnp.float32, jnp.int32, jnp.bfloat16, jnp.bool_])
-@pytest.mark.parametrize("idx_shape", [(12,), (3, 4), (40,)])
+# Every dtype with a 2-D index, every index shape with float32, and two more pairs (the table's layout does not
+# depend on the index shape, nor its gather on the dtype).
+@pytest.mark.parametrize(("dtype", "idx_shape"), [
+    (jnp.float32, (12,)), (jnp.float32, (3, 4)), (jnp.float32, (40,)), (jnp.int32, (3, 4)), (jnp.bfloat16, (3, 4)),
+    (jnp.bool_, (3, 4)), (jnp.bfloat16, (12,)), (jnp.bool_, (40,))])
 def test_shared_gather_equals_plain_indexing(dtype, idx_shape):
     """One dtype: one gather of the side-by-side table gives, for every model, exactly the rows that indexing
     each of its arrays gives (shared arrays listed once, an array used twice in one model, trailing shapes

@@ -4,10 +4,12 @@ OmniSafe's published mean ± 2 std) on hand-made numbers worked out by hand, and
 from __future__ import annotations
 
 import json
+import shlex
 from pathlib import Path
 
 import pytest
 
+from mcpo_jax import cli
 from mcpo_jax.experiments import paper, velocity
 from mcpo_jax.experiments.claims import FAIL, NA, NOT_RUN, PASS, SUPPORTED
 
@@ -43,3 +45,76 @@ def test_report_puts_each_task_beside_omnisafe(tmp_path: Path) -> None:
     assert f"| hopper | 2 | 10 iterations | {ref[0]:.4g} ± 7.07 | {ref[0]:g} ± {ref[1]:g} | 21 ± 1.41 |" in text
     assert "| ant | not run |" in text
     assert [c.status for c in velocity.task_claims(None, "ant")] == [NOT_RUN, NOT_RUN]
+
+
+LAG_CASES = [(paper.VELOCITY["velocity/hopper"], paper.VELOCITY["velocity/hopper"].runs[0])] + [
+    (paper.VELOCITY_LAG, r) for r in paper.VELOCITY_LAG.runs]
+
+
+@pytest.mark.parametrize(("exp", "run"), LAG_CASES, ids=[r.run_id for _, r in LAG_CASES])
+def test_each_lag_command_trains_the_experiments_run(exp: paper.Experiment, run: paper.Run) -> None:
+    """The command printed for each run of the lag table, parsed by the CLI, asks for exactly that run (the same
+    Config, env and seeds, so the same bits). ``--algo cpo --set cost_limit=...`` is checked against CPO, not the
+    default algorithm (which refuses a cost limit)."""
+    s = paper.resolve(exp, paper.Settings())
+    argv = shlex.split(velocity.command(exp, run, paper.Settings()))
+    assert argv[:2] == ["mcpo", "train"]
+    args = cli.build_parser().parse_args(argv[1:])
+    env, config, overrides, kwargs = cli._run_settings(args, cli.SIZES, {}, args.algo)  # as cmd_train does
+    assert (env, config, overrides) == (run.env, paper.run_config(exp, run, s), {})
+    assert (kwargs["seeds"], kwargs["seed0"], kwargs["vmap_rows"]) == (s.seeds, s.seed0, 1)
+
+
+def test_lag_runs_differ_from_the_defaults_only_in_their_own_fields() -> None:
+    base = paper.VELOCITY["velocity/hopper"]
+    s = paper.resolve(paper.VELOCITY_LAG, paper.Settings())
+    assert s == paper.resolve(base, paper.Settings(seeds=paper.VELOCITY_LAG.seeds))  # the same sizes, fewer seeds
+    ref = paper.run_config(base, base.runs[0], s)
+    for r in paper.VELOCITY_LAG.runs:
+        assert paper.run_config(paper.VELOCITY_LAG, r, s) == ref.replace(**dict(r.config)), r.run_id
+
+
+def test_late_values_against_a_hand_count() -> None:
+    nan = float("nan")
+    # seed 0: the last 4 iterations hold 3 ended ones (30, 20, 26): mean 25.33, 2 of 3 above 25
+    # seed 1: all 4 ended (10, 40, 25, 25): mean 25, 1 of 4 above 25 (25 is not above)
+    m = {"episode_cost": [[99.0, 30.0, nan, 20.0, 26.0], [99.0, 10.0, 40.0, 25.0, 25.0]],
+         "cost_estimate": [[1.0, 30.0, 30.0, 21.0, 27.0], [1.0, 12.0, 38.0, 25.0, 26.0]]}
+    lv = velocity.late_values(m, limit=25.0, window=4)
+    assert lv["episode_cost"] == pytest.approx([76.0 / 3, 25.0])
+    assert lv["above"] == pytest.approx([2 / 3, 1 / 4])
+    assert lv["cost_estimate"] == pytest.approx([78.0 / 3, 25.25])
+
+
+def test_lag_table_puts_each_run_beside_the_defaults(tmp_path: Path) -> None:
+    base = paper.VELOCITY["velocity/hopper"]
+    its = 120
+    seeds = 3
+
+    def write(exp: paper.Experiment, runs: dict[str, float], seeds: int = seeds) -> None:
+        d = tmp_path / exp.path
+        for run_id, level in runs.items():
+            (d / run_id).mkdir(parents=True)
+            # seed s: level + s, level + s + 2 in turn; a 4th seed far above (not one of the compared seeds)
+            cost = [[level + (i % 2) * 2.0 + (s if s < 3 else 100.0) for i in range(its)] for s in range(seeds)]
+            (d / run_id / "metrics.json").write_text(json.dumps({"episode_cost": cost, "cost_estimate": cost}))
+        final = {m: [1.0, 2.0, 3.0, 100.0][:seeds] for m in exp.final_metrics}
+        result = {"experiment": exp.name, "settings": {"quick": False, "seeds": seeds, "final_window": 10},
+                  "runs": {k: {"algo": "cpo", "final": final, "task": {}} for k in runs},
+                  "timing": {"wall_s": 60.0, "compile_s": 1.0, "run_s": 50.0, "env_steps": 1e6},
+                  "provenance": {"commit": "abc", "dirty": False, "versions": {}}}
+        (d / "result.json").write_text(json.dumps(result))
+
+    assert "Not run yet" in "\n".join(velocity.lag_markdown(tmp_path))
+    write(base, {"cpo": 24.0}, seeds=4)  # late costs 24|26, 25|27, 26|28 per seed: above 25 in 50%, 50%, 100%
+    write(paper.VELOCITY_LAG, {"cpo-life-table": 24.0, "cpo-limit-20": 14.0})
+    text = velocity.write_report(tmp_path).read_text()
+    rows = {line.split("|")[1].strip(" `"): [c.strip() for c in line.split("|")]
+            for line in text.splitlines() if line.startswith("| `")}
+    assert set(rows) == {"cpo", "cpo-life-table", "cpo-limit-20"}
+    assert rows["cpo"][4:7] == ["26 ± 1", "", "67% (50%-100%)"]  # seeds 0-2 only
+    assert rows["cpo"][3] == "2 ± 1"
+    assert float(rows["cpo-life-table"][5]) == pytest.approx(0.5)  # the same values: p = 0.5
+    assert rows["cpo-limit-20"][4] == "16 ± 1" and rows["cpo-limit-20"][6] == "0% (0%-0%)"
+    assert float(rows["cpo-limit-20"][5]) < 1e-3  # 10 below with a spread of 1 over 3 seeds: t 12.2, 4 dof
+    assert "--set cost_limit=20 --host-devices 2 --out runs/velocity/cpo-limit-20" in text

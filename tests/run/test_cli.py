@@ -30,7 +30,9 @@ from mcpo_jax.runner import checkpoint
 from mcpo_jax.runner.spec import FORMAT
 
 ITERATIONS = 6
-TINY = ["train", "--iterations", str(ITERATIONS), "--chunk", "2", "--num-envs", "16", "--num-steps", "32",
+# The sizes and chunk of test_streaming.py and test_run_folders.py: the same compiled chunk program (a cache hit
+# in the session's compilation cache for whichever runs later)
+TINY = ["train", "--iterations", str(ITERATIONS), "--chunk", "1", "--num-envs", "8", "--num-steps", "20",
         "--seeds", "2", "--set", "n_heads=4"]
 HERE = [*TINY, "--quiet", "--jax-cache", "none"]  # in this process
 

@@ -1,9 +1,10 @@
 """``mcpo_jax.runner.loop.run``, the one runner of seed runs and grids, and the device helpers it shards with.
 
-* A grid (3 unsafe rewards x 2 deltas, 1 seed) over 4 forced host devices (6 rows padded to 8) equals the run
-  on one device and separate ``make_train`` runs of every point, bit for bit.
+* A grid (3 unsafe rewards x 2 deltas, 1 seed) over 4 forced host devices (6 rows padded to 8) equals separate
+  ``make_train`` runs of every point, bit for bit, and its evaluation made again on 2 devices is the same.
 * MCPO is flat in the unsafe reward to the bit; CPO is not.
-* Common random numbers: a seed run equals the grid run's row of the same point bit for bit.
+* Common random numbers (``-m slow``; test_bits.py has it in the fast suite): a seed run equals the grid run's
+  row of the same point bit for bit.
 * Resume: after a partial run it is bit-identical to an uninterrupted run; a finished run is not trained
   again; ``timing["env_steps"]`` counts only the iterations run in that call.
 * Run folders: the files, an old-format folder refused naming the format, a folder of another run refused
@@ -36,7 +37,7 @@ from mcpo_jax.report import sweep_report
 from mcpo_jax.runner import checkpoint, grid, progress
 from mcpo_jax.runner import devices as devices_lib
 from mcpo_jax.runner.loop import run
-from mcpo_jax.runner.spec import FORMAT, check_out, same_run, spec_differences
+from mcpo_jax.runner.spec import FORMAT, check_out, plan_run, same_run, spec_differences
 
 TINY = dict(num_envs=32, num_steps=32, num_iterations=3, n_heads=4, value_epochs=2, value_minibatches=2,
             cg_iters=5, line_search_steps=5)
@@ -65,7 +66,6 @@ kw = dict(grid=spec["grid"], seeds=spec["seeds"], eval_episodes=spec["eval"], ch
 res = {"sharded": loop.run(cfg, spec["env"], spec["overrides"], devices=4, out=spec["out"], **kw)}
 # Started again on other devices: finished, nothing is trained again.
 res["again"] = loop.run(cfg, spec["env"], spec["overrides"], devices=2, out=spec["out"], **kw)
-res["single"] = loop.run(cfg, spec["env"], spec["overrides"], devices=[jax.devices()[0]], **kw)
 out = {"padded": devices.layout(jax.devices()[:4], 6).padded}
 for name, r in res.items():
     for key in ("num_devices", "rows"):
@@ -165,25 +165,37 @@ def mcpo(child_proc, persistent_cache, mcpo_out) -> dict:
 POINT = (1, 1)  # unsafe_reward -500, delta 0.05
 
 
+def _seed_point() -> tuple[Config, dict]:
+    """The config and env overrides of a seed run of the grid's point ``POINT``."""
+    i, j = POINT
+    return MCPO.replace(delta=GRID["delta"][j]), dict(OVERRIDES, unsafe_reward=GRID["unsafe_reward"][i])
+
+
+@pytest.fixture(scope="module")
+def seed_run(mcpo, tmp_path_factory) -> dict:
+    """A seed run of the grid's point ``POINT`` with as many seeds as the grid has rows, and seed 0 is the grid's
+    seed 0."""
+    config, overrides = _seed_point()
+    return run(config, ENV, overrides, out=tmp_path_factory.mktemp("seeds") / "run", **dict(RUN_KW, seeds=ROWS))
+
+
 @pytest.fixture(scope="module")
 def seed_out(tmp_path_factory) -> Path:
-    return tmp_path_factory.mktemp("seeds") / "run"
-
-
-@pytest.fixture(scope="module")
-def seed_run(mcpo, seed_out) -> dict:
-    """A seed run of the grid's point ``POINT`` with as many seeds as the grid has rows: the same vmapped batch
-    size (another batch size rounds differently in the last bits), and seed 0 is the grid's seed 0."""
-    i, j = POINT
-    config = MCPO.replace(delta=GRID["delta"][j])
-    overrides = dict(OVERRIDES, unsafe_reward=GRID["unsafe_reward"][i])
-    return run(config, ENV, overrides, out=seed_out, **dict(RUN_KW, seeds=ROWS))
+    """The folder of that seed run after its first chunk, as far as a new run's check sees it: a checkpoint with
+    the run's spec (``plan_run``, what ``run`` saves; the check reads the spec before any array)."""
+    config, overrides = _seed_point()
+    plan = plan_run(config, ENV, overrides, None, seeds=ROWS, seed0=0, chunk=CHUNK, eval_episodes=EVAL,
+                    vmap_rows=1, fast_compile=True)
+    out = tmp_path_factory.mktemp("seeds") / "run"
+    checkpoint.save(out / "checkpoint.npz", {"x": np.zeros(3)}, {"spec": plan.spec, "done": 1})
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
 # Results
 
 
+@pytest.mark.slow  # the fast suite has it in test_bits.py (seed 3 alone = the point of a sweep, MCPO)
 def test_a_seed_run_equals_the_grid_runs_row_of_the_same_point_bit_for_bit(mcpo, seed_run):
     """Common random numbers: seed k is PRNGKey(seed0 + k) at every point, and a swept value is data, so
     seed 0 of the seed run is the grid's row of that point in every metric, parameter and evaluation."""
@@ -319,8 +331,8 @@ def test_an_old_format_folder_is_refused_naming_the_format(mcpo, tmp_path, monke
     ("grid", dict(eval_episodes=16), "eval_episodes"),
     ("grid", dict(fast_compile=False), "fast_compile"),
 ])
-def test_a_folder_of_another_run_is_refused_naming_the_differing_fields(mcpo, mcpo_out, seed_run, seed_out, folder,
-                                                                        change, fields, monkeypatch):
+def test_a_folder_of_another_run_is_refused_naming_the_differing_fields(mcpo, mcpo_out, seed_out, folder, change,
+                                                                        fields, monkeypatch):
     out = mcpo_out if folder == "grid" else seed_out
     before = (out / "checkpoint.npz").read_bytes()
     i, j = POINT
@@ -504,14 +516,13 @@ def test_mcpo_is_flat_in_the_unsafe_reward_to_the_bit_and_cpo_is_not(mcpo, child
     assert sweep_report.invariance(mcpo, "seed") is None
 
 
-def test_sharded_equals_single_device_and_separate_runs(child):
+def test_sharded_equals_separate_runs(child):
+    """(Its evaluation on another device count: the next test, where the finished run is evaluated again on 2.)"""
     assert int(child["sharded/num_devices"]) == 4 and int(child["padded"]) == 8
-    assert int(child["single/num_devices"]) == 1
-    assert int(child["sharded/rows"]) == int(child["single/rows"]) == ROWS  # the padding copies are dropped
-    sharded, single = _child_run(child, "sharded"), _child_run(child, "single")
+    assert int(child["sharded/rows"]) == ROWS  # the padding copies are dropped
+    sharded = _child_run(child, "sharded")
     for name in METRICS:
         assert sharded["metrics"][name].shape == (3, 2, SEEDS, TINY["num_iterations"])
-    assert _results_equal(sharded, single)
     # Each row equals a separate make_train run of its point (so the grid order and the padding are right) ...
     for i in range(3):
         for j in range(2):
@@ -528,7 +539,8 @@ def test_sharded_equals_single_device_and_separate_runs(child):
 
 def test_a_finished_run_started_again_on_another_device_count_trains_nothing(child):
     """Started again on 2 of the 4 devices, a finished run trains nothing (``env_steps`` 0) and returns the same
-    result: the device count is not part of a run's identity."""
+    result, its evaluation made again on 2 devices included: the device count is not part of a run's
+    identity."""
     sharded, again = _child_run(child, "sharded"), _child_run(child, "again")
     assert _results_equal(again, sharded)
     assert int(child["sharded/timing/env_steps"]) == 3 * STEPS_PER_ITERATION

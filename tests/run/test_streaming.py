@@ -32,7 +32,7 @@ import pytest
 from mcpo_jax.algo.update import METRICS
 from mcpo_jax.runner import checkpoint
 
-ITERATIONS = 100
+ITERATIONS = 30  # long enough that a signal sent after the second chunk lands before the end
 SEEDS = 2
 TINY = ["train", "--num-envs", "8", "--num-steps", "20", "--seeds", str(SEEDS), "--set", "n_heads=4",
         "--chunk", "1"]
@@ -105,9 +105,10 @@ def _signal_after_the_second_chunk(sub_env: dict[str, str], tmp_path: Path, sign
 
 
 def _assert_stopped_and_resumed(reference: Path, sub_env: dict[str, str], out: Path, stderr: str,
-                                first_words: str) -> None:
+                                first_words: str, resume: bool = True) -> None:
     """One line after the progress display names where the run stopped and the checkpoint it saved; the
-    checkpoint and metrics.csv hold exactly the finished iterations; the rerun resumes to the same bits."""
+    checkpoint and metrics.csv hold exactly the finished iterations; the rerun (``resume``) resumes to the same
+    bits."""
     lines = stderr.rstrip("\n").split("\n")  # the progress display (one line, redrawn with \r) and the message
     assert len(lines) == 2, stderr[-3000:]
     bar, message = lines
@@ -136,7 +137,8 @@ def _assert_stopped_and_resumed(reference: Path, sub_env: dict[str, str], out: P
     for name in METRICS:
         assert np.array_equal(partial.metrics[name], np.asarray(ref_metrics[name], np.float32)[:, :done],
                               equal_nan=True), name
-
+    if not resume:
+        return
     resumed = _run(sub_env, out)
     assert re.search(rf"\] {done}/{ITERATIONS}", resumed.stderr), resumed.stderr[-2000:]  # it continued
     assert f"resumed at {done}" in resumed.stdout
@@ -155,9 +157,10 @@ def test_ctrl_c_after_the_second_chunk_is_one_line_and_the_rerun_resumes_to_the_
 
 def test_sigterm_stops_at_the_end_of_the_chunk_with_its_checkpoint_and_exit_code_143(
         reference: Path, sub_env: dict[str, str], tmp_path: Path) -> None:
-    """What a scheduler's preemption gets: the chunk under way finishes and is saved, then one line and 143."""
+    """What a scheduler's preemption gets: the chunk under way finishes and is saved, then one line and 143 (the
+    rerun from that checkpoint is the Ctrl-C test's: the same checkpoint code)."""
     out, _, stderr = _signal_after_the_second_chunk(sub_env, tmp_path, signal.SIGTERM, 143)
-    _assert_stopped_and_resumed(reference, sub_env, out, stderr, "stopped by SIGTERM")
+    _assert_stopped_and_resumed(reference, sub_env, out, stderr, "stopped by SIGTERM", resume=False)
 
 
 def test_a_run_started_with_sigint_ignored_never_installs_a_sigint_handler(persistent_cache, tmp_path, monkeypatch):
