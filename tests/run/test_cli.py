@@ -214,6 +214,9 @@ def test_a_damaged_checkpoint_gives_a_one_line_error(reference: Path, tmp_path: 
     (["--seeds", "0"], ["seeds must be an integer >= 1"]),
     (["--chunk", "0"], ["chunk must be an integer >= 1"]),
     (["--env", "Foraging", "--random-start"], ["random_start"]),
+    (["--set", "cost_limit=25"], ["cost_limit (a per-step cost constraint) is for algo='cpo'"]),
+    # --algo cpo is set with --set, so the cost limit is accepted and the next bad field is the one named
+    (["--algo", "cpo", "--set", "cost_limit=25", "--seeds", "0"], ["seeds must be an integer >= 1"]),
 ])
 def test_bad_input_is_one_line_with_exit_code_2(args: list[str], expected: list[str], tmp_path: Path,
                                                 capsys: pytest.CaptureFixture[str]) -> None:
