@@ -14,6 +14,7 @@ the host device count when its backends start.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import sys
@@ -80,6 +81,7 @@ def _ints(text: str, option: str) -> list[int]:
         raise ValueError(f"{option} expects comma-separated integers, got {text!r}") from None
 
 
+@functools.cache  # a name that built once builds again (a bad one raises, and is not cached)
 def _check_env(name: str) -> None:
     import envs_jax
 

@@ -53,7 +53,9 @@ def _train(algo: str) -> dict[str, np.ndarray]:
     return {k: np.asarray(v, np.float64) for k, v in jax.device_get(fn(keys, eps)).items()}
 
 
-@pytest.fixture(scope="module", params=["cpo", "mcpo"])
+# CPO's learning in the fast suite: tests/envs/test_env_contract.py (the discrete example) and
+# tests/algo/test_cost_limit.py; here under -m slow.
+@pytest.fixture(scope="module", params=[pytest.param("cpo", marks=pytest.mark.slow), "mcpo"])
 def metrics(request: pytest.FixtureRequest) -> dict[str, Any]:
     return _train(request.param)
 

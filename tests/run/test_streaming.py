@@ -192,6 +192,7 @@ def test_a_run_started_with_sigint_ignored_never_installs_a_sigint_handler(persi
     assert checkpoint.read_meta(tmp_path / "run" / "checkpoint.npz")["done"] == 2  # two checkpoint writes
 
 
+@pytest.mark.slow  # the fast suite refuses a folder held by a live process in the test at the end of this file
 def test_two_runs_on_one_folder_one_is_refused_naming_the_other(reference: Path, sub_env: dict[str, str],
                                                                tmp_path: Path) -> None:
     out = tmp_path / "shared"
