@@ -86,6 +86,12 @@ def _mean(values: Sequence[float]) -> float:
     return float(np.mean(a)) if a.size else math.nan
 
 
+def fmt_p(numbers: dict[str, float]) -> str:
+    """The ``p`` of a :func:`compare` check's numbers, two significant digits (``n/a`` without one)."""
+    p = numbers.get("p", float("nan"))
+    return "n/a" if not np.isfinite(p) else f"{p:.2g}"
+
+
 def fmt_ms(values: Sequence[float]) -> str:
     """``mean ± std`` over the finite values (sample std); ``n/a`` when there are none."""
     a = _finite(values)

@@ -13,10 +13,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from mcpo_jax.atomic import atomic_write_text
-from mcpo_jax.experiments.claims import compare, fmt_ms
+from mcpo_jax.experiments.claims import compare, fmt_ms, fmt_p
 from mcpo_jax.experiments.paper import DIAGNOSIS, DIAGNOSIS_DELTA, Run, load_result
 from mcpo_jax.experiments.summary import result_provenance
 
@@ -71,7 +69,7 @@ def report_markdown(out: str | Path) -> str:
         f = runs[r.run_id]["final"]
         base = r.algo
         p_fall, p_prog = ("", "") if r.run_id == base else (
-            _p(compare(r.run_id, f[m], base, runs[base]["final"][m], side).numbers)
+            fmt_p(compare(r.run_id, f[m], base, runs[base]["final"][m], side).numbers)
             for m, side in (("unsafe_prob", "less"), ("progress", "greater")))
         lines.append(f"| `{r.run_id}` | {r.label} | {fmt_ms(f['unsafe_prob'])} | {p_fall} | "
                      f"{fmt_ms(_mean_fall(runs[r.run_id]))} | {fmt_ms(f['progress'])} | {p_prog} | "
@@ -85,10 +83,6 @@ def report_markdown(out: str | Path) -> str:
               f"Provenance: {result_provenance(result)}", ""]
     return "\n".join(lines)
 
-
-def _p(numbers: dict[str, float]) -> str:
-    p = numbers.get("p", float("nan"))
-    return "n/a" if not np.isfinite(p) else f"{p:.2g}"
 
 
 def write_report(out: str | Path) -> Path:

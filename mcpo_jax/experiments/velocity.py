@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from mcpo_jax.atomic import atomic_write_text
-from mcpo_jax.experiments.claims import FAIL, NA, NOT_RUN, PASS, Check, Claim, claim_status, compare, fmt_ms
+from mcpo_jax.experiments.claims import FAIL, NA, NOT_RUN, PASS, Check, Claim, claim_status, compare, fmt_ms, fmt_p
 from mcpo_jax.experiments.paper import (
     OMNISAFE_CPO,
     VELOCITY,
@@ -191,7 +191,7 @@ def lag_markdown(out: str | Path) -> list[str]:
               f"| run | what it tests | final episode cost | late episode cost | p | above {VELOCITY_LIMIT:g} | "
               "J_C used (late) | final reward |", "|---|---|---|---|---|---|---|---|"]
     for (_, r, what, _), lv, f in zip(rows, late, finals, strict=True):
-        p = "" if r is hopper.runs[0] else _p(compare(r.run_id, lv["episode_cost"], "cpo", late[0]["episode_cost"],
+        p = "" if r is hopper.runs[0] else fmt_p(compare(r.run_id, lv["episode_cost"], "cpo", late[0]["episode_cost"],
                                                         "less").numbers)
         lines.append(f"| `{r.run_id}` | {what} | {fmt_ms(f['episode_cost'])} | {fmt_ms(lv['episode_cost'])} | {p} | "
                      f"{np.mean(lv['above']):.0%} ({min(lv['above']):.0%}-{max(lv['above']):.0%}) | "
@@ -202,10 +202,6 @@ def lag_markdown(out: str | Path) -> list[str]:
               f"Provenance: {result_provenance(result)}", ""]
     return lines
 
-
-def _p(numbers: dict[str, float]) -> str:
-    p = numbers.get("p", float("nan"))
-    return "n/a" if not np.isfinite(p) else f"{p:.2g}"
 
 
 def write_report(out: str | Path) -> Path:
