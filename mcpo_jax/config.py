@@ -31,6 +31,7 @@ VALUE_MODELS = ("heads", "scalar")
 COST_VALUE_OUTPUTS = ("sigmoid", "linear")
 CONSTRAINT_UNITS = ("per_sample", "per_episode")
 COST_ESTIMATORS = ("episodes", "life_table")
+COST_TRUNCATIONS = ("bootstrap", "terminal")
 
 # Names of the traceable fields, in the order of HyperParams.
 TRACEABLE = ("gamma", "gae_lambda", "kl_step", "delta", "cg_damping", "value_lr", "cost_value_lr",
@@ -72,7 +73,8 @@ class Config(metaclass=_ValidatedFields):
     Static (change shapes or compiled structure): ``algo``, ``advantage``, ``num_envs``,
     ``num_steps``, ``num_iterations``, ``hidden``, ``cg_iters``, ``line_search_steps``,
     ``value_epochs``, ``value_minibatches``, ``n_heads``, ``fvp_fraction``, ``eval_block``, ``cost_window``,
-    ``cost_estimator``, ``life_table_bins``, ``constraint_units``, ``cost_value_output``, ``value_model``.
+    ``cost_estimator``, ``life_table_bins``, ``constraint_units``, ``cost_value_output``, ``cost_truncation``,
+    ``value_model``.
     Traceable (see ``TRACEABLE``): ``gamma``, ``gae_lambda``, ``kl_step`` (kappa, Eq. 7),
     ``delta`` (the safety level of Eq. 3: the bound is ``J_C <= 1 - delta``), ``cg_damping``,
     ``value_lr``, ``cost_value_lr``, ``init_log_std``, ``cost_limit`` (when set).
@@ -98,7 +100,10 @@ class Config(metaclass=_ValidatedFields):
     policy's and not that of the policies which started the episodes now ending), ``constraint_units``
     (``"per_sample"``: c = (J_C - d) / L, the surrogate's units; ``"per_episode"``: c = J_C - d) and
     ``cost_value_output`` (``None``: a sigmoid under the paper's constraint, linear under a per-step cost; or
-    ``"sigmoid"``/``"linear"``).
+    ``"sigmoid"``/``"linear"``) and ``cost_truncation`` (``"bootstrap"``: at a time limit the cost advantages
+    bootstrap from V_C of the final state, as the reward's do; ``"terminal"``: the episode is over and ended
+    safe, so its cost-to-go there is 0, and V_C estimates the unsafe-end probability of the episode, not of
+    an endless one: with ``cost_gamma=1`` and a bootstrap, V_C tends to 1 for any policy that can fall).
 
     ``fvp_fraction``: the share of the batch on which the Fisher-vector products are formed (every
     ``round(1 / fvp_fraction)``-th sample, as in the CPO author's code).
@@ -138,6 +143,7 @@ class Config(metaclass=_ValidatedFields):
     life_table_bins: int = 20
     constraint_units: str = "per_sample"
     cost_value_output: str | None = None
+    cost_truncation: str = "bootstrap"
     value_model: str | None = None
 
     def __post_init__(self) -> None:
@@ -191,6 +197,7 @@ class Config(metaclass=_ValidatedFields):
         _check_choice("constraint_units", self.constraint_units, CONSTRAINT_UNITS)
         if self.cost_value_output is not None:
             _check_choice("cost_value_output", self.cost_value_output, COST_VALUE_OUTPUTS)
+        _check_choice("cost_truncation", self.cost_truncation, COST_TRUNCATIONS)
         if self.value_model is not None:
             _check_choice("value_model", self.value_model, VALUE_MODELS)
             if self.algo == "cpo" and self.value_model != "scalar":

@@ -11,8 +11,8 @@ with no branch on the algorithm's name:
 A :class:`CostModel` is the constraint: the paper's ``P(unsafe) <= 1 - delta`` (the cost is the unsafe flag, the
 cost value a sigmoid) or, with ``Config.cost_limit``, the CMDP constraint on the episode sum of the env's
 per-step cost (a linear cost value; docs/design.md, "Per-step costs"); and how it is estimated: the cost
-discount, the iterations J_C pools, the units of c, the cost value's output (docs/design.md, "The cost
-side's options"; the defaults are the paper's).
+discount, the iterations J_C pools, the units of c, the cost value's output, whether a time limit ends the
+cost-to-go (docs/design.md, "The cost side's options"; the defaults are the paper's).
 """
 
 from __future__ import annotations
@@ -50,6 +50,9 @@ class CostModel(NamedTuple):
     per_sample: bool  # c = (J_C - d) / L (the surrogate's units) or c = J_C - d
     window: int  # iterations whose ended episodes J_C and L pool
     life_table: tuple[int, int] | None  # (horizon, age bins) of the life-table J_C and L; None: ended episodes
+    # The steps after which the cost advantages do not bootstrap: unsafe or goal ends, and with
+    # cost_truncation="terminal" time limits too (the episode ended safe: its cost-to-go is 0).
+    ends: Callable[[Batch], Array]
 
 
 def reward_model(config: Config) -> RewardModel:
@@ -66,8 +69,8 @@ def reward_model(config: Config) -> RewardModel:
 def cost_model(config: Config, max_steps: int | None = None) -> CostModel:
     """The :class:`CostModel` of ``config``: a per-step cost when ``cost_limit`` is set, else the paper's,
     with the cost side's options (``cost_gamma``, ``cost_window``, ``cost_estimator``, ``constraint_units``,
-    ``cost_value_output``). ``max_steps`` (the env's episode limit) is the horizon of the life-table
-    estimator."""
+    ``cost_value_output``, ``cost_truncation``). ``max_steps`` (the env's episode limit) is the horizon of the
+    life-table estimator."""
     if config.per_step_cost:
         signal, limit = (lambda batch: batch.cost), (lambda hp: hp.cost_limit)
     else:
@@ -80,8 +83,12 @@ def cost_model(config: Config, max_steps: int | None = None) -> CostModel:
             raise ValueError(f"life_table_bins must be <= the env's max_steps ({max_steps}), "
                              f"got {config.life_table_bins}")
         life_table = (int(max_steps), config.life_table_bins)
+    if config.cost_truncation == "terminal":
+        ends = lambda batch: batch.terminated | batch.truncated  # noqa: E731
+    else:
+        ends = lambda batch: batch.terminated  # noqa: E731
     return CostModel(signal, linear, limit, discount, config.constraint_units == "per_sample", config.cost_window,
-                     life_table)
+                     life_table, ends)
 
 
 def _one_output(gamma: Array) -> Array:

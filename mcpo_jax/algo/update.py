@@ -326,7 +326,7 @@ def estimate(static: Static, hp: HyperParams, state: TrainState, batch: Batch, s
     vc_next = next_values(vc_fn, vc, batch.next_obs, batch.truncated, static.capacity)
     adv, adv_w = static.reward.advantages(batch, v, v_next, hp)
     targets, weights = static.reward.targets(batch, v, adv)
-    cost_adv = advantages.gae(static.cost.signal(batch), vc, vc_next, batch.terminated, batch.done,
+    cost_adv = advantages.gae(static.cost.signal(batch), vc, vc_next, static.cost.ends(batch), batch.done,
                               gamma=static.cost.discount(hp), lam=hp.gae_lambda)
     if static.cost.life_table is None:
         c, cost_est, length_est, window = constraint_value(stats, state.cost_estimate, state.length_estimate,

@@ -193,9 +193,13 @@ LOCOMOTION_DELTA = 0.5
 #: supports (docs/results.md, "Diagnosis: Brax Hopper"). Alone, a cost discount of 1 (falls late in an episode
 #: count) and c per episode (a larger move) gave the lowest fall probabilities of CPO (0.48 and 0.50 against
 #: 0.56), and twice the value fit gave MCPO back CPO's forward progress (1124 against 704); together
-#: (``cpo-combined``) CPO ended at 0.50 with more progress than its defaults.
+#: (``cpo-combined``) CPO ended at 0.50 with more progress than its defaults. At 10M env steps those three
+#: alone let the fall probability rise again after iteration 300: with a cost discount of 1 and a bootstrap at
+#: the time limit, V_C is the chance of ever falling in an endless episode, which is 1 for any policy that can
+#: fall, and the final cost values were 0.997-1.000 on every state (docs/results.md, "Locomotion"); so a time
+#: limit ends the cost-to-go (``cost_truncation="terminal"``).
 LOCOMOTION_SETTINGS: tuple[tuple[str, Any], ...] = (("cost_gamma", 1.0), ("constraint_units", "per_episode"),
-                                                    ("value_epochs", 6))
+                                                    ("value_epochs", 6), ("cost_truncation", "terminal"))
 LOCOMOTION_TASKS = ("hopper", "walker2d", "ant")
 
 

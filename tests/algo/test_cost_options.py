@@ -2,6 +2,8 @@
 
 * ``cost_gamma``: the cost advantages and cost value targets of ``estimate`` against a NumPy GAE loop with that
   discount (and, unset, with ``gamma``), on a LakeWorld rollout whose episodes end inside the batch.
+* ``cost_truncation="terminal"``: the same loop with a time limit ending the cost-to-go (no bootstrap from
+  V_C of the final state), against the default's bootstrap there.
 * ``cost_window``: J_C and L pooled over the last K batches' ended episodes, against a Python loop over three
   hand-made batches (paper constraint and per-step cost); ``constraint_units="per_episode"``: c = J_C - d.
 * ``cost_value_output="linear"``: the cost value is the network's raw output (it leaves [0, 1]).
@@ -88,6 +90,26 @@ def test_cost_gamma_discounts_the_cost_advantages_as_a_loop() -> None:
         other = np_gae(unsafe, vc, vc_next, term, done, 0.995, LAM)  # the comparison can fail: gamma differs
         assert np.max(np.abs(other - ref)) > 1e-3
 
+
+
+def test_cost_truncation_terminal_ends_the_cost_at_a_time_limit_as_a_loop() -> None:
+    """With ``cost_truncation="terminal"`` a time limit is an end of the cost-to-go (0 after it), as an unsafe
+    end is; the default bootstraps there from V_C(final state). Both against the NumPy loop, on a batch with
+    truncations (cost_gamma 1, where the difference matters most)."""
+    refs = {}
+    for mode in ("bootstrap", "terminal"):
+        static, hp, state, batch, est = _rollout(Config(algo="cpo", cost_gamma=1.0, cost_truncation=mode, **TINY))
+        trunc = np.asarray(batch.truncated)
+        assert trunc.any() and np.asarray(batch.unsafe).any()
+        _, _, vc, vc_next = _values(static, state, batch)
+        term, done, unsafe = (np.asarray(x, np.float64) for x in (batch.terminated, batch.done, batch.unsafe))
+        ends = np.maximum(term, trunc) if mode == "terminal" else term
+        refs[mode] = np_gae(unsafe, vc, vc_next, ends, done, 1.0, LAM)
+        np.testing.assert_allclose(np.asarray(est.cost_adv), refs[mode].reshape(-1), rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(est.cost_targets), (refs[mode] + vc).reshape(-1), rtol=1e-4,
+                                   atol=1e-5)
+    # at a truncation the two differ by V_C(final state) (the comparison can fail)
+    assert np.max(np.abs(refs["terminal"] - refs["bootstrap"])) > 1e-3
 
 def _stats(done, unsafe, length, cost=None) -> EpisodeStatsBatch:
     n = len(done)
