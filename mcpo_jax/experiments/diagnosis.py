@@ -15,23 +15,8 @@ from typing import Any
 
 from mcpo_jax.atomic import atomic_write_text
 from mcpo_jax.experiments.claims import compare, fmt_ms, fmt_p
-from mcpo_jax.experiments.paper import DIAGNOSIS, DIAGNOSIS_DELTA, Run, load_result
+from mcpo_jax.experiments.paper import DIAGNOSIS, DIAGNOSIS_DELTA, Settings, load_result, train_command
 from mcpo_jax.experiments.summary import result_provenance
-
-#: Flags of ``mcpo train`` for the Config fields an ablation sets (the others go through ``--set``).
-_FLAGS = {"num_envs": "--num-envs", "num_iterations": "--iterations", "advantage": "--advantage"}
-
-
-def command(run: Run, seeds: int, num_envs: int, num_steps: int, iterations: int) -> str:
-    """The ``mcpo train`` command that trains ``run`` alone, with the bits of the experiment's run."""
-    fields = dict(run.config)
-    parts = ["mcpo train --env brax/hopper", f"--algo {run.algo}", "--env-set healthy_reward=0",
-             "--env-set unsafe_reward=0", f"--delta {run.delta:g}", f"--seeds {seeds}",
-             f"--num-envs {fields.pop('num_envs', num_envs)}", f"--num-steps {num_steps}",
-             f"--iterations {fields.pop('num_iterations', iterations)}"]
-    parts += [f"{_FLAGS[k]} {v}" for k, v in fields.items() if k in _FLAGS]
-    parts += [f"--set {k}={v}" for k, v in fields.items() if k not in _FLAGS]
-    return " ".join(parts + ["--host-devices 2", f"--out runs/diagnosis/{run.run_id}"])
 
 
 def _mean_fall(entry: dict[str, Any]) -> list[float]:
@@ -75,7 +60,9 @@ def report_markdown(out: str | Path) -> str:
                      f"{fmt_ms(_mean_fall(runs[r.run_id]))} | {fmt_ms(f['progress'])} | {p_prog} | "
                      f"{fmt_ms(f['episode_length'])} |")
     lines += ["", "## Commands", "", "Each ablation alone (the same bits as its run here):", "", "```"]
-    lines += [command(r, seeds, cfg["num_envs"], cfg["num_steps"], cfg["num_iterations"]) for r in DIAGNOSIS.runs]
+    sizes = Settings(seeds=seeds, num_envs=cfg["num_envs"], num_steps=cfg["num_steps"],
+                     iterations=cfg["num_iterations"])
+    lines += [train_command(DIAGNOSIS, r, sizes, f"runs/diagnosis/{r.run_id}") for r in DIAGNOSIS.runs]
     t = result["timing"]
     lines += ["```", "", f"![diagnosis]({DIAGNOSIS.stem}.png)", "",
               f"Time: {t['wall_s'] / 60:.1f} min in all ({t['compile_s']:.0f} s compiling), "

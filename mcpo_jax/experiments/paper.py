@@ -333,6 +333,25 @@ def run_config(exp: Experiment, run: Run, settings: Settings) -> Config:
     return config.replace(**dict(exp.config)).replace(**dict(settings.config_overrides)).replace(**dict(run.config))
 
 
+
+#: Flags of ``mcpo train`` for Config fields that have one (the others go through ``--set``).
+_TRAIN_FLAGS = {"advantage": "--advantage"}
+
+
+def train_command(exp: Experiment, run: Run, settings: Settings, out: str) -> str:
+    """The ``mcpo train`` command that trains ``run`` of ``exp`` alone under ``settings``, into ``out``: the
+    same Config (:func:`run_config`), env overrides and seeds, so the same bits as the experiment's run."""
+    s = resolve(exp, settings)
+    fields = {**dict(exp.config), **dict(s.config_overrides), **dict(run.config)}
+    parts = [f"mcpo train --env {run.env} --algo {run.algo}"]
+    parts += [f"--env-set {k}={v:g}" for k, v in run.overrides]
+    parts += [f"--delta {run.delta:g} --seeds {s.seeds} --num-envs {fields.pop('num_envs', s.num_envs)}",
+              f"--num-steps {s.num_steps} --iterations {fields.pop('num_iterations', s.iterations)}"]
+    if s.seed0:
+        parts.append(f"--seed0 {s.seed0}")
+    parts += [f"{_TRAIN_FLAGS[k]} {v}" if k in _TRAIN_FLAGS else f"--set {k}={v}" for k, v in fields.items()]
+    return " ".join(parts + ["--host-devices 2", f"--out {out}"])
+
 def experiment_settings(exp: Experiment, settings: Settings) -> dict[str, Any]:
     """What identifies an experiment's result on disk (compared before reusing it)."""
     settings = resolve(exp, settings)

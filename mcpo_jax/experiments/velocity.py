@@ -33,11 +33,9 @@ from mcpo_jax.experiments.paper import (
     VELOCITY,
     VELOCITY_LAG,
     VELOCITY_LIMIT,
-    Experiment,
-    Run,
     Settings,
     load_result,
-    resolve,
+    train_command,
 )
 from mcpo_jax.experiments.summary import result_provenance
 
@@ -147,16 +145,6 @@ def late_values(metrics: dict[str, Any], limit: float = VELOCITY_LIMIT, window: 
             "cost_estimate": (np.where(ended, used, 0.0).sum(axis=1) / n).tolist()}
 
 
-def command(exp: Experiment, run: Run, settings: Settings) -> str:
-    """The ``mcpo train`` command that trains ``run`` of ``exp`` alone, with the bits of the experiment's run."""
-    s = resolve(exp, settings)
-    fields = {**dict(exp.config), **dict(run.config)}
-    parts = [f"mcpo train --env {run.env} --algo {run.algo} --delta {run.delta:g} --seeds {s.seeds}",
-             f"--num-envs {s.num_envs} --num-steps {s.num_steps} --iterations {s.iterations}"]
-    parts += [f"--set {k}={v:g}" if isinstance(v, float) else f"--set {k}={v}" for k, v in fields.items()]
-    return " ".join(parts + ["--host-devices 2", f"--out runs/{exp.path.split('/')[0]}/{run.run_id}"])
-
-
 def _metrics(run_dir: Path) -> dict[str, Any] | None:
     path = run_dir / "metrics.json"
     return json.loads(path.read_text()) if path.exists() else None
@@ -197,7 +185,8 @@ def lag_markdown(out: str | Path) -> list[str]:
                      f"{np.mean(lv['above']):.0%} ({min(lv['above']):.0%}-{max(lv['above']):.0%}) | "
                      f"{fmt_ms(lv['cost_estimate'])} | {fmt_ms(f['return'])} |")
     lines += ["", "Each run alone (the same bits as its run here):", "", "```"]
-    lines += [command(exp, r, Settings(seeds=VELOCITY_LAG.seeds)) for exp, r, *_ in rows]
+    lines += [train_command(exp, r, Settings(seeds=VELOCITY_LAG.seeds), f"runs/velocity/{r.run_id}")
+              for exp, r, *_ in rows]
     lines += ["```", "", f"![{VELOCITY_LAG.stem}]({VELOCITY_LAG.stem}/{VELOCITY_LAG.stem}.png)", "",
               f"Provenance: {result_provenance(result)}", ""]
     return lines

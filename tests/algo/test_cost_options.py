@@ -98,7 +98,9 @@ def test_cost_truncation_terminal_ends_the_cost_at_a_time_limit_as_a_loop() -> N
     truncations (cost_gamma 1, where the difference matters most)."""
     refs = {}
     for mode in ("bootstrap", "terminal"):
-        static, hp, state, batch, est = _rollout(Config(algo="cpo", cost_gamma=1.0, cost_truncation=mode, **TINY))
+        # cost_gamma 0.9 in the Config, 1.0 traced: the bootstrap's program is the cost_gamma test's
+        config = Config(algo="cpo", cost_gamma=0.9, cost_truncation=mode, **TINY)
+        static, hp, state, batch, est = _rollout(config, cost_gamma=1.0)
         trunc = np.asarray(batch.truncated)
         assert trunc.any() and np.asarray(batch.unsafe).any()
         _, _, vc, vc_next = _values(static, state, batch)

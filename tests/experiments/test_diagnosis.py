@@ -23,7 +23,7 @@ def _settings() -> paper.Settings:
 @pytest.mark.parametrize("run", EXP.runs, ids=[r.run_id for r in EXP.runs])
 def test_each_command_trains_the_experiments_run(run: paper.Run) -> None:
     s = _settings()
-    argv = shlex.split(diagnosis.command(run, s.seeds, s.num_envs, s.num_steps, s.iterations))
+    argv = shlex.split(paper.train_command(EXP, run, s, f"runs/diagnosis/{run.run_id}"))
     assert argv[:2] == ["mcpo", "train"]
     args = cli.build_parser().parse_args(argv[1:])
     env, config, overrides, kwargs = cli._run_settings(args, cli.SIZES, {})

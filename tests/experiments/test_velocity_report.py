@@ -57,7 +57,7 @@ def test_each_lag_command_trains_the_experiments_run(exp: paper.Experiment, run:
     Config, env and seeds, so the same bits). ``--algo cpo --set cost_limit=...`` is checked against CPO, not the
     default algorithm (which refuses a cost limit)."""
     s = paper.resolve(exp, paper.Settings())
-    argv = shlex.split(velocity.command(exp, run, paper.Settings()))
+    argv = shlex.split(paper.train_command(exp, run, paper.Settings(), f"runs/velocity/{run.run_id}"))
     assert argv[:2] == ["mcpo", "train"]
     args = cli.build_parser().parse_args(argv[1:])
     env, config, overrides, kwargs = cli._run_settings(args, cli.SIZES, {}, args.algo)  # as cmd_train does
@@ -117,4 +117,4 @@ def test_lag_table_puts_each_run_beside_the_defaults(tmp_path: Path) -> None:
     assert float(rows["cpo-life-table"][5]) == pytest.approx(0.5)  # the same values: p = 0.5
     assert rows["cpo-limit-20"][4] == "16 ± 1" and rows["cpo-limit-20"][6] == "0% (0%-0%)"
     assert float(rows["cpo-limit-20"][5]) < 1e-3  # 10 below with a spread of 1 over 3 seeds: t 12.2, 4 dof
-    assert "--set cost_limit=20 --host-devices 2 --out runs/velocity/cpo-limit-20" in text
+    assert "--set cost_limit=20.0 --host-devices 2 --out runs/velocity/cpo-limit-20" in text
