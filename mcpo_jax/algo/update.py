@@ -18,13 +18,9 @@ function below branches on the algorithm. Every function takes ``static`` (:clas
 networks, normalisers, the estimators, sizes) and explicit arrays; nothing is global. ``make_train`` closes
 over ``static`` and scans ``update``.
 
-Units of ``c`` (a decision, see docs/design.md): under the paper's constraint the cost is 1 only on the
-unsafe transition, so the episode cost J_C is the probability of ending unsafe, estimated as the share of
-the episodes that ended in the batch that ended unsafe (the previous estimate is kept when no episode ended;
-it starts at 0). The cost surrogate is a per-sample mean, and a change of J_C is about L times a change of
-the per-sample mean, with L the mean episode length, so c = (J_C - (1 - delta)) / L in surrogate units.
-With ``config.cost_limit`` = d (CPO only) the cost is the env's per-step ``cost`` output, J_C the mean
-undiscounted cost of the batch's ended episodes, the cost value model linear, and c = (J_C - d) / L.
+Units of ``c`` (a decision, see docs/design.md): J_C is the probability of ending unsafe (or, with
+``config.cost_limit``, the mean episode cost) and c = (J_C - d) / L in the per-sample units of the cost surrogate,
+with L the mean episode length (:mod:`mcpo_jax.algo.constraint`).
 
 Non-finite guard: when g, b, the CG solutions, c or the proposed step are not finite, the update is
 rejected (theta_k kept) and counted in ``rejected_updates``; the line search never accepts a non-finite
@@ -38,12 +34,12 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 
 from envs_jax.contract import check_env
 from envs_jax.wrappers import EpisodeStats, without_stats
 from mcpo_jax.algo import advantages, distributions, obs_norm, policy_gradient, reward_heads, trust_region
+from mcpo_jax.algo.constraint import constraint_value, life_table_value
 from mcpo_jax.algo.estimators import CostModel, RewardModel, cost_model, reward_model
 from mcpo_jax.algo.networks import (
     Networks,
@@ -239,76 +235,6 @@ def cost_value_of(static: Static, cost_params: Any, x: Array) -> Array:
     paper's constraint, linear under a per-step cost (``config.cost_limit``)."""
     flat = x.reshape((-1, x.shape[-1]))
     return cost_value(static.nets, cost_params, flat, static.cost.linear_value).reshape(x.shape[:-1])
-
-
-def constraint_value(stats: EpisodeStatsBatch, cost_estimate: Array, length_estimate: Array, delta: Array,
-                     cost_limit: Array | None = None, window: Array | None = None, per_sample: bool = True
-                     ) -> tuple[Array, Array, Array, Array | None]:
-    """``(c, J_C, L, window)``: c = (J_C - d) / L of Eq. 9 in per-sample surrogate units (module docstring;
-    ``per_sample=False``: c = J_C - d), with J_C and L of this batch's ended episodes, or the previous ones
-    when no episode ended. The paper's constraint (``cost_limit`` None): J_C the share that ended unsafe,
-    d = 1 - delta. A per-step cost: J_C the mean episode cost, d = ``cost_limit``.
-
-    ``window`` ``[K, 3]`` (``Config.cost_window`` K > 1): the episode-cost, episode and length sums of the
-    last K batches; this batch's replace the oldest, and J_C and L pool the K batches' ended episodes. The
-    new window is returned (``None`` without one)."""
-    m = episode_metrics(stats)
-    bound = 1.0 - delta if cost_limit is None else cost_limit
-    if window is None:
-        ended = m["num_episodes"] > 0
-        j_c, length = (m["unsafe_prob"] if cost_limit is None else m["episode_cost"]), m["episode_length"]
-    else:
-        cost = (stats.unsafe & stats.done).astype(jnp.float32) if cost_limit is None else stats.cost
-        done = stats.done.astype(jnp.float32)
-        sums = jnp.stack([jnp.sum(done * cost), jnp.sum(done), jnp.sum(done * stats.length.astype(jnp.float32))])
-        window = jnp.concatenate([window[1:], sums[None]])
-        total = jnp.sum(window, axis=0)
-        ended = total[1] > 0
-        j_c, length = total[0] / jnp.maximum(total[1], 1.0), total[2] / jnp.maximum(total[1], 1.0)
-    cost_est = jnp.where(ended, j_c, cost_estimate)
-    length_est = jnp.where(ended, length, length_estimate)
-    c = (cost_est - bound) / jnp.maximum(length_est, 1.0) if per_sample else cost_est - bound
-    return c, cost_est, length_est, window
-
-
-def life_table(age: Array, cost: Array, terminated: Array, horizon: int, bins: int) -> tuple[Array, Array]:
-    """``(J_C, L)``: the expected episode cost and length over ``horizon`` steps of the policy that collected
-    the batch, from every step's age ``age`` (1 at an episode's first step), per-step cost and termination.
-
-    Ages ``1..horizon`` fall into ``bins`` bins of (near) equal width; in bin ``b`` the per-step termination rate
-    is ``h_b`` (terminations / steps at those ages) and the mean per-step cost ``m_b``. An episode alive at an
-    age of bin ``b`` is alive at the next with probability ``1 - h_b``, so with ``S_b`` the probability of
-    reaching the bin and ``G_b = sum_{j < w_b} (1 - h_b)^j`` its expected steps there: ``J_C = sum_b S_b m_b G_b``
-    and ``L = sum_b S_b G_b``. Under the paper's constraint (the cost is the unsafe flag of the terminal step)
-    J_C is the probability of ending unsafe within the horizon. A bin with no step takes the rates of the
-    nearest observed younger bin (the oldest ages are reached last), or of the youngest observed one.
-    Truncations are not terminations: the horizon ends the episode."""
-    edges = np.round(np.linspace(0, horizon, bins + 1)).astype(np.int64)
-    width = jnp.asarray(np.diff(edges), jnp.float32)
-    b = jnp.clip(jnp.searchsorted(jnp.asarray(edges[1:-1]), age.reshape(-1), side="left"), 0, bins - 1)
-    onehot = (b[:, None] == jnp.arange(bins)).astype(jnp.float32)
-    n = jnp.sum(onehot, axis=0)
-    rates = onehot.T @ jnp.stack([terminated.reshape(-1).astype(jnp.float32), cost.reshape(-1)], axis=-1)
-    rates = rates / jnp.maximum(n, 1.0)[:, None]
-    seen = jnp.where(n > 0, jnp.arange(bins), -1)
-    src = jax.lax.cummax(seen)
-    src = jnp.where(src >= 0, src, jnp.argmax(n > 0))
-    h, m = rates[src, 0], rates[src, 1]
-    log_q = jnp.log1p(-jnp.minimum(h, 1.0))  # -inf where every step terminates
-    stay = -jnp.expm1(width * log_q)  # 1 - (1 - h)^w: the chance of terminating in the bin
-    steps = jnp.where(h > 0, stay / jnp.where(h > 0, h, 1.0), width)  # G_b
-    reach = jnp.concatenate([jnp.ones((1,)), jnp.cumprod(1.0 - stay)[:-1]])  # S_b
-    return jnp.sum(reach * m * steps), jnp.sum(reach * steps)
-
-
-def life_table_value(age: Array, cost: Array, terminated: Array, horizon: int, bins: int, delta: Array,
-                     cost_limit: Array | None = None, per_sample: bool = True) -> tuple[Array, Array, Array, None]:
-    """``(c, J_C, L, None)`` of Eq. 9 as :func:`constraint_value`, with J_C and L from :func:`life_table`
-    (``Config.cost_estimator="life_table"``)."""
-    j_c, length = life_table(age, cost, terminated, horizon, bins)
-    bound = 1.0 - delta if cost_limit is None else cost_limit
-    c = (j_c - bound) / jnp.maximum(length, 1.0) if per_sample else j_c - bound
-    return c, j_c, length, None
 
 
 def estimate(static: Static, hp: HyperParams, state: TrainState, batch: Batch, stats: EpisodeStatsBatch

@@ -22,7 +22,7 @@ import pytest
 from conftest import aot
 
 import envs_jax
-from mcpo_jax.algo import update
+from mcpo_jax.algo import constraint, update
 from mcpo_jax.algo.rollout import EpisodeStatsBatch
 from mcpo_jax.config import Config
 
@@ -132,7 +132,7 @@ BATCHES = [  # (done, unsafe, length, per-step episode cost)
 @pytest.mark.parametrize("per_step", [False, True])
 @pytest.mark.parametrize("k", [1, 2, 3])
 def test_cost_window_pools_the_ended_episodes_of_the_last_k_batches(per_step, k) -> None:
-    fn = jax.jit(update.constraint_value, static_argnames=("per_sample",))
+    fn = jax.jit(constraint.constraint_value, static_argnames=("per_sample",))
     delta, limit = 0.3, 2.5
     window = jnp.zeros((k, 3), jnp.float32) if k > 1 else None
     cost_est, length_est = jnp.float32(0.0), jnp.float32(24.0)
@@ -157,7 +157,7 @@ def test_cost_window_pools_the_ended_episodes_of_the_last_k_batches(per_step, k)
 
 def test_a_window_estimate_differs_from_the_last_batch() -> None:
     """The comparison above can fail: K = 3 and K = 1 give other estimates on these batches."""
-    fn = jax.jit(update.constraint_value)
+    fn = jax.jit(constraint.constraint_value)
     out = {}
     for k in (1, 3):
         window = jnp.zeros((k, 3), jnp.float32) if k > 1 else None

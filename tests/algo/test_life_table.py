@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 import envs_jax
-from mcpo_jax.algo import update
+from mcpo_jax.algo import constraint, update
 from mcpo_jax.config import Config
 
-life_table = jax.jit(update.life_table, static_argnums=(3, 4))
+life_table = jax.jit(constraint.life_table, static_argnums=(3, 4))
 
 
 def loop_life_table(age, cost, terminated, horizon, bins):
@@ -80,10 +80,10 @@ def test_life_table_value_in_either_units() -> None:
     cost = jnp.asarray([[0.0, 0.0, 1.0, 0.0]])
     term = jnp.asarray([[False, False, True, False]])
     j_c, length = life_table(age, cost, term, 4, 4)
-    c, j, l_, window = update.life_table_value(age, cost, term, 4, 4, jnp.float32(0.3))
+    c, j, l_, window = constraint.life_table_value(age, cost, term, 4, 4, jnp.float32(0.3))
     assert window is None and float(j) == float(j_c) == 1.0 and float(l_) == float(length) == 3.0
     np.testing.assert_allclose(float(c), (1.0 - 0.7) / 3.0, rtol=1e-6)
-    c, *_ = update.life_table_value(age, cost, term, 4, 4, jnp.float32(0.3), jnp.float32(0.5), per_sample=False)
+    c, *_ = constraint.life_table_value(age, cost, term, 4, 4, jnp.float32(0.3), jnp.float32(0.5), per_sample=False)
     np.testing.assert_allclose(float(c), 1.0 - 0.5, rtol=1e-6)
 
 

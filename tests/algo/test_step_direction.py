@@ -27,7 +27,7 @@ import pytest
 from conftest import aot
 
 import envs_jax
-from mcpo_jax.algo import update
+from mcpo_jax.algo import constraint, update
 from mcpo_jax.algo.rollout import EpisodeStatsBatch
 from mcpo_jax.config import Config
 
@@ -196,7 +196,7 @@ def _stats(done: list[bool], unsafe: list[bool], length: list[int]) -> EpisodeSt
                              length=jnp.asarray(length, jnp.int32).reshape(n, 1), cost=jnp.zeros((n, 1)))
 
 
-constraint_value = jax.jit(update.constraint_value)
+constraint_value = jax.jit(constraint.constraint_value)
 
 
 def _c(stats: EpisodeStatsBatch, delta: float, cost_estimate: float = 0.0, length_estimate: float = 1.0) -> float:

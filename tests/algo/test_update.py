@@ -31,7 +31,7 @@ import pytest
 from conftest import aot
 
 import envs_jax
-from mcpo_jax.algo import advantages, distributions, trust_region, update
+from mcpo_jax.algo import advantages, constraint, distributions, trust_region, update
 from mcpo_jax.algo.networks import OutputNorm, cost_value, refresh_output_norm, value_outputs
 from mcpo_jax.algo.reward_heads import head_discounts, head_targets
 from mcpo_jax.algo.rollout import episode_metrics
@@ -380,7 +380,7 @@ def _components(static, hp, env_params, state):
     }
     est, ref_est = update.estimate(static, hp, state, batch, stats), _ref_estimate(static, hp, state, batch, stats)
     out["estimate"] = (est, ref_est)
-    out["constraint_value"] = (update.constraint_value(stats, state.cost_estimate, state.length_estimate,
+    out["constraint_value"] = (constraint.constraint_value(stats, state.cost_estimate, state.length_estimate,
                                                        hp.delta)[:3],
                                (ref_est.c, ref_est.cost_estimate, ref_est.length_estimate))
     # From here on both forms get the reference estimates, so each comparison isolates one step.
