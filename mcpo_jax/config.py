@@ -74,7 +74,7 @@ class Config(metaclass=_ValidatedFields):
     ``num_steps``, ``num_iterations``, ``hidden``, ``cg_iters``, ``line_search_steps``,
     ``value_epochs``, ``value_minibatches``, ``n_heads``, ``fvp_fraction``, ``eval_block``, ``cost_window``,
     ``cost_estimator``, ``life_table_bins``, ``constraint_units``, ``cost_value_output``, ``cost_truncation``,
-    ``value_model``.
+    ``cost_confidence``, ``value_model``.
     Traceable (see ``TRACEABLE``): ``gamma``, ``gae_lambda``, ``kl_step`` (kappa, Eq. 7),
     ``delta`` (the safety level of Eq. 3: the bound is ``J_C <= 1 - delta``), ``cg_damping``,
     ``value_lr``, ``cost_value_lr``, ``init_log_std``, ``cost_limit`` (when set).
@@ -103,7 +103,10 @@ class Config(metaclass=_ValidatedFields):
     ``"sigmoid"``/``"linear"``) and ``cost_truncation`` (``"bootstrap"``: at a time limit the cost advantages
     bootstrap from V_C of the final state, as the reward's do; ``"terminal"``: the episode is over and ended
     safe, so its cost-to-go there is 0, and V_C estimates the unsafe-end probability of the episode, not of
-    an endless one: with ``cost_gamma=1`` and a bootstrap, V_C tends to 1 for any policy that can fall).
+    an endless one: with ``cost_gamma=1`` and a bootstrap, V_C tends to 1 for any policy that can fall) and
+    ``cost_confidence`` (z >= 0: J_C is the upper confidence value ``mean + z * s.e.`` of the ended episodes'
+    costs, so the step aims that bound at d; 0: the mean, the paper's; needs ``cost_window=1`` and
+    ``cost_estimator="episodes"``).
 
     ``fvp_fraction``: the share of the batch on which the Fisher-vector products are formed (every
     ``round(1 / fvp_fraction)``-th sample, as in the CPO author's code).
@@ -144,6 +147,7 @@ class Config(metaclass=_ValidatedFields):
     constraint_units: str = "per_sample"
     cost_value_output: str | None = None
     cost_truncation: str = "bootstrap"
+    cost_confidence: float = 0.0
     value_model: str | None = None
 
     def __post_init__(self) -> None:
@@ -198,6 +202,13 @@ class Config(metaclass=_ValidatedFields):
         if self.cost_value_output is not None:
             _check_choice("cost_value_output", self.cost_value_output, COST_VALUE_OUTPUTS)
         _check_choice("cost_truncation", self.cost_truncation, COST_TRUNCATIONS)
+        if isinstance(self.cost_confidence, bool) or not isinstance(self.cost_confidence, (int, float)) \
+                or not math.isfinite(self.cost_confidence) or self.cost_confidence < 0:
+            raise ValueError(f"cost_confidence must be a finite number >= 0 (standard errors added to J_C), "
+                             f"got {self.cost_confidence!r}")
+        if self.cost_confidence and (self.cost_window > 1 or self.cost_estimator != "episodes"):
+            raise ValueError("cost_confidence > 0 is the standard error of this batch's ended episodes: it needs "
+                             "cost_window=1 and cost_estimator='episodes'")
         if self.value_model is not None:
             _check_choice("value_model", self.value_model, VALUE_MODELS)
             if self.algo == "cpo" and self.value_model != "scalar":

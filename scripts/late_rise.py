@@ -4,7 +4,9 @@ For each run folder (its ``metrics.json``, ``[seeds, iterations]`` per metric) o
 each the mean over seeds and iterations: the fall probability (``unsafe_prob``), the share of iterations in each
 case of the CPO step (``optim_case`` 0: no feasible point, the recovery step of Eq. 12; 1: feasible, the
 constraint active), the share of accepted line searches, the KL of the step taken, the step fraction, the policy
-entropy, the cost value's loss and the episode length. It reads only the files: nothing is trained.
+entropy, the cost value's loss and the episode length; then the final values (each seed's mean over its last
+``--final`` iterations, NaN skipped; mean ± std over seeds) of the fall probability and the return. It reads only
+the files: nothing is trained.
 """
 
 from __future__ import annotations
@@ -36,15 +38,29 @@ def blocks(metrics: dict[str, list], size: int = 50) -> list[tuple[int, int, dic
     return out
 
 
-def table(run: Path, size: int = 50) -> str:
-    """The markdown table of one run folder."""
-    rows = blocks(json.loads((run / "metrics.json").read_text()), size)
+def final(metrics: dict[str, list], window: int = 10) -> dict[str, list[float]]:
+    """Each seed's mean over its last ``window`` iterations of the fall probability and the return."""
+    return {k: [float(x) for x in np.nanmean(np.asarray(metrics[k], np.float64)[:, -window:], axis=1)]
+            for k in ("unsafe_prob", "return")}
+
+
+def _ms(values: list[float]) -> str:
+    return f"{np.mean(values):.3f} ± {np.std(values, ddof=1) if len(values) > 1 else 0.0:.3f}"
+
+
+def table(run: Path, size: int = 50, window: int = 10) -> str:
+    """The markdown table of one run folder, and its final values."""
+    metrics = json.loads((run / "metrics.json").read_text())
+    rows = blocks(metrics, size)
     lines = [f"`{run}`", "", "| iterations | " + " | ".join(COLUMNS) + " |", "|---" * (len(COLUMNS) + 1) + "|"]
     for b, e, v in rows:
         cells = [f"{v['fall']:.3f}", f"{v['case 0']:.2f}", f"{v['case 1']:.2f}", f"{v['accepted']:.2f}",
                  f"{v['kl']:.4f}", f"{v['step_frac']:.2f}", f"{v['entropy']:.2f}", f"{v['cost value loss']:.1e}",
                  f"{v['length']:.0f}"]
         lines.append(f"| {b}-{e} | " + " | ".join(cells) + " |")
+    f = final(metrics, window)
+    lines += ["", f"Final (last {window} iterations): fall {_ms(f['unsafe_prob'])} (per seed "
+              + ", ".join(f"{x:.3f}" for x in f["unsafe_prob"]) + f"), return {_ms(f['return'])}"]
     return "\n".join(lines)
 
 
@@ -52,13 +68,15 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("runs", nargs="+", type=Path, help="run folders (each with metrics.json)")
     p.add_argument("--block", type=int, default=50, help="iterations per block (default 50)")
+    p.add_argument("--final", type=int, default=10, help="the final window in iterations (default 10)")
     args = p.parse_args(argv)
     for run in args.runs:
         if not (run / "metrics.json").exists():
             p.error(f"{run} has no metrics.json (a finished run folder is needed)")
-    if args.block < 1:
-        p.error(f"--block must be an integer >= 1, got {args.block}")
-    print("\n\n".join(table(r, args.block) for r in args.runs))
+    for name, value in (("--block", args.block), ("--final", args.final)):
+        if value < 1:
+            p.error(f"{name} must be an integer >= 1, got {value}")
+    print("\n\n".join(table(r, args.block, args.final) for r in args.runs))
     return 0
 
 

@@ -19,8 +19,8 @@ Array = jax.Array
 
 
 def constraint_value(stats: EpisodeStatsBatch, cost_estimate: Array, length_estimate: Array, delta: Array,
-                     cost_limit: Array | None = None, window: Array | None = None, per_sample: bool = True
-                     ) -> tuple[Array, Array, Array, Array | None]:
+                     cost_limit: Array | None = None, window: Array | None = None, per_sample: bool = True,
+                     confidence: float = 0.0) -> tuple[Array, Array, Array, Array | None]:
     """``(c, J_C, L, window)``: c = (J_C - d) / L of Eq. 9 in per-sample surrogate units (module docstring;
     ``per_sample=False``: c = J_C - d), with J_C and L of this batch's ended episodes, or the previous ones
     when no episode ended. The paper's constraint (``cost_limit`` None): J_C the share that ended unsafe,
@@ -28,12 +28,22 @@ def constraint_value(stats: EpisodeStatsBatch, cost_estimate: Array, length_esti
 
     ``window`` ``[K, 3]`` (``Config.cost_window`` K > 1): the episode-cost, episode and length sums of the
     last K batches; this batch's replace the oldest, and J_C and L pool the K batches' ended episodes. The
-    new window is returned (``None`` without one)."""
+    new window is returned (``None`` without one).
+
+    ``confidence`` z > 0 (``Config.cost_confidence``; without a window): J_C is the upper confidence value
+    ``mean + z * sqrt(var / n)`` of the n ended episodes' costs (var their population variance: J(1 - J) under
+    the paper's constraint), so that the step aims the estimate's upper bound, not its mean, at d."""
     m = episode_metrics(stats)
     bound = 1.0 - delta if cost_limit is None else cost_limit
     if window is None:
         ended = m["num_episodes"] > 0
         j_c, length = (m["unsafe_prob"] if cost_limit is None else m["episode_cost"]), m["episode_length"]
+        if confidence:  # a static choice: without it the program is the paper's
+            cost = (stats.unsafe & stats.done).astype(jnp.float32) if cost_limit is None else stats.cost
+            done = stats.done.astype(jnp.float32)
+            n = jnp.maximum(m["num_episodes"], 1.0)
+            var = jnp.maximum(jnp.sum(done * cost * cost) / n - (jnp.sum(done * cost) / n) ** 2, 0.0)
+            j_c = j_c + confidence * jnp.sqrt(var / n)
     else:
         cost = (stats.unsafe & stats.done).astype(jnp.float32) if cost_limit is None else stats.cost
         done = stats.done.astype(jnp.float32)

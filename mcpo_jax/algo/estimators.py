@@ -53,6 +53,7 @@ class CostModel(NamedTuple):
     # The steps after which the cost advantages do not bootstrap: unsafe or goal ends, and with
     # cost_truncation="terminal" time limits too (the episode ended safe: its cost-to-go is 0).
     ends: Callable[[Batch], Array]
+    confidence: float  # z of the upper confidence value J_C + z s.e. (0: the mean, the paper's)
 
 
 def reward_model(config: Config) -> RewardModel:
@@ -69,8 +70,8 @@ def reward_model(config: Config) -> RewardModel:
 def cost_model(config: Config, max_steps: int | None = None) -> CostModel:
     """The :class:`CostModel` of ``config``: a per-step cost when ``cost_limit`` is set, else the paper's,
     with the cost side's options (``cost_gamma``, ``cost_window``, ``cost_estimator``, ``constraint_units``,
-    ``cost_value_output``, ``cost_truncation``). ``max_steps`` (the env's episode limit) is the horizon of the
-    life-table estimator."""
+    ``cost_value_output``, ``cost_truncation``, ``cost_confidence``). ``max_steps`` (the env's episode limit)
+    is the horizon of the life-table estimator."""
     if config.per_step_cost:
         signal, limit = (lambda batch: batch.cost), (lambda hp: hp.cost_limit)
     else:
@@ -88,7 +89,7 @@ def cost_model(config: Config, max_steps: int | None = None) -> CostModel:
     else:
         ends = lambda batch: batch.terminated  # noqa: E731
     return CostModel(signal, linear, limit, discount, config.constraint_units == "per_sample", config.cost_window,
-                     life_table, ends)
+                     life_table, ends, float(config.cost_confidence))
 
 
 def _one_output(gamma: Array) -> Array:

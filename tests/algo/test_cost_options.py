@@ -4,6 +4,8 @@
   discount (and, unset, with ``gamma``), on a LakeWorld rollout whose episodes end inside the batch.
 * ``cost_truncation="terminal"``: the same loop with a time limit ending the cost-to-go (no bootstrap from
   V_C of the final state), against the default's bootstrap there.
+* ``cost_confidence``: J_C is the ended episodes' mean cost plus z standard errors, against a Python loop over
+  hand-made batches (the unsafe share and a per-step cost; a batch with no ended episode keeps the last).
 * ``cost_window``: J_C and L pooled over the last K batches' ended episodes, against a Python loop over three
   hand-made batches (paper constraint and per-step cost); ``constraint_units="per_episode"``: c = J_C - d.
 * ``cost_value_output="linear"``: the cost value is the network's raw output (it leaves [0, 1]).
@@ -13,6 +15,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import jax
@@ -128,6 +131,29 @@ BATCHES = [  # (done, unsafe, length, per-step episode cost)
     ([True, True, True, False], [True, True, False, False], [20, 40, 60, 1], [2.0, 3.0, 10.0, 50.0]),
 ]
 
+
+@pytest.mark.parametrize("per_step", [False, True])
+def test_cost_confidence_adds_z_standard_errors_to_j_c(per_step) -> None:
+    fn = jax.jit(constraint.constraint_value, static_argnames=("per_sample", "confidence"))
+    delta, limit, z = 0.3, 2.5, 1.5
+    cost_est, length_est = jnp.float32(0.0), jnp.float32(24.0)
+    ref_j, ref_l = 0.0, 24.0
+    for done, unsafe, length, cost in BATCHES:
+        c, cost_est, length_est, _ = fn(_stats(done, unsafe, length, cost), cost_est, length_est, jnp.float32(delta),
+                                        jnp.float32(limit) if per_step else None, None, True, z)
+        x = [float(e) if per_step else float(u) for d, u, e in zip(done, unsafe, cost, strict=True) if d]
+        if x:  # population variance of the ended episodes' costs, over n
+            mean = sum(x) / len(x)
+            var = sum((e - mean) ** 2 for e in x) / len(x)
+            ref_j = mean + z * math.sqrt(var / len(x))
+            ref_l = sum(n for d, n in zip(done, length, strict=True) if d) / len(x)
+        assert float(cost_est) == pytest.approx(ref_j, rel=1e-5) and float(length_est) == pytest.approx(ref_l)
+        bound = limit if per_step else 1.0 - delta
+        assert float(c) == pytest.approx((ref_j - bound) / ref_l, rel=1e-5, abs=1e-7)
+    plain = fn(_stats(*BATCHES[0]), jnp.float32(0.0), jnp.float32(24.0), jnp.float32(delta),
+               jnp.float32(limit) if per_step else None, None, True, 0.0)[1]
+    assert abs(float(plain) - float(fn(_stats(*BATCHES[0]), jnp.float32(0.0), jnp.float32(24.0), jnp.float32(delta),
+                                       jnp.float32(limit) if per_step else None, None, True, z)[1])) > 0.1
 
 @pytest.mark.parametrize("per_step", [False, True])
 @pytest.mark.parametrize("k", [1, 2, 3])

@@ -80,6 +80,9 @@ CONFIG: dict[str, tuple[st.SearchStrategy, list[Any]]] = {
     "life_table_bins": (st.integers(1, 5), BAD_COUNTS),  # <= max_steps: make_static (test_life_table.py)
     "constraint_units": (st.sampled_from(["per_sample", "per_episode"]), ["per-sample", "episode", "", None, 1]),
     "cost_value_output": (st.sampled_from([None, "sigmoid", "linear"]), ["relu", "Linear", "", 1, True]),
+    "cost_truncation": (st.sampled_from(["bootstrap", "terminal"]), ["Terminal", "truncate", "", None, 1]),
+    # z >= 0 standard errors (with cost_window 1 and the episodes estimator: tested apart)
+    "cost_confidence": (_floats(0.0, 3.0), [-0.1, -1e-9, math.nan, math.inf, "1", True, None, [1.0]]),
     # None (the algorithm's own) or "scalar" are valid with both algorithms; "heads" is MCPO's (tested apart).
     "value_model": (st.sampled_from([None, "scalar"]), ["head", "", 1, True]),
 }
@@ -162,6 +165,9 @@ def test_mcpo_only_ablations_are_refused_for_cpo() -> None:
         Config(algo="cpo", advantage="unmasked_gae")
     assert Config(algo="mcpo", value_model="heads").value_model == "heads"
     assert Config(algo="cpo", cost_gamma=1.0).hyperparams().cost_gamma == 1.0
+    for other in (dict(cost_window=2), dict(cost_estimator="life_table")):  # the s.e. is of this batch's episodes
+        with pytest.raises(ValueError, match="cost_confidence > 0"):
+            Config(cost_confidence=1.0, **other)
 
 
 def test_cost_limit_needs_cpo() -> None:

@@ -24,6 +24,7 @@ METRICS = {
     "entropy": [[4, 4, 3, 3, 2], [4, 4, 3, 3, 1]],
     "cost_value_loss": [[1e-3, 1e-3, 1e-4, 1e-4, 1e-5], [1e-3, 1e-3, 1e-4, 1e-4, 1e-5]],
     "episode_length": [[100, 200, NAN, 300, 400], [100, 200, 300, 300, 500]],
+    "return": [[1.0, 2.0, 3.0, 4.0, 6.0], [0.0, 0.0, 0.0, 10.0, 20.0]],
 }
 
 
@@ -38,6 +39,12 @@ def test_blocks_against_a_hand_count() -> None:
     assert v2["entropy"] == pytest.approx(1.5) and v1["length"] == pytest.approx(900 / 3)
 
 
+def test_final_values_against_a_hand_count() -> None:
+    f = late_rise.final(METRICS, window=3)
+    assert f["unsafe_prob"] == pytest.approx([0.1, 2.0 / 3])  # seed 0: NaN, 0.2, 0.0; seed 1: 0.4, 0.6, 1.0
+    assert f["return"] == pytest.approx([13.0 / 3, 10.0])
+
+
 def test_table_and_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "metrics.json").write_text(json.dumps(METRICS))
@@ -45,6 +52,7 @@ def test_table_and_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     out = capsys.readouterr().out
     assert "| 0-2 | 0.500 | 0.75 | 0.25 | 1.00 | 0.0125 | 1.00 | 4.00 | 1.0e-03 | 150 |" in out
     assert "| 4-5 |" in out
+    assert "Final (last 10 iterations): fall 0.463 ± 0.053 (per seed 0.425, 0.500), return 4.600 ± 1.980" in out
     with pytest.raises(SystemExit):
         late_rise.main([str(tmp_path / "missing")])
     assert "has no metrics.json" in capsys.readouterr().err
