@@ -196,7 +196,7 @@ LOCOMOTION_DELTA = 0.5
 #: (``cpo-combined``) CPO ended at 0.50 with more progress than its defaults. At 10M env steps those three
 #: alone let the fall probability rise again after iteration 300: with a cost discount of 1 and a bootstrap at
 #: the time limit, V_C is the chance of ever falling in an endless episode, which is 1 for any policy that can
-#: fall, and the final cost values were 0.997-1.000 on every state (docs/results.md, "At the locomotion
+#: fall, and the final cost values were 0.994-1.000 on every state (docs/results.md, "At the locomotion
 #: budget"); so a time limit ends the cost-to-go (``cost_truncation="terminal"``). With it the cost value no
 #: longer collapses, but
 #: the fall probability settles above the bound (0.55-0.58 for MCPO): in per-episode units the step is
