@@ -85,7 +85,10 @@ def _signal_after_the_second_chunk(sub_env: dict[str, str], tmp_path: Path, sign
     for attempt in range(3):
         out = tmp_path / f"run{attempt}"
         # bytes, not text: text mode would turn the progress display's \r into newlines
-        proc = subprocess.Popen(_command(out), env=sub_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        # the default disposition of signum in the child, whatever the suite inherited: a suite started in the
+        # background of a non-interactive shell ignores SIGINT, and a run keeps an ignored SIGINT ignored
+        proc = subprocess.Popen(_command(out), env=sub_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                preexec_fn=lambda: signal.signal(signum, signal.SIG_DFL))
         deadline = time.time() + 300
         while proc.poll() is None and time.time() < deadline:
             try:
