@@ -91,7 +91,7 @@ class TrainState(NamedTuple):
     cost_opt: Any
     env: EnvCarry
     key: Array
-    cost_estimate: Array  # J_C of the last batch in which an episode ended
+    cost_estimate: Array  # J_C of the last batch in which an episode ended (with cost_confidence, its upper value)
     length_estimate: Array  # mean episode length of that batch
     iteration: Array
     obs_stats: obs_norm.ObsStats | None = None  # running observation statistics (unbounded boxes only)
