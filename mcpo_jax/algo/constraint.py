@@ -35,18 +35,17 @@ def constraint_value(stats: EpisodeStatsBatch, cost_estimate: Array, length_esti
     the paper's constraint), so that the step aims the estimate's upper bound, not its mean, at d."""
     m = episode_metrics(stats)
     bound = 1.0 - delta if cost_limit is None else cost_limit
+    # each ended episode's cost (unused ops are dropped by XLA when neither branch below reads them)
+    cost = (stats.unsafe & stats.done).astype(jnp.float32) if cost_limit is None else stats.cost
+    done = stats.done.astype(jnp.float32)
     if window is None:
         ended = m["num_episodes"] > 0
         j_c, length = (m["unsafe_prob"] if cost_limit is None else m["episode_cost"]), m["episode_length"]
         if confidence:  # a static choice: without it the program is the paper's
-            cost = (stats.unsafe & stats.done).astype(jnp.float32) if cost_limit is None else stats.cost
-            done = stats.done.astype(jnp.float32)
             n = jnp.maximum(m["num_episodes"], 1.0)
             var = jnp.maximum(jnp.sum(done * cost * cost) / n - (jnp.sum(done * cost) / n) ** 2, 0.0)
             j_c = j_c + confidence * jnp.sqrt(var / n)
     else:
-        cost = (stats.unsafe & stats.done).astype(jnp.float32) if cost_limit is None else stats.cost
-        done = stats.done.astype(jnp.float32)
         sums = jnp.stack([jnp.sum(done * cost), jnp.sum(done), jnp.sum(done * stats.length.astype(jnp.float32))])
         window = jnp.concatenate([window[1:], sums[None]])
         total = jnp.sum(window, axis=0)
