@@ -9,15 +9,22 @@ from typing import Any
 
 import pytest
 
-FAST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+# XLA's legacy CPU kernel emitters compile a training program in about 40% of the time of the MLIR fusion
+# emitters (6.7 s against 15.7 s for a small MCPO training here, at the same run time), but they do not give the
+# bits of one program to another that computes the same values in other fusions (a vmap of 4 seeds against one
+# seed; a wrapped env against the bare one: last-place differences). The tests of those bits run without it,
+# with the default emitters that users run (``bits_env``).
+LEGACY_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
+FAST_XLA_FLAGS = f"--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true {LEGACY_EMITTERS}"
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    """The fast suite compiles every program with XLA's backend (LLVM) optimisation off: about half the
-    compile time, which is most of the suite's time on a CPU. Its tests compare against references with
-    tolerances or against runs compiled the same way, so they do not depend on it. A run of the slow tests
-    (``-m slow``: paper-size training, where run time matters) keeps XLA's defaults. Set here, before any
-    test module imports JAX and so before its backends start."""
+    """The fast suite compiles every program with XLA's backend (LLVM) optimisation off and the legacy kernel
+    emitters (``FAST_XLA_FLAGS``): a third of the compile time, which is most of the suite's time on a CPU.
+    Its tests compare against references with tolerances or against runs compiled the same way (the bit tests
+    across layouts with the default emitters, ``bits_env``). A run of the slow tests (``-m slow``: paper-size
+    training, where run time matters) keeps XLA's defaults. Set here, before any test module imports JAX and
+    so before its backends start."""
     marks = config.getoption("markexpr", "") or ""
     if "slow" in marks and "not slow" not in marks:
         return
@@ -28,9 +35,9 @@ def pytest_configure(config: pytest.Config) -> None:
 # The test files that take longest (compilations and subprocesses; ``pytest --durations=0``), run first: with
 # ``--dist loadfile`` the two workers take files in this order, so the long ones do not start last and leave one
 # worker running alone at the end (longest first is the classic rule for balancing a fixed set of jobs).
-LONGEST_FIRST = ("tests/run/test_runner.py", "tests/run/test_streaming.py", "tests/run/test_bits.py",
-                 "tests/run/test_run_folders.py", "tests/algo/test_update.py", "tests/algo/test_value_fit.py",
-                 "tests/run/test_cli.py", "tests/envs/test_foraging.py", "tests/envs/test_navigation.py")
+LONGEST_FIRST = ("tests/run/test_run_folders.py", "tests/run/test_streaming.py", "tests/run/test_bits.py",
+                 "tests/run/test_runner.py", "tests/algo/test_update.py", "tests/algo/test_value_fit.py",
+                 "tests/envs/test_env_contract.py", "tests/envs/test_foraging.py", "tests/algo/test_learning_smoke.py")
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
@@ -77,6 +84,13 @@ def sub_env(jax_cache_dir: Path) -> dict[str, str]:
                XLA_FLAGS=(env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip(),
                MPLBACKEND="Agg")
     return env
+
+
+@pytest.fixture(scope="session")
+def bits_env(sub_env: dict[str, str]) -> dict[str, str]:
+    """``sub_env`` with XLA's default kernel emitters: for the subprocesses whose runs are compared to the bit
+    across programs (seeds alone and beside others, devices, processes), as users compile them."""
+    return dict(sub_env, XLA_FLAGS=" ".join(f for f in sub_env["XLA_FLAGS"].split() if f != LEGACY_EMITTERS))
 
 
 @pytest.fixture(scope="module")

@@ -47,9 +47,16 @@ def test_episode_stats_match_python_accumulation() -> None:
     tr = _rollout(wrapped, params, key)
     base = _rollout(env, params, key)
 
-    # The wrapper is transparent: same observations, rewards, costs and ends as the bare env.
+    # The wrapper is transparent: same observations, rewards, costs and ends as the bare env. (The floats to
+    # eight rounding errors of their scale: the fast suite's legacy kernel emitters round the same sums differently in
+    # the two programs' fusions; with XLA's default emitters they are the same bits, as test_bits.py checks
+    # for whole trainings.)
     for k in ("obs", "reward", "cost", "done", "terminated", "truncated", "unsafe", "goal", "final_obs"):
-        np.testing.assert_array_equal(tr[k], base[k], err_msg=k)
+        if np.issubdtype(tr[k].dtype, np.floating):
+            scale = max(1.0, float(np.max(np.abs(base[k]))))
+            np.testing.assert_allclose(tr[k], base[k], rtol=0, atol=8 * np.finfo(np.float32).eps * scale, err_msg=k)
+        else:
+            np.testing.assert_array_equal(tr[k], base[k], err_msg=k)
 
     ret = [0.0] * NUM_ENVS
     length = [0] * NUM_ENVS

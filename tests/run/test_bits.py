@@ -4,7 +4,7 @@ Seed 3 of CPO and of MCPO (LakeWorld, tiny sizes) trained alone is compared, eve
 metric to the bit, with seed 3 of
 
 * a 4-seed run on one device,
-* a 4-seed run on 2 host devices (seeds 0-1 on one, 2-3 on the other),
+* a 3-seed run (seeds 1-3) on 2 host devices (2 rows on each, the last a padding copy that is dropped),
 * the matching point of a 2-point sweep over the unsafe reward on 2 host devices,
 * a 4-seed run in 2 processes (``jax.distributed`` on 127.0.0.1, one device each),
 
@@ -15,7 +15,8 @@ another batch size (up to 5e-4 in MCPO's parameters after 3 iterations).
 
 The 2-device runs are one subprocess with 2 forced host devices (XLA reads the flag when it starts), the
 2-process run two more; all share the session's compilation cache. The fast suite checks MCPO (its value fit is
-where one program over a device mesh changed the bits); ``-m slow`` checks CPO as well.
+where one program over a device mesh changed the bits) on 1 and 2 devices; ``-m slow`` checks CPO as well, and
+both in 2 processes (``test_distributed.py`` compares whole 2-process runs' files under ``-m slow`` too).
 """
 
 from __future__ import annotations
@@ -73,6 +74,7 @@ for algo in spec["algos"]:
         r = run(config, spec["env"], spec["overrides"], progress=False, chunk=1, **kw)
         out[f"{algo}/{name}/resumed_from"] = r["timing"]["resumed_from"]
         out[f"{algo}/{name}/num_devices"] = r["num_devices"]
+        out[f"{algo}/{name}/rows"] = r["rows"]
         for i, leaf in enumerate(jax.tree_util.tree_leaves(r["params"])):
             out[f"{algo}/{name}/params/{i}"] = leaf
         for m, v in r["metrics"].items():
@@ -93,9 +95,9 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _algos(request: pytest.FixtureRequest) -> tuple[str, ...]:
+def _slow(request: pytest.FixtureRequest) -> bool:
     marks = request.config.getoption("markexpr", "") or ""
-    return ALGOS if "slow" in marks and "not slow" not in marks else ("mcpo",)
+    return "slow" in marks and "not slow" not in marks
 
 
 PARAMS = [pytest.param("cpo", marks=pytest.mark.slow), "mcpo"]
@@ -103,22 +105,23 @@ PARAMS = [pytest.param("cpo", marks=pytest.mark.slow), "mcpo"]
 
 @pytest.fixture(scope="module")
 def results(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory,
-            sub_env: dict[str, str]) -> dict[str, np.ndarray]:
+            bits_env: dict[str, str]) -> dict[str, np.ndarray]:
     tmp = tmp_path_factory.mktemp("bits")
-    env2 = dict(sub_env, JAX_PLATFORMS="cpu", XLA_FLAGS=devices_lib.host_device_flags(sub_env["XLA_FLAGS"], 2))
-    env1 = dict(sub_env, JAX_PLATFORMS="cpu", XLA_FLAGS=devices_lib.host_device_flags(sub_env["XLA_FLAGS"], 1))
+    env2 = dict(bits_env, JAX_PLATFORMS="cpu", XLA_FLAGS=devices_lib.host_device_flags(bits_env["XLA_FLAGS"], 2))
+    env1 = dict(bits_env, JAX_PLATFORMS="cpu", XLA_FLAGS=devices_lib.host_device_flags(bits_env["XLA_FLAGS"], 1))
     runs = {"alone": dict(seeds=1, seed0=3, devices=1),
             "four": dict(seeds=4, devices=1),
-            "four_2dev": dict(seeds=4, devices=2),
+            "three_2dev": dict(seeds=3, seed0=1, devices=2),
             "sweep_2dev": dict(seeds=4, devices=2, grid={"unsafe_reward": SWEEP}),
             "resumed_on_1": dict(seeds=4, devices=1, out=str(tmp / "from2"), partial_devices=2),
             "resumed_on_2": dict(seeds=4, devices=2, out=str(tmp / "from1"), partial_devices=1)}
     port = _free_port()
-    algos = _algos(request)
+    slow = _slow(request)
+    algos = ALGOS if slow else ("mcpo",)
     procs = [subprocess.Popen([sys.executable, "-c", CHILD, json.dumps(_spec(tmp, runs, "one.npz", algos))], env=env2,
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)]
     two = {"four_2proc": dict(seeds=4)}
-    for i in range(2):
+    for i in range(2 if slow else 0):
         spec = _spec(tmp, two, "two.npz", algos, coordinator=f"127.0.0.1:{port}", process_id=i)
         procs.append(subprocess.Popen([sys.executable, "-c", CHILD, json.dumps(spec)], env=env1,
                                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
@@ -129,9 +132,9 @@ def results(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFac
             if p.poll() is None:
                 p.kill()
                 p.wait()
-    assert [p.returncode for p in procs] == [0, 0, 0], "\n\n".join(log[-3000:] for log in logs)
+    assert [p.returncode for p in procs] == [0] * len(procs), "\n\n".join(log[-3000:] for log in logs)
     out = {}
-    for name in ("one.npz", "two.npz"):
+    for name in ("one.npz", "two.npz") if slow else ("one.npz",):
         with np.load(tmp / name) as z:
             out.update({k: z[k] for k in z.files})
     return out
@@ -149,14 +152,16 @@ def _same_bits(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> bool:
 
 
 @pytest.mark.parametrize("algo", PARAMS)
-def test_seed_3_alone_has_the_bits_of_seed_3_beside_other_seeds_devices_sweeps_and_processes(results, algo):
+def test_seed_3_alone_has_the_bits_of_seed_3_beside_other_seeds_devices_sweeps_and_processes(results, algo, request):
     alone = _row(results, algo, "alone", (0,))
     # 13 parameter leaves (policy: 2 layers and the log-std; value and cost value: 2 layers), every metric
     assert sum(k.startswith("params/") for k in alone) == 13
     assert sorted(k[len("metrics/"):] for k in alone if k.startswith("metrics/")) == sorted(METRICS)
     assert alone["metrics/return"].shape == (TINY["num_iterations"],)
-    assert int(results[f"{algo}/four_2dev/num_devices"]) == 2
-    for name, index in (("four", (3,)), ("four_2dev", (3,)), ("sweep_2dev", (1, 3)), ("four_2proc", (3,))):
+    assert int(results[f"{algo}/three_2dev/num_devices"]) == 2 and int(results[f"{algo}/three_2dev/rows"]) == 3
+    assert results[f"{algo}/three_2dev/metrics/return"].shape[0] == 3  # the padding row is dropped
+    beside = [("four", (3,)), ("three_2dev", (2,)), ("sweep_2dev", (1, 3))]
+    for name, index in beside + ([("four_2proc", (3,))] if _slow(request) else []):
         assert _same_bits(alone, _row(results, algo, name, index)), name
     # the comparison can fail: another seed, or the other point of the sweep (CPO sees the unsafe reward;
     # MCPO's parameters do not depend on it, its return does)

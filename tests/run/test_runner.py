@@ -111,13 +111,13 @@ def _no_compile(*args, **kwargs):
 
 
 @pytest.fixture(scope="module")
-def child_proc(tmp_path_factory, sub_env):
+def child_proc(tmp_path_factory, bits_env):
     """Start the 4-device CPO subprocess (XLA's backend optimisation off, as in every subprocess of the tests;
     every comparison below is between programs of that subprocess)."""
     folder = tmp_path_factory.mktemp("child")
     spec = dict(tiny=TINY, env=ENV, overrides=OVERRIDES, grid=GRID, seeds=SEEDS, eval=EVAL, chunk=CHUNK,
                 out=str(folder / "run"), path=str(folder / "result.npz"))
-    env = dict(sub_env, JAX_PLATFORMS="cpu", XLA_FLAGS=devices_lib.host_device_flags(sub_env["XLA_FLAGS"], 4))
+    env = dict(bits_env, JAX_PLATFORMS="cpu", XLA_FLAGS=devices_lib.host_device_flags(bits_env["XLA_FLAGS"], 4))
     log = open(folder / "log.txt", "w+")  # noqa: SIM115 - closed in the teardown
     proc = subprocess.Popen([sys.executable, "-c", CHILD, json.dumps(spec)], env=env, stdout=log,
                             stderr=subprocess.STDOUT)
@@ -157,7 +157,7 @@ def mcpo_out(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def mcpo(child_proc, persistent_cache, mcpo_out) -> dict:
+def mcpo(persistent_cache, mcpo_out) -> dict:
     """The MCPO grid on this process's one device, saved to ``mcpo_out``."""
     return run(MCPO, ENV, OVERRIDES, grid=GRID, out=mcpo_out, **RUN_KW)
 
@@ -486,10 +486,10 @@ def test_device_helpers_validate_and_lay_out_rows():
 
 
 # ----------------------------------------------------------------------------------------------
-# Against the 4-device subprocess (last: this process's runs above overlap with it)
+# The unsafe reward; the 4-device subprocess (-m slow)
 
 
-def test_mcpo_is_flat_in_the_unsafe_reward_to_the_bit_and_cpo_is_not(mcpo, child):
+def test_mcpo_is_flat_in_the_unsafe_reward_to_the_bit(mcpo):
     m = mcpo["metrics"]
     assert m["return"].shape == (3, 2, SEEDS, TINY["num_iterations"])
     assert np.sum(m["unsafe_prob"]) > 0  # the unsafe reward was actually paid
@@ -503,19 +503,26 @@ def test_mcpo_is_flat_in_the_unsafe_reward_to_the_bit_and_cpo_is_not(mcpo, child
                              jax.tree_util.tree_map(lambda x: x[0], mcpo["params"]))
         for f in EVAL_FIELDS:
             assert np.array_equal(mcpo["task"][f][i], mcpo["task"][f][0]), f
+    # The summary that the figure and sweep.json report says the same.
+    assert sweep_report.invariance(mcpo) == {"params_identical": True, "identical": True, "differing": []}
+    assert sweep_report.invariance(mcpo, "seed") is None
+
+
+# The 4-device CPO subprocess (below) is -m slow: test_bits.py has, in the fast suite, a sweep's point and a
+# padded layout on 2 devices to the bits of a run alone, and a checkpoint resumed on another device count.
+@pytest.mark.slow
+def test_cpo_follows_the_unsafe_reward(child):
     # CPO (same grid, in the subprocess): its steps are reward-driven too, and they follow the unsafe reward.
     cpo = _child_run(child, "sharded")
     assert np.all(cpo["metrics"]["optim_case"] >= 2)
     for i in (1, 2):
         assert any(not np.array_equal(leaf[i], leaf[0]) for leaf in cpo["params"]), i
         assert not np.array_equal(cpo["task"]["return"][i], cpo["task"]["return"][0]), i
-    # The summary that the figure and sweep.json report says the same.
-    assert sweep_report.invariance(mcpo) == {"params_identical": True, "identical": True, "differing": []}
     inv = sweep_report.invariance(cpo)
     assert not inv["params_identical"] and not inv["identical"] and "task/return" in inv["differing"]
-    assert sweep_report.invariance(mcpo, "seed") is None
 
 
+@pytest.mark.slow
 def test_sharded_equals_separate_runs(child):
     """(Its evaluation on another device count: the next test, where the finished run is evaluated again on 2.)"""
     assert int(child["sharded/num_devices"]) == 4 and int(child["padded"]) == 8
@@ -537,6 +544,7 @@ def test_sharded_equals_separate_runs(child):
     assert not np.allclose(ret[0], ret[2])
 
 
+@pytest.mark.slow
 def test_a_finished_run_started_again_on_another_device_count_trains_nothing(child):
     """Started again on 2 of the 4 devices, a finished run trains nothing (``env_steps`` 0) and returns the same
     result, its evaluation made again on 2 devices included: the device count is not part of a run's

@@ -158,6 +158,7 @@ def test_ctrl_c_after_the_second_chunk_is_one_line_and_the_rerun_resumes_to_the_
     assert again.stdout.splitlines()[1].startswith("final return ")
 
 
+@pytest.mark.slow  # the fast suite stops at a chunk's end by Ctrl-C (above) and installs SIGTERM's handler (below)
 def test_sigterm_stops_at_the_end_of_the_chunk_with_its_checkpoint_and_exit_code_143(
         reference: Path, sub_env: dict[str, str], tmp_path: Path) -> None:
     """What a scheduler's preemption gets: the chunk under way finishes and is saved, then one line and 143 (the
@@ -261,6 +262,7 @@ def _seed_means(out: Path) -> dict[str, dict[int, float]]:
     return means
 
 
+@pytest.mark.slow  # the extras end to end; the fast suite checks the scalars they are given (the last test here)
 def test_tensorboard_and_wandb_logs_hold_the_seed_means(sub_env: dict[str, str], tmp_path: Path) -> None:
     pytest.importorskip("tensorboardX", reason="the tensorboard extra: pip install 'mcpo-jax[tensorboard]'")
     pytest.importorskip("wandb", reason="the wandb extra: pip install 'mcpo-jax[wandb]'")
