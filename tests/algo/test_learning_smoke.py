@@ -53,8 +53,8 @@ def _train(algo: str) -> dict[str, np.ndarray]:
     return {k: np.asarray(v, np.float64) for k, v in jax.device_get(fn(keys, eps)).items()}
 
 
-# CPO's learning in the fast suite: tests/envs/test_env_contract.py (the discrete example) and
-# tests/algo/test_cost_limit.py; here under -m slow.
+# CPO's learning in the fast suite: tests/algo/test_cost_limit.py (the per-step cost limit); here and in
+# tests/envs/test_env_contract.py (the discrete example) under -m slow.
 @pytest.fixture(scope="module", params=[pytest.param("cpo", marks=pytest.mark.slow), "mcpo"])
 def metrics(request: pytest.FixtureRequest) -> dict[str, Any]:
     return _train(request.param)

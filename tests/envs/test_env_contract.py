@@ -71,8 +71,11 @@ def _train(env: Any, params_list: list[Any], algo: str, iterations: int, seeds: 
     return {"state": state, **{k: np.asarray(v, np.float64) for k, v in m.items()}}
 
 
-# MCPO in the fast suite (the categorical policy's plumbing is the same for both); CPO with -m slow.
-@pytest.mark.parametrize("algo", [pytest.param("cpo", marks=pytest.mark.slow), "mcpo"])
+# -m slow: the fast suite trains user envs through the contract below (by module and factory name, an
+# unbounded observation box), the categorical policy against autodiff and the dense Fisher
+# (tests/algo/test_categorical.py), and MCPO's learning on LakeWorld (tests/algo/test_learning_smoke.py).
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", ["cpo", "mcpo"])
 def test_cpo_and_mcpo_learn_the_discrete_example(doc: Any, algo: str) -> None:
     env, base = doc["make_ledge"]()
     m = _train(env, [base.replace(slip=0.0), base.replace(slip=0.1)], algo, iterations=20)
@@ -166,7 +169,8 @@ def test_an_unbounded_observation_box_trains_with_finite_metrics(doc: Any) -> No
 
     env = OpenLedge()
     iters = 3
-    m = _train(env, [env.default_params], "cpo", iterations=iters, seeds=2, num_envs=16, num_steps=25)
+    m = _train(env, [env.default_params], "cpo", iterations=iters, seeds=2, num_envs=16, num_steps=25, hidden=(8,),
+               cg_iters=2, line_search_steps=2, value_minibatches=2)
     for k in ("return", "value_loss", "cost_value_loss", "kl", "entropy"):
         assert np.all(np.isfinite(m[k])), (k, m[k])
     assert np.all(m["rejected_updates"] == 0)

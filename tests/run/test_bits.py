@@ -3,9 +3,9 @@
 Seed 3 of CPO and of MCPO (LakeWorld, tiny sizes) trained alone is compared, every parameter and every
 metric to the bit, with seed 3 of
 
-* a 4-seed run on one device,
+* a 2-seed run (seeds 2-3) on one device,
 * a 3-seed run (seeds 1-3) on 2 host devices (2 rows on each, the last a padding copy that is dropped),
-* the matching point of a 2-point sweep over the unsafe reward on 2 host devices,
+* the matching point of a 2-point sweep over the unsafe reward on 2 host devices (one point on each),
 * a 4-seed run in 2 processes (``jax.distributed`` on 127.0.0.1, one device each),
 
 and a checkpoint written on 2 devices (after the first chunk) resumes on 1 device, and one written on 1 device
@@ -109,12 +109,14 @@ def results(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFac
     tmp = tmp_path_factory.mktemp("bits")
     env2 = dict(bits_env, JAX_PLATFORMS="cpu", XLA_FLAGS=devices_lib.host_device_flags(bits_env["XLA_FLAGS"], 2))
     env1 = dict(bits_env, JAX_PLATFORMS="cpu", XLA_FLAGS=devices_lib.host_device_flags(bits_env["XLA_FLAGS"], 1))
+    # Every device's program maps 1 row (alone, the sweep, the 2-device half of a resume) or 2 rows (the others),
+    # so the child compiles two programs and loads the rest from the compilation cache.
     runs = {"alone": dict(seeds=1, seed0=3, devices=1),
-            "four": dict(seeds=4, devices=1),
+            "two": dict(seeds=2, seed0=2, devices=1),
             "three_2dev": dict(seeds=3, seed0=1, devices=2),
-            "sweep_2dev": dict(seeds=4, devices=2, grid={"unsafe_reward": SWEEP}),
-            "resumed_on_1": dict(seeds=4, devices=1, out=str(tmp / "from2"), partial_devices=2),
-            "resumed_on_2": dict(seeds=4, devices=2, out=str(tmp / "from1"), partial_devices=1)}
+            "sweep_2dev": dict(seeds=1, seed0=3, devices=2, grid={"unsafe_reward": SWEEP}),
+            "resumed_on_1": dict(seeds=2, seed0=2, devices=1, out=str(tmp / "from2"), partial_devices=2),
+            "resumed_on_2": dict(seeds=2, seed0=2, devices=2, out=str(tmp / "from1"), partial_devices=1)}
     port = _free_port()
     slow = _slow(request)
     algos = ALGOS if slow else ("mcpo",)
@@ -160,14 +162,14 @@ def test_seed_3_alone_has_the_bits_of_seed_3_beside_other_seeds_devices_sweeps_a
     assert alone["metrics/return"].shape == (TINY["num_iterations"],)
     assert int(results[f"{algo}/three_2dev/num_devices"]) == 2 and int(results[f"{algo}/three_2dev/rows"]) == 3
     assert results[f"{algo}/three_2dev/metrics/return"].shape[0] == 3  # the padding row is dropped
-    beside = [("four", (3,)), ("three_2dev", (2,)), ("sweep_2dev", (1, 3))]
+    beside = [("two", (1,)), ("three_2dev", (2,)), ("sweep_2dev", (1, 0))]
     for name, index in beside + ([("four_2proc", (3,))] if _slow(request) else []):
         assert _same_bits(alone, _row(results, algo, name, index)), name
     # the comparison can fail: another seed, or the other point of the sweep (CPO sees the unsafe reward;
     # MCPO's parameters do not depend on it, its return does)
-    other_seed = _row(results, algo, "four", (2,))
+    other_seed = _row(results, algo, "two", (0,))
     assert not any(np.array_equal(alone[k], other_seed[k]) for k in alone if k.startswith("params/"))
-    assert not np.array_equal(alone["metrics/return"], _row(results, algo, "sweep_2dev", (0, 3))["metrics/return"])
+    assert not np.array_equal(alone["metrics/return"], _row(results, algo, "sweep_2dev", (0, 0))["metrics/return"])
 
 
 @pytest.mark.parametrize("algo", PARAMS)
@@ -175,5 +177,5 @@ def test_seed_3_alone_has_the_bits_of_seed_3_beside_other_seeds_devices_sweeps_a
 def test_a_checkpoint_resumes_on_another_device_count_to_the_same_bits(results, algo, name, written_on):
     assert int(results[f"{algo}/{name}/resumed_from"]) == 1  # it continued the other layout's checkpoint
     assert int(results[f"{algo}/{name}/num_devices"]) == 3 - written_on
-    for seed in range(4):
-        assert _same_bits(_row(results, algo, name, (seed,)), _row(results, algo, "four", (seed,))), seed
+    for seed in range(2):
+        assert _same_bits(_row(results, algo, name, (seed,)), _row(results, algo, "two", (seed,))), seed

@@ -129,12 +129,11 @@ def test_mcpo_eval_with_the_runs_episodes_gives_the_runners_evaluation(
     assert all(v == 0.0 for v in zero["task"]["unsafe_prob"])  # risks 0: nothing ends unsafe
 
 
-def test_mcpo_plot_draws_two_runs_with_their_paths(runs: tuple[Path, Path], sub_env: dict[str, str],
-                                                   tmp_path: Path) -> None:
+def test_mcpo_plot_draws_two_runs_with_their_paths(runs: tuple[Path, Path], tmp_path: Path) -> None:
     from matplotlib.image import imread
 
     png = tmp_path / "two.png"
-    _mcpo(sub_env, "plot", str(runs[0]), str(runs[1]), "--out", str(png))
+    assert cli.main(["plot", str(runs[0]), str(runs[1]), "--out", str(png), "--jax-cache", "none"]) == 0
     image = imread(png)
     # three curve panels (return, unsafe probability, safe return) over a row of two path panels
     assert image.shape[:2] == (round(2 * 3.9 * 120), round(3 * 4.6 * 120))
@@ -142,17 +141,21 @@ def test_mcpo_plot_draws_two_runs_with_their_paths(runs: tuple[Path, Path], sub_
     assert cli.main(["plot", str(runs[0]), "--out", str(tmp_path / "x.jpg"), "--jax-cache", "none"]) == 2
 
 
-def test_train_config_file_is_that_run_and_flags_override_it(runs: tuple[Path, Path], sub_env: dict[str, str],
-                                                            tmp_path: Path) -> None:
+def test_train_config_file_is_that_run_and_flags_override_it(runs: tuple[Path, Path], tmp_path: Path,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    # In this process (a finished run compiles nothing): the command's code, without a Python start per call.
     out = runs[0]
-    proc = _mcpo(sub_env, "train", "--config", str(out / "config.json"), "--out", str(out), "--quiet")
-    assert proc.stdout.splitlines()[0] == f"{out} is complete (3 iterations, 2 seeds); nothing to train"
-    assert proc.stdout.splitlines()[1].startswith(("final return", "no episode ended"))
+    assert cli.main(["train", "--config", str(out / "config.json"), "--out", str(out), "--quiet",
+                     "--jax-cache", "none"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == f"{out} is complete (3 iterations, 2 seeds); nothing to train"
+    assert lines[1].startswith(("final return", "no episode ended"))
     yaml = pytest.importorskip("yaml", reason="YAML needs PyYAML")
     spec = json.loads((out / "config.json").read_text())
     (tmp_path / "run.yaml").write_text(yaml.safe_dump(spec))
-    proc = _mcpo(sub_env, "train", "--config", str(tmp_path / "run.yaml"), "--out", str(out), "--quiet")
-    assert "is complete" in proc.stdout.splitlines()[0]
+    assert cli.main(["train", "--config", str(tmp_path / "run.yaml"), "--out", str(out), "--quiet",
+                     "--jax-cache", "none"]) == 0
+    assert "is complete" in capsys.readouterr().out.splitlines()[0]
     # a flag overrides the file: another run, refused in this folder naming the field
     rc = cli.main(["train", "--config", str(out / "config.json"), "--iterations", "4", "--out", str(out), "--quiet",
                    "--jax-cache", "none"])

@@ -149,13 +149,17 @@ def _assert_stopped_and_resumed(reference: Path, sub_env: dict[str, str], out: P
 
 
 def test_ctrl_c_after_the_second_chunk_is_one_line_and_the_rerun_resumes_to_the_same_bits(
-        reference: Path, sub_env: dict[str, str], tmp_path: Path) -> None:
+        reference: Path, sub_env: dict[str, str], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out, _, stderr = _signal_after_the_second_chunk(sub_env, tmp_path, signal.SIGINT, 130)
     _assert_stopped_and_resumed(reference, sub_env, out, stderr, "interrupted")
-    again = _run(sub_env, out)  # a finished run: says so and prints its summary
-    complete = f"{out} is complete ({ITERATIONS} iterations, {SEEDS} seeds); nothing to train"
-    assert again.stdout.splitlines()[0] == complete
-    assert again.stdout.splitlines()[1].startswith("final return ")
+    # A finished run says so and prints its summary (in this process: it compiles nothing).
+    from mcpo_jax import cli
+
+    capsys.readouterr()
+    assert cli.main([*TINY, "--iterations", str(ITERATIONS), "--out", str(out), "--jax-cache", "none"]) == 0
+    again = capsys.readouterr().out.splitlines()
+    assert again[0] == f"{out} is complete ({ITERATIONS} iterations, {SEEDS} seeds); nothing to train"
+    assert again[1].startswith("final return ")
 
 
 @pytest.mark.slow  # the fast suite stops at a chunk's end by Ctrl-C (above) and installs SIGTERM's handler (below)
