@@ -116,3 +116,20 @@ def persistent_cache(jax_cache_dir: Path) -> Iterator[Path]:
         for name, value in before.items():
             jax.config.update(name, value)
         compilation_cache.reset_cache()
+
+
+@pytest.fixture(autouse=True)
+def _jax_cache_setting_left_alone() -> Iterator[None]:
+    """A test must leave JAX's compilation cache setting as it found it (a command run in the test's process
+    without ``--jax-cache none`` turns the user's cache on for every later test of that worker)."""
+    import sys
+
+    jax = sys.modules.get("jax")
+    before = jax.config.jax_compilation_cache_dir if jax is not None else None
+    yield
+    jax = sys.modules.get("jax")
+    after = jax.config.jax_compilation_cache_dir if jax is not None else None
+    if after != before:
+        jax.config.update("jax_compilation_cache_dir", before)
+        pytest.fail(f"the test left jax_compilation_cache_dir set to {after!r} (give in-process commands "
+                    "--jax-cache none)")

@@ -120,7 +120,7 @@ def test_summary_only_rebuilds_the_locomotion_report(tmp_path: Path) -> None:
     d = tmp_path / EXP.path
     d.mkdir(parents=True)
     (d / "result.json").write_text(json.dumps(_result(progress, {k: [0.1] * 3 for k in progress})))
-    assert cli.main(["reproduce", "--summary-only", "--out", str(tmp_path)]) == 0
+    assert cli.main(["reproduce", "--summary-only", "--out", str(tmp_path), "--jax-cache", "none"]) == 0
     assert "## hopper" in (tmp_path / "locomotion" / "summary.md").read_text()
 
 

@@ -248,7 +248,7 @@ def test_the_command_selects_the_quick_and_paper_settings(tmp_path: Path, monkey
 
 
 def test_summary_of_an_empty_folder_lists_everything_as_not_run(tmp_path: Path) -> None:
-    assert cli.main(["reproduce", "--summary-only", "--out", str(tmp_path)]) == 0
+    assert cli.main(["reproduce", "--summary-only", "--out", str(tmp_path), "--jax-cache", "none"]) == 0
     text = (tmp_path / "summary.md").read_text()
     for name in paper.ORDER:
         assert f"| {name} | not run |" in text
