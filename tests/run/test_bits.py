@@ -15,8 +15,8 @@ another batch size (up to 5e-4 in MCPO's parameters after 3 iterations).
 
 The 2-device runs are one subprocess with 2 forced host devices (XLA reads the flag when it starts), the
 2-process run two more; all share the session's compilation cache. The fast suite checks MCPO (its value fit is
-where one program over a device mesh changed the bits) on 1 and 2 devices; ``-m slow`` checks CPO as well, and
-both in 2 processes (``test_distributed.py`` compares whole 2-process runs' files under ``-m slow`` too).
+where one program over a device mesh changed the bits) on 1 and 2 devices; ``-m slow`` checks CPO on them and in
+2 processes (``test_distributed.py`` compares whole 2-process runs' files with one process's under ``-m slow``).
 """
 
 from __future__ import annotations
