@@ -206,6 +206,35 @@ def conjugate_gradient(
     return x.astype(dtype)
 
 
+def _dual_step(hinv_g: Array, hinv_b: Array, q_pos: Array, r: Array, c: Array, s_safe: Array, two_kappa: Array,
+               a_coef: Array, b_coef: Array, lam_trpo: Array, eps: Array) -> tuple[Array, Array, Array]:
+    """The dual solution of Eqs. 10-11 (cases 1 and 2 of :func:`cpo_direction`): ``(x, lam, nu)``, the better of
+    the two branches (the plane active, ``lam c + r > 0``; or not) on their admissible ranges of lambda."""
+    c_nz = c != 0
+    t_raw = -r / jnp.where(c_nz, c, 1.0)
+    t = jnp.where(c_nz, jnp.clip(t_raw, 0.0, _BIG), jnp.where(r > 0, 0.0, _BIG))
+    neg = c < 0
+    lo_a, hi_a = jnp.where(neg, 0.0, t), jnp.where(neg, t, _BIG)
+    lo_b, hi_b = jnp.where(neg, t, 0.0), jnp.where(neg, _BIG, t)
+    a_valid = (c > 0) | (r > 0)  # {lam >= 0 : lam c + r > 0} non-empty
+    b_valid = neg | (r <= 0)  # {lam >= 0 : lam c + r <= 0} non-empty
+
+    lam_a = jnp.clip(jnp.sqrt(a_coef / jnp.maximum(b_coef, eps)), lo_a, hi_a)
+    lam_b = jnp.clip(lam_trpo, lo_b, hi_b)
+    f_a = -0.5 * (a_coef / jnp.maximum(lam_a, eps) + b_coef * lam_a) + r * c / s_safe
+    f_b = -0.5 * (q_pos / jnp.maximum(lam_b, eps) + two_kappa * lam_b)
+    f_a = jnp.where(a_valid, f_a, -jnp.inf)
+    f_b = jnp.where(b_valid, f_b, -jnp.inf)
+    pick_a = f_a >= f_b
+
+    lam_dual = jnp.where(pick_a, lam_a, lam_b)
+    nu_dual = jnp.where(pick_a, jnp.maximum(lam_a * c + r, 0.0) / s_safe, 0.0)
+    x_a = (hinv_g - (r / s_safe) * hinv_b) / jnp.maximum(lam_a, eps) - (c / s_safe) * hinv_b
+    x_b = hinv_g / jnp.maximum(lam_b, eps)
+    x_dual = jnp.where(pick_a, x_a, x_b)
+    return x_dual, lam_dual, nu_dual
+
+
 def cpo_direction(
     hinv_g: Array,
     hinv_b: Array,
@@ -257,28 +286,8 @@ def cpo_direction(
     x_trpo = jnp.sqrt(two_kappa / jnp.maximum(q_pos, eps)) * hinv_g
 
     # --- dual (cases 1, 2) ----------------------------------------------------------------------------------
-    c_nz = c != 0
-    t_raw = -r / jnp.where(c_nz, c, 1.0)
-    t = jnp.where(c_nz, jnp.clip(t_raw, 0.0, _BIG), jnp.where(r > 0, 0.0, _BIG))
-    neg = c < 0
-    lo_a, hi_a = jnp.where(neg, 0.0, t), jnp.where(neg, t, _BIG)
-    lo_b, hi_b = jnp.where(neg, t, 0.0), jnp.where(neg, _BIG, t)
-    a_valid = (c > 0) | (r > 0)  # {lam >= 0 : lam c + r > 0} non-empty
-    b_valid = neg | (r <= 0)  # {lam >= 0 : lam c + r <= 0} non-empty
-
-    lam_a = jnp.clip(jnp.sqrt(a_coef / jnp.maximum(b_coef, eps)), lo_a, hi_a)
-    lam_b = jnp.clip(lam_trpo, lo_b, hi_b)
-    f_a = -0.5 * (a_coef / jnp.maximum(lam_a, eps) + b_coef * lam_a) + r * c / s_safe
-    f_b = -0.5 * (q_pos / jnp.maximum(lam_b, eps) + two_kappa * lam_b)
-    f_a = jnp.where(a_valid, f_a, -jnp.inf)
-    f_b = jnp.where(b_valid, f_b, -jnp.inf)
-    pick_a = f_a >= f_b
-
-    lam_dual = jnp.where(pick_a, lam_a, lam_b)
-    nu_dual = jnp.where(pick_a, jnp.maximum(lam_a * c + r, 0.0) / s_safe, 0.0)
-    x_a = (hinv_g - (r / s_safe) * hinv_b) / jnp.maximum(lam_a, eps) - (c / s_safe) * hinv_b
-    x_b = hinv_g / jnp.maximum(lam_b, eps)
-    x_dual = jnp.where(pick_a, x_a, x_b)
+    x_dual, lam_dual, nu_dual = _dual_step(hinv_g, hinv_b, q_pos, r, c, s_safe, two_kappa, a_coef, b_coef, lam_trpo,
+                                           eps)
 
     # --- infeasible (case 0, Eq. 12) ------------------------------------------------------------------------
     nu_rec = jnp.where(b_zero, 0.0, jnp.sqrt(two_kappa / s_safe))
