@@ -351,22 +351,25 @@ def _ref_fit_values(static, hp, state, est, key):
 
 
 def _ref_update(static, hp, env_params, state):
+    """``(new_state, metrics)``, and the reference estimates and value fit that the component comparisons
+    reuse (the same inputs: one batch, one fit key)."""
     key, k_roll, k_fit = jax.random.split(state.key, 3)
     carry, batch, stats = update.collect(static, state.params["policy"], state.env, env_params, k_roll)
     est = _ref_estimate(static, hp, state, batch, stats)
     policy_params, pinfo = _ref_policy_step(static, hp, state.params["policy"], est)
-    vparams, norm, vopt, cparams, copt, vinfo = _ref_fit_values(static, hp, state, est, k_fit)
+    fit = _ref_fit_values(static, hp, state, est, k_fit)
+    vparams, norm, vopt, cparams, copt, vinfo = fit
     metrics = dict(episode_metrics(stats), cost_estimate=est.cost_estimate, **pinfo, **vinfo)
     new_state = update.TrainState({"policy": policy_params, "value": vparams, "cost_value": cparams}, norm, vopt,
                                   copt, carry, key, est.cost_estimate, est.length_estimate, state.iteration + 1)
-    return new_state, {k: metrics[k] for k in update.METRICS}
+    return (new_state, {k: metrics[k] for k in update.METRICS}), (batch, stats, est, fit)
 
 
-def _components(static, hp, env_params, state):
-    """Each step of the library's update next to its reference form, on the same inputs."""
+def _components(static, hp, state, batch, stats, ref_est, ref_fit):
+    """Each step of the library's update next to its reference form, on the same inputs: the reference
+    update's batch (``collect``'s, the library's own rollout), estimates and value fit."""
     p = state.params
-    _, k_roll, k_fit = jax.random.split(state.key, 3)
-    _, batch, stats = update.collect(static, p["policy"], state.env, env_params, k_roll)
+    k_fit = jax.random.split(state.key, 3)[2]
     x = static.obs_norm(batch.obs)
     # A value normaliser away from (0, 1), so that the de-normalisation is exercised too.
     k = static.reward.outputs
@@ -378,8 +381,7 @@ def _components(static, hp, env_params, state):
                                   _ref_value(static, p["value"], odd_norm, x, hp.gamma)),
         "cost_value": (update.cost_value_of(static, p["cost_value"], x), _ref_cost_value(static, p["cost_value"], x)),
     }
-    est, ref_est = update.estimate(static, hp, state, batch, stats), _ref_estimate(static, hp, state, batch, stats)
-    out["estimate"] = (est, ref_est)
+    out["estimate"] = (update.estimate(static, hp, state, batch, stats), ref_est)
     out["constraint_value"] = (constraint.constraint_value(stats, state.cost_estimate, state.length_estimate,
                                                        hp.delta)[:3],
                                (ref_est.c, ref_est.cost_estimate, ref_est.length_estimate))
@@ -412,8 +414,7 @@ def _components(static, hp, env_params, state):
                                                            finite, surr, ref_est.c)
     out["line_search"] = ((trust_region.flatten(new_pp)[0], ls["accepted"], ls["kl"], ls["step_frac"]),
                           (ref_theta, accepted.astype(jnp.float32), kl, frac))
-    out["fit_values"] = (update.fit_values(static, hp, state, ref_est, k_fit),
-                         _ref_fit_values(static, hp, state, ref_est, k_fit))
+    out["fit_values"] = (update.fit_values(static, hp, state, ref_est, k_fit), ref_fit)
     return out
 
 
@@ -425,7 +426,11 @@ def compared(setup) -> dict[str, Any]:
     state1, _ = setup["step"](hp, ep, update.init(static, setup["keys"][0], hp, ep))
     fast = setup["step"](hp, ep, state1)
     fast = (fast[0], {k: v[0] for k, v in fast[1].items()})
-    ref, parts = aot(lambda s: (_ref_update(static, hp, ep, s), _components(static, hp, ep, s)), state1)(state1)
+    def both(s):
+        ref, inputs = _ref_update(static, hp, ep, s)
+        return ref, _components(static, hp, s, *inputs)
+
+    ref, parts = aot(both, state1)(state1)
     return {"state1": state1, "fast": jax.device_get(fast), "ref": jax.device_get(ref), "parts": jax.device_get(parts)}
 
 
