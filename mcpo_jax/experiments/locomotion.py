@@ -170,9 +170,18 @@ def report_markdown(out: str | Path) -> str:
         lines += ["", f"![{task}]({task}/{task}.png)", "",
                   f"Curves: `{task}/{task}.csv`; per-seed final values: `{task}/final.csv`. Time: "
                   f"{t['wall_s'] / 60:.1f} min ({t['compile_s']:.0f} s compiling), "
-                  f"{t['env_steps'] / max(t['run_s'], 1e-9):,.0f} env steps/s while training.", "",
+                  f"{t['env_steps'] / max(t['run_s'], 1e-9):,.0f} env steps/s while training{_resumed(t)}.", "",
                   f"Provenance: {result_provenance(result)}", ""]
     return "\n".join(lines)
+
+
+def _resumed(timing: dict[str, Any]) -> str:
+    """What the time leaves out when the last invocation resumed runs: the work done before it."""
+    resumed = {run: r.get("resumed_from", 0) for run, r in timing.get("runs", {}).items() if r.get("resumed_from")}
+    if not resumed:
+        return ""
+    parts = ", ".join(f"{run} from iteration {it}" for run, it in resumed.items())
+    return f", in the last invocation, which resumed {parts} (the work before it is not counted)"
 
 
 def write_report(out: str | Path) -> Path:

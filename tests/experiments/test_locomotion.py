@@ -113,6 +113,15 @@ def test_report_tables_every_task(tmp_path: Path) -> None:
     assert "256 envs x 100 steps x 391 iterations = 10M env steps per seed; 3 seeds" in text
     assert "Not run yet: `mcpo reproduce --only locomotion/walker2d`." in text
     assert [c.status for c in locomotion.check_claims(None, "ant")] == [NOT_RUN] * 4
+    assert "Time: 60.0 min (100 s compiling), 35,294 env steps/s while training.\n" in text
+    # a resumed invocation says which runs it resumed and that the work before it is not in its time
+    resumed = _result(progress, fall)
+    resumed["timing"]["runs"] = {"mcpo": {"resumed_from": 391}, "cpo": {"resumed_from": 270},
+                                 "cpo-healthy": {"resumed_from": 0}}
+    (d / "result.json").write_text(json.dumps(resumed))
+    text = locomotion.write_report(tmp_path).read_text()
+    assert ("35,294 env steps/s while training, in the last invocation, which resumed mcpo from iteration 391, "
+            "cpo from iteration 270 (the work before it is not counted).\n") in text
 
 
 def test_summary_only_rebuilds_the_locomotion_report(tmp_path: Path) -> None:
