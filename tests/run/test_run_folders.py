@@ -122,7 +122,9 @@ def test_mcpo_eval_with_the_runs_episodes_gives_the_runners_evaluation(
     for part in ("task", "eval"):
         for f in EVAL_FIELDS:
             np.testing.assert_allclose(after[part][f], before[part][f], rtol=1e-5, atol=1e-6, err_msg=f"{part} {f}")
-    _mcpo(sub_env, "eval", str(out), "--episodes", "8", "--zero-risk")
+    from mcpo_jax import cli  # in this process: its program is not in the session's cache either way
+
+    assert cli.main(["eval", str(out), "--episodes", "8", "--zero-risk", "--jax-cache", "none"]) == 0
     zero = json.loads((out / "eval.json").read_text())
     assert set(zero) == {"episodes", "task"} and zero["episodes"] == 8
     assert np.shape(zero["task"]["return"]) == (2,) and zero["task"]["return"] != after["task"]["return"]
