@@ -79,16 +79,13 @@ def jax_cache_dir(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempP
 @pytest.fixture(scope="session")
 def sub_env(jax_cache_dir: Path) -> dict[str, str]:
     """Environment of the ``mcpo`` subprocesses of the tests: the session's persistent compilation cache, so
-    that a program one test compiled is a cache hit in another, and XLA's backend optimisation off (compiles
-    about twice as fast; every comparison is between runs with the same flags)."""
+    that a program one test compiled is a cache hit in another, and the test process's XLA flags."""
+    # XLA_FLAGS as this process has them (pytest_configure's; none under -m slow): the subprocesses compile
+    # the test process's programs, so a program compiled in one is a cache hit in the other (JAX's cache
+    # key hashes the flag list) and a run in this process has the bits of the same run in a subprocess.
     env = dict(os.environ)
-    flags = env.get("XLA_FLAGS", "")
-    if "--xla_backend_optimization_level" not in flags:  # set by pytest_configure, except under -m slow
-        flags = f"{flags} --xla_backend_optimization_level=0".strip()
-    # The flags as this process has them (JAX's cache key hashes the XLA_FLAGS list, a repeated flag
-    # included): a program compiled in a subprocess is then a cache hit in this process, and back.
     env.update(JAX_COMPILATION_CACHE_DIR=str(jax_cache_dir), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0", XLA_FLAGS=flags, MPLBACKEND="Agg")
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0", MPLBACKEND="Agg")
     return env
 
 

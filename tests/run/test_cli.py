@@ -48,10 +48,11 @@ def _run(env: dict[str, str], out: Path, *extra: str) -> subprocess.CompletedPro
 
 
 @pytest.fixture(scope="module")
-def reference(sub_env: dict[str, str], tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """An uninterrupted run (it also fills the compilation cache for the others)."""
+def reference(persistent_cache: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An uninterrupted run, by the command in this process with the session's compilation cache (it fills
+    the cache for the subprocesses below: the same flags, so the same programs)."""
     out = tmp_path_factory.mktemp("reference")
-    _run(sub_env, out)
+    assert cli.main([*TINY, "--quiet", "--out", str(out)]) == 0
     return out
 
 
@@ -115,7 +116,7 @@ def test_force_then_sigkill_then_rerun_is_bit_identical_to_an_uninterrupted_run(
             ckpt_done = checkpoint.read_meta(out / "checkpoint.npz")["done"]
             break
     assert ckpt_done is not None, "could not kill the run between its first checkpoint and its end"
-    assert 2 <= ckpt_done < ITERATIONS
+    assert 1 <= ckpt_done < ITERATIONS  # at least the first chunk (of one iteration) was saved
 
     resumed = _run(sub_env, out, "--force")
     assert _first_progress(resumed.stderr) == ckpt_done  # it continued, it did not start over

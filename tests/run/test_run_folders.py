@@ -43,12 +43,13 @@ def _mcpo(env: dict[str, str], *args: str) -> subprocess.CompletedProcess:
 
 
 @pytest.fixture(scope="module")
-def runs(sub_env: dict[str, str], tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    """Two tiny evaluated MCPO runs on LakeWorld with other seeds (the seeds' keys are arguments of the
-    programs, so the second run loads the first's from the compilation cache)."""
+def runs(persistent_cache: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """Two tiny evaluated MCPO runs on LakeWorld with other seeds, by the command in this process with the
+    session's compilation cache (the seeds' keys are arguments of the programs: the second run loads the
+    first's programs, and the subprocesses below load them too)."""
     base = tmp_path_factory.mktemp("runs")
-    _mcpo(sub_env, *TINY, "--out", str(base / "mcpo"))
-    _mcpo(sub_env, *TINY, "--seed0", "3", "--out", str(base / "seeds3"))
+    for extra, name in (((), "mcpo"), (("--seed0", "3"), "seeds3")):
+        assert cli.main([*TINY, *extra, "--out", str(base / name)]) == 0
     return base / "mcpo", base / "seeds3"
 
 
