@@ -11,7 +11,8 @@ per run folder, and the TensorBoard / W&B logs.
   (the TFRecord framing and W&B's block log), hold the per-iteration seed means of ``metrics.json``.
 
 Every run is an ``mcpo train`` subprocess at tiny sizes (8 envs x 20 steps, 2 seeds, one iteration per chunk)
-with the session's compilation cache, so only the first compiles.
+with the session's compilation cache, so only the first compiles; the uninterrupted reference runs the same
+command in the test's process.
 """
 
 from __future__ import annotations
@@ -49,10 +50,13 @@ def _run(env: dict[str, str], out: Path, iterations: int = ITERATIONS, *extra: s
 
 
 @pytest.fixture(scope="module")
-def reference(sub_env: dict[str, str], tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """An uninterrupted lone run (it also fills the compilation cache)."""
+def reference(persistent_cache: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An uninterrupted lone run, by the command in this process with the session's compilation cache (it
+    fills the cache for the subprocesses, which compile the same programs with the same flags)."""
+    from mcpo_jax import cli
+
     out = tmp_path_factory.mktemp("reference") / "run"
-    _run(sub_env, out)
+    assert cli.main([*TINY, "--iterations", str(ITERATIONS), "--quiet", "--out", str(out)]) == 0
     return out
 
 
