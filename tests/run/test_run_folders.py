@@ -27,19 +27,15 @@ from mcpo_jax import cli
 from mcpo_jax.algo.evaluate import EVAL_FIELDS
 from mcpo_jax.algo.update import METRICS
 
+# The commands run in this process: a RuntimeWarning (an overflow, a NaN in a mean) fails the test whose setup
+# or call it comes from, as it failed the check of the subprocesses' stderr.
+pytestmark = pytest.mark.filterwarnings("error::RuntimeWarning")
+
 ROOT = Path(__file__).resolve().parents[2]
 # The sizes and chunk of test_streaming.py: the same compiled chunk program (a cache hit for whichever is second)
 EPISODES = 16
 TINY = ["train", "--num-envs", "8", "--num-steps", "20", "--seeds", "2", "--set", "n_heads=4", "--chunk", "1",
         "--iterations", "3", "--eval-episodes", str(EPISODES), "--quiet"]
-
-
-def _mcpo(env: dict[str, str], *args: str) -> subprocess.CompletedProcess:
-    proc = subprocess.run([sys.executable, "-m", "mcpo_jax.cli", *args], env=env, capture_output=True, text=True,
-                          timeout=400)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "RuntimeWarning" not in proc.stderr and "Traceback" not in proc.stderr, proc.stderr[-3000:]
-    return proc
 
 
 @pytest.fixture(scope="module")
@@ -111,20 +107,19 @@ def test_the_committed_results_load(run_id: str) -> None:
 
 
 def test_mcpo_eval_with_the_runs_episodes_gives_the_runners_evaluation(
-        runs: tuple[Path, Path],
-        sub_env: dict[str, str], tmp_path: Path) -> None:
+        runs: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # The command in this process (the module's runs filled the session cache with the evaluation's program)
     out = tmp_path / "run"
     shutil.copytree(runs[0], out)
     before = json.loads((out / "eval.json").read_text())
-    proc = _mcpo(sub_env, "eval", str(out), "--episodes", str(EPISODES))
-    assert "task (risks 0, 16 episodes x 2 seeds): return" in proc.stdout
+    capsys.readouterr()
+    assert cli.main(["eval", str(out), "--episodes", str(EPISODES), "--jax-cache", "none"]) == 0
+    assert "task (risks 0, 16 episodes x 2 seeds): return" in capsys.readouterr().out
     after = json.loads((out / "eval.json").read_text())
     assert after["episodes"] == EPISODES
     for part in ("task", "eval"):
         for f in EVAL_FIELDS:
             np.testing.assert_allclose(after[part][f], before[part][f], rtol=1e-5, atol=1e-6, err_msg=f"{part} {f}")
-    from mcpo_jax import cli  # in this process: its program is not in the session's cache either way
-
     assert cli.main(["eval", str(out), "--episodes", "8", "--zero-risk", "--jax-cache", "none"]) == 0
     zero = json.loads((out / "eval.json").read_text())
     assert set(zero) == {"episodes", "task"} and zero["episodes"] == 8
