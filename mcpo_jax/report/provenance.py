@@ -1,6 +1,11 @@
-"""What made a result: the commit of the code, whether it had uncommitted changes, and the versions of Python
-and the numerical packages. Recorded in every ``result.json``, ``sweep.json`` and benchmark JSON (the one
-capture of this package) and printed in the reports."""
+"""What made a result: the commit of the code, whether it had uncommitted changes, the versions of Python and
+the numerical packages, and the CPU. Recorded in every ``result.json``, ``sweep.json`` and benchmark JSON (the
+one capture of this package) and printed in the reports.
+
+The CPU is recorded because XLA's CPU backend compiles for the host's instruction set: the same code, config
+and seed give other bits on a CPU with other vector instructions (a different summation order in the fused
+reductions), and after many iterations other trajectories. Within one instruction set the bits are the same.
+"""
 
 from __future__ import annotations
 
@@ -36,16 +41,46 @@ def versions() -> dict[str, str]:
     return out
 
 
+#: x86 vector extensions that change XLA's CPU code, widest first (the first one the CPU has is recorded).
+SIMD = ("avx512f", "avx2", "avx", "sse4_2")
+
+
+def machine(cpuinfo: str | None = None) -> dict[str, str]:
+    """``{"arch", "cpu", "simd"}``: ``platform.machine()``, the CPU's model name and its widest extension of
+    :data:`SIMD`, read from ``cpuinfo`` (default: ``/proc/cpuinfo``; keys whose line is missing are left out,
+    as on systems without that file)."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            cpuinfo = ""
+    out = {"arch": platform.machine()}
+    flags: set[str] = set()
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        key = key.strip()
+        if key == "model name" and "cpu" not in out:
+            out["cpu"] = value.strip()
+        elif key == "flags" and not flags:
+            flags = set(value.split())
+    simd = [f for f in SIMD if f in flags]
+    if simd:
+        out["simd"] = simd[0]
+    return out
+
+
 def provenance() -> dict[str, Any]:
-    """``{"commit", "dirty", "versions"}``: the commit (``None`` outside a git checkout), whether the package
-    folders had uncommitted changes (``None`` when unknown), and :func:`versions`."""
+    """``{"commit", "dirty", "versions", "machine"}``: the commit (``None`` outside a git checkout), whether the
+    package folders had uncommitted changes (``None`` when unknown), :func:`versions` and :func:`machine`."""
     commit = _git("rev-parse", "HEAD") or None
     status = _git("status", "--porcelain", "--untracked-files=no", "--", "mcpo_jax", "envs_jax")
-    return {"commit": commit, "dirty": bool(status) if status is not None else None, "versions": versions()}
+    return {"commit": commit, "dirty": bool(status) if status is not None else None, "versions": versions(),
+            "machine": machine()}
 
 
 def provenance_text(prov: Any) -> str:
-    """One line for a report: ``commit ...; jax 0.10.2, ...``; ``"not recorded"`` without a provenance."""
+    """One line for a report: ``commit ...; jax 0.10.2, ...; CPU ... (avx2)``; ``"not recorded"`` without a
+    provenance; results made before the CPU was recorded have no CPU part."""
     if not isinstance(prov, dict):
         return "not recorded"
     dirty = prov.get("dirty")
@@ -56,4 +91,9 @@ def provenance_text(prov: Any) -> str:
         return f"{head}; package versions not recorded"
     order = ["python", *PACKAGES]
     names = [k for k in order if k in recorded] + sorted(set(recorded) - set(order))
-    return f"{head}; " + ", ".join(f"{k} {recorded[k]}" for k in names)
+    text = f"{head}; " + ", ".join(f"{k} {recorded[k]}" for k in names)
+    host = prov.get("machine")
+    if isinstance(host, dict) and host:
+        cpu = host.get("cpu") or host.get("arch") or "unknown"
+        text += f"; CPU {cpu}" + (f" ({host['simd']})" if host.get("simd") else "")
+    return text
