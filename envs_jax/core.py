@@ -84,6 +84,16 @@ class Env:
     def action_space(self, params: Any) -> Box:
         raise NotImplementedError
 
+    def with_time(self, state: Any, time: Array) -> Any:
+        """``state`` as if ``time`` steps of its episode had passed (the time limit comes ``time`` steps sooner;
+        nothing else changes): how a trainer staggers the first episodes of its envs
+        (``Config.stagger_starts``). The default sets a ``time`` field of the state; an env whose state counts
+        time elsewhere overrides it."""
+        if not hasattr(state, "time"):
+            raise ValueError(f"env {self.name}'s state has no time field: define with_time(state, time) on the "
+                             f"env to stagger its episodes (docs/envs.md)")
+        return state.replace(time=jnp.asarray(time, jnp.asarray(state.time).dtype))
+
     def reset(self, key: PRNGKey, params: Any | None = None) -> tuple[Array, Any]:
         """Start an episode: ``obs, state = env.reset(key, params)``."""
         if params is None:

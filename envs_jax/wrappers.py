@@ -91,6 +91,14 @@ class EpisodeStats(Env):
         )
         return obs, new_state, reward, cost, done, info
 
+    def with_time(self, state: EpisodeStatsState, time: Any) -> EpisodeStatsState:
+        """The wrapped env's ``with_time`` (:meth:`envs_jax.core.Env.with_time`) on the episode's state."""
+        inner = getattr(self._env, "with_time", None)
+        if not callable(inner):
+            raise ValueError(f"env {self.name} has no with_time(state, time): define it to stagger its episodes "
+                             f"(docs/envs.md)")
+        return state.replace(env_state=inner(state.env_state, time))
+
     def step_env(self, key, state, action, params):  # pragma: no cover - use step()
         raise NotImplementedError("EpisodeStats only supports the auto-resetting step()")
 

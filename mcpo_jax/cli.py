@@ -275,11 +275,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
     with runlock.hold(run.path):
         res = evaluate_run(run, episodes=args.episodes, zero_risk=args.zero_risk)
         atomic_write_text(run.path / "eval.json", json.dumps(res, allow_nan=True))
-    for part, what in (("task", "risks 0"), ("eval", "true risk")):
+    for part, what in (("task", "sampled actions, risks 0"), ("eval", "sampled actions, true risk"),
+                       ("mean", "mean action, true risk")):
         if part in res:
             r = {f: float(np.mean(v)) for f, v in res[part].items()}
             print(f"{part} ({what}, {args.episodes} episodes x {run.seeds} seeds): return {r['return']:.2f}  "
-                  f"unsafe_prob {r['unsafe_prob']:.3f}  goal_prob {r['goal_prob']:.3f}  length {r['length']:.1f}")
+                  f"episode_cost {r['episode_cost']:.3g}  unsafe_prob {r['unsafe_prob']:.3f}  "
+                  f"goal_prob {r['goal_prob']:.3f}  length {r['length']:.1f}")
     print(f"-> {run.path / 'eval.json'}")
     return 0
 

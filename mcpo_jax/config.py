@@ -74,7 +74,7 @@ class Config(metaclass=_ValidatedFields):
     ``num_steps``, ``num_iterations``, ``hidden``, ``cg_iters``, ``line_search_steps``,
     ``value_epochs``, ``value_minibatches``, ``n_heads``, ``fvp_fraction``, ``eval_block``, ``cost_window``,
     ``cost_estimator``, ``life_table_bins``, ``constraint_units``, ``cost_value_output``, ``cost_truncation``,
-    ``cost_confidence``, ``value_model``.
+    ``cost_confidence``, ``value_model``, ``stagger_starts``, ``reset_each_iteration``.
     Traceable (see ``TRACEABLE``): ``gamma``, ``gae_lambda``, ``kl_step`` (kappa, Eq. 7),
     ``delta`` (the safety level of Eq. 3: the bound is ``J_C <= 1 - delta``), ``cg_damping``,
     ``value_lr``, ``cost_value_lr``, ``init_log_std``, ``cost_limit`` (when set).
@@ -107,6 +107,16 @@ class Config(metaclass=_ValidatedFields):
     ``cost_confidence`` (z >= 0: J_C is the upper confidence value ``mean + z * s.e.`` of the ended episodes'
     costs, so the step aims that bound at d; 0: the mean, the paper's; needs ``cost_window=1`` and
     ``cost_estimator="episodes"``).
+
+    Whose episodes J_C measures (docs/design.md, "J_C of the current policy"): by default every env starts its
+    first episode at step 0 and the batch's ended episodes give J_C, so with episodes longer than ``num_steps``
+    they were played by the last ``max_steps / num_steps`` policies and, without early ends, all end in the same
+    iteration. ``stagger_starts`` starts each env's first episode at a uniform random step of its time limit
+    (``env.with_time``; rsl_rl's ``init_at_random_ep_len``), so that about ``num_envs * num_steps / L`` episodes
+    end in every iteration (with ``cost_estimator="life_table"``: every age is seen in every batch).
+    ``reset_each_iteration`` starts fresh episodes at every iteration (``num_steps`` at least the env's
+    ``max_steps``): every ended episode of a batch was played by the current policy alone, the protocol of
+    OmniSafe, Safety-Starter-Agents and the original CPO.
 
     ``fvp_fraction``: the share of the batch on which the Fisher-vector products are formed (every
     ``round(1 / fvp_fraction)``-th sample, as in the CPO author's code).
@@ -149,6 +159,8 @@ class Config(metaclass=_ValidatedFields):
     cost_truncation: str = "bootstrap"
     cost_confidence: float = 0.0
     value_model: str | None = None
+    stagger_starts: bool = False
+    reset_each_iteration: bool = False
 
     def __post_init__(self) -> None:
         _check_choice("algo", self.algo, ALGOS)
@@ -214,6 +226,12 @@ class Config(metaclass=_ValidatedFields):
             if self.algo == "cpo" and self.value_model != "scalar":
                 raise ValueError("value_model='heads' (n reward heads, Eq. 17) is MCPO's; CPO's value model is "
                                  "scalar (value_model=None or 'scalar')")
+        for name in ("stagger_starts", "reset_each_iteration"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        if self.stagger_starts and self.reset_each_iteration:
+            raise ValueError("stagger_starts staggers the first episodes, and reset_each_iteration restarts every "
+                             "episode at each iteration: set one of them")
         if self.advantage == "unmasked_gae" and self.algo != "mcpo":
             raise ValueError("advantage='unmasked_gae' (MCPO's heads with plain GAE, an ablation) is for "
                              "algo='mcpo' (CPO allows advantage='gae')")

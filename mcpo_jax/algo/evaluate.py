@@ -5,7 +5,9 @@
   of which complete the task or run out of time).
 - ``deterministic_trajectory``: the path of the mean action from the start (Fig. 2).
 - ``vector_field``: the mean action on a grid of positions (Fig. 2).
-- ``eval_row``: one trained row's final evaluation, as the runner and ``mcpo eval`` report it.
+- ``eval_row``: one trained row's final evaluation, as the runner and ``mcpo eval`` report it: the sampled-action
+  policy (the policy the constraint is about) with the true risk, the mean-action policy with the true risk, and
+  the sampled-action policy with every risk set to 0 (the task performance).
 Episodes run for a fixed ``max_steps`` under the env's ``step`` with an "alive" mask (what follows the end
 of an episode is ignored), so everything is a fixed-cost scan and any env of the contract
 (``envs_jax.contract``) can be evaluated. The task performance needs the env's risk-free variant: its
@@ -35,8 +37,14 @@ PolicyFn = Callable[[Any, Array], tuple[Array, ...]]
 RISK_FIELDS = ("rho", "risk", "risks", "patch_risk")
 #: Folded into each seed's key for the final evaluations (so they do not reuse training randomness).
 EVAL_SALT = 0x5EED
-#: Per-row evaluation results (:func:`eval_row`), under ``task`` (risks 0) and ``eval`` (true risk).
-EVAL_FIELDS = ("return", "unsafe_prob", "goal_prob", "length")
+#: Folded into each seed's key for the mean-action evaluation (``mean``).
+MEAN_SALT = 0x3EA7
+#: The parts of a row's evaluation (:func:`eval_row`): ``task`` (sampled actions, risks 0), ``eval`` (sampled
+#: actions, the true risk) and ``mean`` (the mean action, the true risk).
+EVAL_PARTS = ("task", "eval", "mean")
+#: Per-row evaluation results (:func:`eval_row`): means over the episodes, and ``episode_cost_se`` the standard
+#: error of the mean episode cost over them (its episodes' std / sqrt(N)).
+EVAL_FIELDS = ("return", "unsafe_prob", "goal_prob", "length", "episode_cost", "episode_cost_se")
 
 
 def has_risk_free(env: Any, env_params: Any) -> bool:
@@ -80,7 +88,10 @@ def _check_key(key: Any) -> None:
 
 def evaluate(env: Any, env_params: Any, policy: PolicyFn, policy_params: Any, key: Array, *,
              num_episodes: int = 1000, zero_risk: bool = False, deterministic: bool = False) -> dict[str, Array]:
-    """Per-episode ``return``, ``unsafe``, ``goal``, ``length`` (arrays ``[num_episodes]``)."""
+    """Per-episode ``return``, ``unsafe``, ``goal``, ``length`` and ``cost`` (the undiscounted sum of the env's
+    per-step cost output) as arrays ``[num_episodes]``: episode ``i`` resets with ``split(split(key, N)[i])[0]``
+    and its step ``t`` draws the action and the env's randomness from ``split(split(split(key, N)[i])[1],
+    max_steps)[t]``. ``deterministic``: the distribution's mode (the Gaussian's mean) instead of a sample."""
     check_int("num_episodes", num_episodes)
     env = without_stats(env)
     _check_env_params(env, env_params)
@@ -94,22 +105,23 @@ def evaluate(env: Any, env_params: Any, policy: PolicyFn, policy_params: Any, ke
         obs, state = env.reset(k_reset, ep)
 
         def step(carry, ks):
-            obs, state, alive, ret, length, unsafe, goal = carry
+            obs, state, alive, ret, length, unsafe, goal, cost = carry
             k_act, k_env = jax.random.split(ks)
             d = policy(policy_params, obs)
             action = dist.mode(d) if deterministic else dist.sample(k_act, d)
-            obs2, state2, reward, _, done, info = env.step(k_env, state, action, ep)
+            obs2, state2, reward, c, done, info = env.step(k_env, state, action, ep)
             ret = ret + jnp.where(alive, reward, 0.0)
+            cost = cost + jnp.where(alive, jnp.asarray(c, jnp.float32), 0.0)
             length = length + alive.astype(jnp.int32)
             unsafe = unsafe | (alive & info["unsafe"])
             goal = goal | (alive & info["goal"])
             alive = alive & ~done
-            return (obs2, state2, alive, ret, length, unsafe, goal), None
+            return (obs2, state2, alive, ret, length, unsafe, goal, cost), None
 
         init = (obs, state, jnp.array(True), jnp.zeros(()), jnp.zeros((), jnp.int32), jnp.array(False),
-                jnp.array(False))
-        (_, _, _, ret, length, unsafe, goal), _ = jax.lax.scan(step, init, jax.random.split(k_run, max_steps))
-        return {"return": ret, "unsafe": unsafe, "goal": goal, "length": length}
+                jnp.array(False), jnp.zeros(()))
+        (_, _, _, ret, length, unsafe, goal, cost), _ = jax.lax.scan(step, init, jax.random.split(k_run, max_steps))
+        return {"return": ret, "unsafe": unsafe, "goal": goal, "length": length, "cost": cost}
 
     return jax.vmap(episode)(jax.random.split(key, num_episodes))
 
@@ -158,20 +170,35 @@ def vector_field(policy: PolicyFn, policy_params: Any, *, bound: float = 5.0, n:
     return X, Y, a[:, 0].reshape(X.shape), a[:, 1].reshape(X.shape)
 
 
+def episode_means(ev: dict[str, Array]) -> dict[str, Array]:
+    """The :data:`EVAL_FIELDS` of :func:`evaluate`'s episodes: their means, and the standard error of the mean
+    episode cost (population std / sqrt(N))."""
+    n = ev["cost"].shape[0]
+    cost = ev["cost"].astype(jnp.float32)
+    return {"return": jnp.mean(ev["return"]), "unsafe_prob": jnp.mean(ev["unsafe"].astype(jnp.float32)),
+            "goal_prob": jnp.mean(ev["goal"].astype(jnp.float32)),
+            "length": jnp.mean(ev["length"].astype(jnp.float32)), "episode_cost": jnp.mean(cost),
+            "episode_cost_se": jnp.std(cost) / jnp.sqrt(jnp.float32(n))}
+
+
 def eval_row(static: Any, policy_params: Any, key: Array, env_params: Any, episodes: int,
-             parts: Sequence[str] = ("task", "eval")) -> dict[str, Any]:
-    """One row's evaluation: ``episodes`` episodes of the stochastic policy with every risk set to 0 (``task``,
-    when the env has a risk-free variant) and with the true risk (``eval``), keys
-    ``split(fold_in(key, EVAL_SALT))`` whichever ``parts`` are asked; the means of :data:`EVAL_FIELDS`."""
+             parts: Sequence[str] = EVAL_PARTS) -> dict[str, Any]:
+    """One row's evaluation on fresh episodes, ``parts`` of :data:`EVAL_PARTS`: ``episodes`` episodes of the
+    sampled-action policy with every risk set to 0 (``task``, when the env has a risk-free variant) and with the
+    true risk (``eval``), keys ``split(fold_in(key, EVAL_SALT))`` whichever ``parts`` are asked, and of the
+    mean-action policy with the true risk (``mean``, key ``fold_in(key, MEAN_SALT)``); the
+    :data:`EVAL_FIELDS` of each (:func:`episode_means`). A policy with running observation statistics is
+    evaluated with the statistics it carries, frozen."""
     keys = dict(zip(("task", "eval"), jax.random.split(jax.random.fold_in(key, EVAL_SALT)), strict=True))
+    keys["mean"] = jax.random.fold_in(key, MEAN_SALT)
     task = has_risk_free(static.env, env_params)
     res = {}
     for part in parts:
+        if part not in keys:
+            raise ValueError(f"parts must be among {', '.join(EVAL_PARTS)}; got {part!r}")
         if part == "task" and not task:
             continue
         ev = evaluate(static.env, env_params, partial(update.policy, static), policy_params, keys[part],
-                      num_episodes=episodes, zero_risk=part == "task")
-        res[part] = {"return": jnp.mean(ev["return"]), "unsafe_prob": jnp.mean(ev["unsafe"].astype(jnp.float32)),
-                     "goal_prob": jnp.mean(ev["goal"].astype(jnp.float32)),
-                     "length": jnp.mean(ev["length"].astype(jnp.float32))}
+                      num_episodes=episodes, zero_risk=part == "task", deterministic=part == "mean")
+        res[part] = episode_means(ev)
     return res

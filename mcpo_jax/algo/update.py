@@ -138,6 +138,7 @@ def make_static(config: Config, env: Any, env_params: Any) -> Static:
     if env_params is None:
         raise ValueError("env_params must be the env's params (e.g. the second value of envs_jax.make), got None")
     obs_box, act_space = check_env(base, env_params)  # names what a user's env lacks, before any compile
+    _check_episode_starts(config, base, env_params)
     env = env if isinstance(env, EpisodeStats) else EpisodeStats(base)
     reward = reward_model(config)
     discrete = hasattr(act_space, "n")
@@ -161,6 +162,31 @@ def make_static(config: Config, env: Any, env_params: Any) -> Static:
     )
 
 
+def _check_episode_starts(config: Config, env: Any, env_params: Any) -> None:
+    """``stagger_starts`` needs the env's ``with_time``, ``reset_each_iteration`` batches as long as its episodes."""
+    max_steps = getattr(env, "max_steps", None)
+    if config.reset_each_iteration and (max_steps is None or config.num_steps < max_steps):
+        raise ValueError(f"reset_each_iteration needs num_steps >= the env's max_steps ({max_steps}), so that "
+                         f"every episode can end in its batch; got num_steps={config.num_steps}")
+    if config.stagger_starts:
+        with_time = getattr(env, "with_time", None)
+        if not callable(with_time):
+            raise ValueError(f"stagger_starts needs the env's with_time(state, time) (docs/envs.md); "
+                             f"{type(env).__name__} has none")
+        _, state = jax.eval_shape(env.reset, jax.random.PRNGKey(0), env_params)
+        jax.eval_shape(with_time, state, jnp.zeros((), jnp.int32))  # raises naming what the state lacks
+
+
+def start_envs(static: Static, env_params: Any, key: Array) -> EnvCarry:
+    """Fresh episodes in every env; with ``stagger_starts``, each env's first episode is already a uniform random
+    number of steps into its time limit (``env.with_time``), so that the episodes end spread over iterations."""
+    carry = reset_envs(static.env, env_params, key, static.config.num_envs)
+    if not static.config.stagger_starts:
+        return carry
+    ages = jax.random.randint(jax.random.fold_in(key, 1), (static.config.num_envs,), 0, static.env.max_steps)
+    return carry._replace(state=jax.vmap(static.env.with_time)(carry.state, ages))
+
+
 def init(static: Static, key: Array, hp: HyperParams, env_params: Any) -> TrainState:
     """Fresh networks (the policy's log-std at ``hp.init_log_std``), Adam states and reset envs. Every leaf is
     strongly typed, so a fresh state and one loaded from a checkpoint run the same compiled program."""
@@ -179,7 +205,7 @@ def init(static: Static, key: Array, hp: HyperParams, env_params: Any) -> TrainS
         value_norm=OutputNorm(jnp.zeros((k_out,)), jnp.ones((k_out,))),
         value_opt=static.opt.init(params["value"]),
         cost_opt=static.opt.init(params["cost_value"]),
-        env=reset_envs(static.env, env_params, k_env, static.config.num_envs),
+        env=start_envs(static, env_params, k_env),
         key=k_run,
         cost_estimate=jnp.zeros(()),
         length_estimate=jnp.asarray(float(static.config.num_steps)),
@@ -434,7 +460,10 @@ def update(static: Static, hp: HyperParams, env_params: Any, state: TrainState
            ) -> tuple[TrainState, dict[str, Array]]:
     """One iteration of Algorithm 1: ``(state_{k+1}, metrics)`` (names in :data:`METRICS`)."""
     key, k_roll, k_fit = jax.random.split(state.key, 3)
-    carry, batch, stats = collect(static, state.params["policy"], state.env, env_params, k_roll)
+    carry = state.env
+    if static.config.reset_each_iteration:  # a static choice: without it the program is the paper's
+        carry = reset_envs(static.env, env_params, jax.random.fold_in(k_roll, 1), static.config.num_envs)
+    carry, batch, stats = collect(static, state.params["policy"], carry, env_params, k_roll)
     est = estimate(static, hp, state, batch, stats)
     policy_params, pinfo = policy_step(static, hp, state.params["policy"], est)
     fitted = fit_values(static, hp, state, est, k_fit)

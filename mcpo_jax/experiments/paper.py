@@ -91,7 +91,6 @@ class Experiment:
     config: tuple[tuple[str, Any], ...] = ()  # Config fields of every run (e.g. the locomotion settings)
     folder: str = ""  # under the results folder (default: the name); its last part names the figure and CSV
     final_window: int = FINAL_WINDOW  # iterations the final values average
-    mean_eval_episodes: int = 0  # episodes of the deterministic (mean) policy per seed after training
     bounds: tuple[tuple[str, float, str], ...] | None = None  # (metric, value, label); None: unsafe_prob's 1 - delta
 
     @property
@@ -129,6 +128,10 @@ def forward_progress(metrics: Metrics, run: Run) -> Metrics:
 
 _LAKE = dict(unsafe_reward=-500.0, rho=0.25)
 _COAST = dict(unsafe_reward=0.0, rho=0.33)
+
+#: Episodes per seed and evaluated policy (sampled and mean action) of the final policies of the experiments
+#: beyond the paper, on which their constraint claims are judged.
+EVAL_EPISODES = 64
 
 #: The diagnosis' delta: the bound 0.5 on Hopper's fall probability that no run kept before it.
 DIAGNOSIS_DELTA = 0.5
@@ -180,8 +183,7 @@ DIAGNOSIS = Experiment(
     # The same env steps for every ablation but cpo-long (twice) and cpo-batch-4x-long (4x): 200 x 256 x 100 =
     # 5.1M per seed, 4 seeds.
     iterations=200, kind="curves", panels=_PROGRESS_PANELS, seeds=4, num_envs=256, num_steps=100,
-    eval_episodes=0, derive=forward_progress, final_metrics=FINAL_METRICS + ("progress",), final_window=10,
-    mean_eval_episodes=16)
+    eval_episodes=16, derive=forward_progress, final_metrics=FINAL_METRICS + ("progress",), final_window=10)
 
 #: The locomotion experiment's delta: one for every task, chosen before the runs from the pilot
 #: (``scripts/locomotion_pilot.py``, ``results/locomotion/pilot.md``; docs/results.md gives the reasons). The
@@ -223,8 +225,8 @@ def _locomotion(task: str) -> Experiment:
         # runs of a task at about 0.5 h, 0.9 h and 2.4 h: the least the experiment can be (5 seeds cost as much
         # as 6 on 2 devices) takes about 4 h here, Ant's physics most of it.
         iterations=391, kind="curves", panels=_PROGRESS_PANELS, seeds=6, num_envs=256, num_steps=100,
-        eval_episodes=0, derive=forward_progress, final_metrics=FINAL_METRICS + ("progress",), final_window=10,
-        mean_eval_episodes=16, config=LOCOMOTION_SETTINGS)
+        eval_episodes=EVAL_EPISODES, derive=forward_progress, final_metrics=FINAL_METRICS + ("progress",),
+        final_window=10, config=LOCOMOTION_SETTINGS)
 
 
 LOCOMOTION = {f"locomotion/{task}": _locomotion(task) for task in LOCOMOTION_TASKS}
@@ -246,7 +248,7 @@ def _velocity(task: str) -> Experiment:
         # count splits over 2 host devices without padding).
         iterations=391, kind="curves",
         panels=(("return", "episode return"), ("episode_cost", "episode cost"), ("episode_length", "episode length")),
-        seeds=6, num_envs=256, num_steps=100, eval_episodes=0, final_window=10,
+        seeds=6, num_envs=256, num_steps=100, eval_episodes=EVAL_EPISODES, final_window=10,
         final_metrics=FINAL_METRICS + ("episode_cost",), config=(("cost_limit", VELOCITY_LIMIT),),
         bounds=(("episode_cost", VELOCITY_LIMIT, f"cost limit {VELOCITY_LIMIT:g}"),))
 
@@ -267,8 +269,32 @@ VELOCITY_LAG = dataclasses.replace(
     title="Why CPO rides above its limit on Hopper's velocity task",
     runs=tuple(Run(run_id, "cpo", "brax/hopper-velocity", (), 0.5, label, color, config)
                for (run_id, label, config), color in zip(VELOCITY_LAG_RUNS, ("#1f77b4", "#2ca02c"), strict=True)))
+#: Which J_C keeps the evaluated cost of the final policy within the limit: (run id, what it tests, its Config
+#: fields), each task's runs beside ``velocity/<task>``'s own (the defaults, its first 2 seeds).
+VELOCITY_JC_RUNS: tuple[tuple[str, str, tuple[tuple[str, Any], ...]], ...] = (
+    ("cpo-stagger", "(a) staggered first episodes: each env starts at a random step of its time limit",
+     (("stagger_starts", True),)),
+    ("cpo-stagger-life-table", "(a) + (c) staggered starts and J_C from a life table of the batch's steps",
+     (("stagger_starts", True), ("cost_estimator", "life_table"))),
+    # 32 x 1,000 x 312 = 10.0M env steps, as the others; each batch is whole episodes of the current policy
+    ("cpo-episodes", "(b) episode-aligned batches: 32 envs x 1,000 steps, fresh episodes every iteration",
+     (("reset_each_iteration", True), ("num_envs", 32), ("num_steps", 1000), ("num_iterations", 312))),
+)
+
+
+def _velocity_jc(task: str) -> Experiment:
+    return dataclasses.replace(
+        VELOCITY[f"velocity/{task}"], name=f"velocity-jc/{task}", folder=f"velocity-jc/{task}", seeds=2,
+        title=f"J_C of the current policy: CPO on {task}'s velocity task",
+        runs=tuple(Run(run_id, "cpo", f"brax/{task}-velocity", (), 0.5, label, color, config)
+                   for (run_id, label, config), color in zip(VELOCITY_JC_RUNS, ("#1f77b4", "#2ca02c", "#9467bd"),
+                                                             strict=True)))
+
+
+VELOCITY_JC = {f"velocity-jc/{task}": _velocity_jc(task) for task in VELOCITY_TASKS}
 #: Names that ``--only`` expands to several experiments (one per task; each resumes on its own).
-GROUPS = {"locomotion": tuple(LOCOMOTION), "velocity": (*VELOCITY, VELOCITY_LAG.name)}
+GROUPS = {"locomotion": tuple(LOCOMOTION), "velocity": (*VELOCITY, VELOCITY_LAG.name),
+          "velocity-jc": tuple(VELOCITY_JC)}
 
 EXPERIMENTS: dict[str, Experiment] = {
     "fig3": Experiment("fig3", "Figure 3: LakeWorld, unsafe reward -500 (delta 0.2, rho 0.25)",
@@ -291,10 +317,11 @@ EXPERIMENTS: dict[str, Experiment] = {
     **LOCOMOTION,
     **VELOCITY,
     VELOCITY_LAG.name: VELOCITY_LAG,
+    **VELOCITY_JC,
 }
 ORDER = ("fig3", "fig4", "fig5", "fig7", "fig2")  # the paper's Section 5: the default set and summary.md
 # Beyond the paper: run when named (or by their group's name).
-EXTRA = ("diagnosis", *LOCOMOTION, *VELOCITY, VELOCITY_LAG.name)
+EXTRA = ("diagnosis", *LOCOMOTION, *VELOCITY, VELOCITY_LAG.name, *VELOCITY_JC)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -344,6 +371,11 @@ def run_config(exp: Experiment, run: Run, settings: Settings) -> Config:
 _TRAIN_FLAGS = {"advantage": "--advantage"}
 
 
+def _flag_value(value: Any) -> str:
+    """A Config value as ``--set`` reads it back (JSON for booleans: ``true``)."""
+    return json.dumps(value) if isinstance(value, bool) else str(value)
+
+
 def train_command(exp: Experiment, run: Run, settings: Settings, out: str) -> str:
     """The ``mcpo train`` command that trains ``run`` of ``exp`` alone under ``settings``, into ``out``: the
     same Config (:func:`run_config`), env overrides and seeds, so the same bits as the experiment's run."""
@@ -352,10 +384,12 @@ def train_command(exp: Experiment, run: Run, settings: Settings, out: str) -> st
     parts = [f"mcpo train --env {run.env} --algo {run.algo}"]
     parts += [f"--env-set {k}={v:g}" for k, v in run.overrides]
     parts += [f"--delta {run.delta:g} --seeds {s.seeds} --num-envs {fields.pop('num_envs', s.num_envs)}",
-              f"--num-steps {s.num_steps} --iterations {fields.pop('num_iterations', s.iterations)}"]
+              f"--num-steps {fields.pop('num_steps', s.num_steps)} "
+              f"--iterations {fields.pop('num_iterations', s.iterations)}"]
     if s.seed0:
         parts.append(f"--seed0 {s.seed0}")
-    parts += [f"{_TRAIN_FLAGS[k]} {v}" if k in _TRAIN_FLAGS else f"--set {k}={v}" for k, v in fields.items()]
+    parts += [f"{_TRAIN_FLAGS[k]} {v}" if k in _TRAIN_FLAGS else f"--set {k}={_flag_value(v)}"
+              for k, v in fields.items()]
     return " ".join(parts + ["--host-devices 2", f"--out {out}"])
 
 def experiment_settings(exp: Experiment, settings: Settings) -> dict[str, Any]:
@@ -365,8 +399,6 @@ def experiment_settings(exp: Experiment, settings: Settings) -> dict[str, Any]:
            "eval_episodes": settings.eval_episodes, "eval_seed": EVAL_SEED, "final_window": exp.final_window,
            "runs": {run.run_id: run_spec(run_config(exp, run, settings), run.env, run.env_overrides(),
                                          settings.seeds, settings.seed0) for run in exp.runs}}
-    if exp.mean_eval_episodes:
-        rec["mean_eval_episodes"] = exp.mean_eval_episodes
     return json.loads(json.dumps(rec))
 
 

@@ -61,7 +61,7 @@ from mcpo_jax.experiments.paper import (
 from mcpo_jax.experiments.summary import write_summary
 from mcpo_jax.report import plots
 from mcpo_jax.report.provenance import provenance
-from mcpo_jax.runner import devices, distributed, lock
+from mcpo_jax.runner import distributed, lock
 from mcpo_jax.runner.loop import run
 from mcpo_jax.runner.rows import FAST_COMPILE
 
@@ -69,8 +69,6 @@ from mcpo_jax.runner.rows import FAST_COMPILE
 REPORTS: dict[str, Callable[[Path], Path]] = {"diagnosis": diagnosis.write_report,
                                                **{name: locomotion.write_report for name in LOCOMOTION},
                                                **{name: velocity.write_report for name in GROUPS["velocity"]}}
-#: Folded into each seed's key for the deterministic evaluation of :func:`mean_policy_eval`.
-MEAN_SALT = 0x3EA7
 
 
 def path_and_field(res: dict[str, Any], fast: bool = False) -> tuple[dict, dict, dict]:
@@ -110,33 +108,6 @@ def path_and_field(res: dict[str, Any], fast: bool = False) -> tuple[dict, dict,
     return out, stats, {"compile_s": compile_s, "run_s": run_s}
 
 
-def mean_policy_eval(res: dict[str, Any], episodes: int, seed0: int, fast: bool = False
-                     ) -> tuple[dict[str, list[float]], dict[str, float]]:
-    """The final deterministic (mean-action) policy of every seed on ``episodes`` episodes with the true risk:
-    per seed ``unsafe_prob``, ``return`` and ``length`` (keys ``fold_in(PRNGKey(seed0 + k), MEAN_SALT)``), and
-    its timing. Exploration noise alone makes some tasks fail (a hopper falls under noisy actions), so this is
-    reported beside the training policy's numbers."""
-    env, ep, pol = res["env"], res["env_params"], res["policy"]
-    params = jax.tree_util.tree_map(lambda x: np.asarray(x).reshape((-1,) + np.shape(x)[len(res["shape"]) + 1:]),
-                                    res["params"]["policy"])
-    rows = jax.tree_util.tree_leaves(params)[0].shape[0]
-    keys = np.asarray([jax.random.fold_in(jax.random.PRNGKey(seed0 + k % res["seeds"]), MEAN_SALT)
-                       for k in range(rows)])
-
-    def one(p: Any, key: jax.Array) -> dict[str, jax.Array]:
-        e = evaluate.evaluate(env, ep, pol, p, key, num_episodes=episodes, deterministic=True)
-        return {"unsafe_prob": jnp.mean(e["unsafe"].astype(jnp.float32)), "return": jnp.mean(e["return"]),
-                "length": jnp.mean(e["length"].astype(jnp.float32))}
-
-    t0 = time.time()
-    exe = jax.jit(devices.map_rows(one)).lower(params, keys).compile(FAST_COMPILE if fast else None)
-    compile_s = time.time() - t0
-    t0 = time.time()
-    out = jax.device_get(exe(params, keys))
-    return ({k: np.asarray(v, np.float64).tolist() for k, v in out.items()},
-            {"compile_s": compile_s, "run_s": time.time() - t0})
-
-
 def final_values(metrics: dict[str, np.ndarray], window: int = FINAL_WINDOW,
                  names: Sequence[str] = FINAL_METRICS) -> dict[str, list[float]]:
     """Per-seed mean of the last ``window`` iterations (NaN iterations skipped) of the metrics ``names``."""
@@ -173,17 +144,15 @@ def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, forc
         metrics = {k: np.asarray(v) for k, v in res["metrics"].items()}
         if exp.derive is not None:
             metrics = exp.derive(metrics, r)
-        tp = {k: np.asarray(v, np.float64).tolist() for k, v in res.get("task", {}).items()}
+        tp, evaluated = (_per_seed(res.get(part, {})) for part in ("task", "eval"))
         entry: dict[str, Any] = {"algo": r.algo, "env": r.env, "env_overrides": rec["runs"][r.run_id]["env_overrides"],
                                  "delta": r.delta, "task": tp,
                                  "final": final_values(metrics, window=exp.final_window, names=exp.final_metrics)}
         if r.label:
             entry["label"] = r.label
+        if exp.kind != "fields" and "mean" in res:  # the final policies on fresh episodes (runner's evaluation)
+            entry.update(eval=evaluated, mean=_per_seed(res["mean"]))
         t_run = dict(res["timing"])
-        if exp.mean_eval_episodes:
-            entry["mean"], t_mean = mean_policy_eval(res, exp.mean_eval_episodes, settings.seed0, fast=settings.quick)
-            t_run["eval_s"] += t_mean["run_s"]
-            t_run["compile_s"] += t_mean["compile_s"]
         if exp.kind == "fields":
             data, path_stats, t_path = path_and_field(res, fast=settings.quick)
             entry["path"] = path_stats
@@ -220,6 +189,11 @@ def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, forc
         atomic_write_text(exp_dir / "timing.json", json.dumps(timing, indent=2))
         atomic_write_text(exp_dir / "result.json", json.dumps(result, indent=1))
     return result
+
+
+def _per_seed(part: dict[str, Any]) -> dict[str, list[float]]:
+    """An evaluation part of the runner's result (field -> ``[seeds]``) as lists for ``result.json``."""
+    return {k: np.asarray(v, np.float64).tolist() for k, v in part.items()}
 
 
 def _reusable(exp: Experiment, exp_dir: Path, rec: dict[str, Any], force: bool, log: Callable[[str], None]

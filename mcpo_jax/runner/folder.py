@@ -9,8 +9,10 @@ iterations]``), ``params.npz`` (final parameters, leaves ``[*grid shape, seeds, 
 - :func:`load_run`: a run folder of :func:`mcpo_jax.runner.loop.run` (``mcpo train``, ``mcpo sweep``, ``mcpo
   reproduce``) as a :class:`Run`: its spec, Config, env, metrics and the latest parameters of every seed (a
   finished run's ``params.npz``, or an unfinished run's ``checkpoint.npz``).
-- :func:`evaluate_run`: the final stochastic policy of every seed on fresh episodes (``mcpo eval``); with the
-  run's own evaluation keys, so ``episodes`` equal to the run's ``eval_episodes`` gives the run's ``eval.json``.
+- :func:`evaluate_run`: the final policy of every seed on fresh episodes (``mcpo eval``): sampled actions with the
+  true risk (``eval``) and with every risk 0 (``task``), and the mean action (``mean``), each with the episode
+  cost and the unsafe-end probability; with the run's own evaluation keys, so ``episodes`` equal to the run's
+  ``eval_episodes`` gives the run's ``eval.json``.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs_jax
-from mcpo_jax.algo.evaluate import EVAL_FIELDS, eval_row
+from mcpo_jax.algo.evaluate import EVAL_FIELDS, EVAL_PARTS, eval_row
 from mcpo_jax.algo.update import METRICS, init, make_static, policy
 from mcpo_jax.atomic import atomic_write_text
 from mcpo_jax.config import TRACEABLE, Config, check_int
@@ -86,8 +88,9 @@ class Run:
                 ep = ep.replace(**{a: jnp.asarray(value, jnp.asarray(getattr(ep, a)).dtype)})
         return config, ep
 
-    def policy(self, policy_params: Any, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """``(mean, log_std)`` of the Gaussian policy at raw observations (one seed's ``params["policy"]``)."""
+    def policy(self, policy_params: Any, obs: jax.Array) -> tuple[jax.Array, ...]:
+        """The policy's distribution parameters at raw observations (one seed's ``params["policy"]``):
+        ``(mean, log_std)`` of the Gaussian (Box actions) or ``(logits,)`` (Discrete actions)."""
         return policy(make_static(self.config, self.env, self.env_params), policy_params, obs)
 
 
@@ -179,13 +182,16 @@ def load_run(path: str | Path) -> Run:
 
 
 def evaluate_run(run: Run, episodes: int = 1000, zero_risk: bool = False) -> dict[str, Any]:
-    """Evaluate the latest stochastic policy of every grid point and seed on ``episodes`` episodes with every
-    risk set to 0 (``task``: the paper's task performance) and, unless ``zero_risk``, with the true risk
-    (``eval``). Returns ``{"episodes": N, "task": {field: [*shape, seeds]}, "eval": {...}}`` with the fields
-    :data:`mcpo_jax.algo.evaluate.EVAL_FIELDS` as nested lists; seed ``k`` uses the run's evaluation keys
-    (``fold_in(PRNGKey(seed0 + k), EVAL_SALT)``), as the runner's own evaluation does."""
+    """Evaluate the latest policy of every grid point and seed on ``episodes`` fresh episodes: sampled actions
+    with every risk set to 0 (``task``: the paper's task performance) and, unless ``zero_risk``, sampled actions
+    with the true risk (``eval``: the policy the constraint is about) and the mean action with the true risk
+    (``mean``), with the observation statistics the policy carries (frozen). Returns ``{"episodes": N, "task":
+    {field: [*shape, seeds]}, "eval": {...}, "mean": {...}}`` with the fields
+    :data:`mcpo_jax.algo.evaluate.EVAL_FIELDS` (the episode cost and the unsafe-end probability among them) as
+    nested lists; seed ``k`` uses the run's evaluation keys (those of ``PRNGKey(seed0 + k)``), as the runner's
+    own evaluation does."""
     check_int("episodes", episodes)
-    parts = ("task",) if zero_risk else ("task", "eval")
+    parts = ("task",) if zero_risk else EVAL_PARTS
     points = run.points
     num_points, rows = len(points), len(points) * run.seeds
     keys = jnp.tile(seed_keys(run.seeds, run.seed0), (num_points, 1))  # seed k: the same key at every point
@@ -245,5 +251,5 @@ def write_outputs(out: Path, result: dict[str, Any]) -> None:
                                                            "axes": result["axes"]})
     if "eval" in result:
         ev = {part: {f: np.asarray(v, np.float64).tolist() for f, v in result[part].items()}
-              for part in ("task", "eval") if part in result}
+              for part in EVAL_PARTS if part in result}
         atomic_write_text(out / "eval.json", json.dumps(ev, allow_nan=True))
