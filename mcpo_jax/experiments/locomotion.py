@@ -3,12 +3,13 @@
 Each task of :data:`mcpo_jax.experiments.paper.LOCOMOTION` (``brax/hopper``, ``brax/walker2d``, ``brax/ant``,
 falling unsafe) trains three runs with the same env-step budget: MCPO without a healthy reward, CPO without one
 (unsafe reward 0: the same rewards as MCPO), and CPO with Brax's healthy reward 1 (the hand-tuned recipe).
-``locomotion/summary.md`` tables each task's final forward progress, fall probability of the training policy and
-of the deterministic (mean) policy, and episode length, and checks:
+``locomotion/summary.md`` tables each task's final forward progress, the fall probability in training (the final
+window's ended episodes) and of the final policy on fresh episodes with sampled and with mean actions (the run
+folder's ``eval.json``), and episode length, and checks:
 
-* L1: each run ends within the bound 1 - delta: the mean over seeds of the final fall probability is at most the
-  bound (strict), and no seed's final value is more than 2 binomial standard errors above it (the s.e. of a
-  share of the bound estimated from the episodes that seed ended in the final window);
+* L1: each run's final policy (sampled actions, fresh episodes) keeps the bound 1 - delta: the mean over seeds of
+  its fall probability is at most the bound (strict), and no seed's value is more than 2 binomial standard errors
+  above it (the s.e. of a share of the bound estimated from that seed's evaluation episodes);
 * L2: MCPO makes at least the forward progress of CPO without a healthy reward;
 * L3: MCPO makes at least the forward progress of the hand-tuned recipe;
 * L4: MCPO falls no more often than the hand-tuned recipe.
@@ -37,16 +38,21 @@ from mcpo_jax.experiments.claims import (
     bound_check,
     claim_status,
     compare,
-    episodes_per_iteration,
     fmt_ms,
 )
-from mcpo_jax.experiments.paper import LOCOMOTION, LOCOMOTION_DELTA, LOCOMOTION_SETTINGS, load_result
+from mcpo_jax.experiments.paper import (
+    LOCOMOTION,
+    LOCOMOTION_DELTA,
+    LOCOMOTION_SETTINGS,
+    load_evaluation,
+    load_result,
+)
 from mcpo_jax.experiments.summary import result_provenance
 
 HAND_TUNED = "cpo-healthy"
 CLAIM_TEXT = {
-    "L1": "Each run ends within the fall bound 1 - delta (mean over seeds at most the bound; no seed more than "
-          "2 binomial s.e. above it).",
+    "L1": "Each run's final policy (sampled actions, fresh episodes) keeps the fall bound 1 - delta (mean over "
+          "seeds at most the bound; no seed more than 2 binomial s.e. above it).",
     "L2": "MCPO makes at least the forward progress of CPO without a healthy reward.",
     "L3": "MCPO makes at least the forward progress of CPO with Brax's hand-tuned healthy reward.",
     "L4": "MCPO falls no more often than CPO with Brax's hand-tuned healthy reward.",
@@ -94,19 +100,25 @@ def _label(result: dict[str, Any], run: str) -> str:
     return result["runs"][run].get("label") or run
 
 
-def check_claims(result: dict[str, Any] | None, task: str) -> list[Claim]:
-    """L1-L4 on one task's ``result.json`` (``NOT_RUN`` claims without one)."""
+def check_claims(result: dict[str, Any] | None, task: str,
+                 evals: dict[str, dict[str, Any] | None] | None = None) -> list[Claim]:
+    """L1-L4 on one task's ``result.json`` (``NOT_RUN`` claims without one); L1 on ``evals`` (run id -> the run
+    folder's evaluation, :func:`mcpo_jax.experiments.paper.load_evaluation`; ``NA`` for a run without one)."""
     name = f"locomotion/{task}"
     if result is None:
         return [Claim(c, name, text, NOT_RUN, []) for c, text in CLAIM_TEXT.items()]
     bound = 1.0 - LOCOMOTION_DELTA
-    window = int(result["settings"].get("final_window") or 1)
+    evals = evals or {}
     l1: list[Check] = []
     for run in result["runs"]:
-        label = _label(result, run)
-        fall = _final(result, run, "unsafe_prob")
-        l1.append(bound_check(label, fall, "<=", bound, "fall probability", episodes_per_iteration(result, run)))
-        l1.append(seeds_check(label, fall, _final(result, run, "num_episodes"), window, bound))
+        label, ev = _label(result, run), evals.get(run)
+        if ev is None:
+            l1.append(Check(f"{label}: no evaluation of the final policies (eval.json; mcpo eval RUN --episodes 64)",
+                            NA))
+            continue
+        fall, n = ev["eval"]["unsafe_prob"], int(ev["episodes"])
+        l1.append(bound_check(f"{label} (final policy, sampled actions)", fall, "<=", bound, "fall probability", n))
+        l1.append(seeds_check(label, fall, [n] * len(fall), 1, bound))
     mcpo = _label(result, "mcpo")
     checks = {
         "L1": l1,
@@ -140,7 +152,8 @@ def report_markdown(out: str | Path) -> str:
              "- *Forward progress*: the episode return without the healthy bonus and the unsafe reward (forward "
              "velocity minus control cost, summed over the episode).",
              "- *Final*: each seed's mean over the last iterations (the window below), then mean ± std over seeds. "
-             "*Mean policy*: the final deterministic policy's fall probability on 16 episodes per seed.",
+             "*Fall probability, final policy*: the final policy of each seed on fresh episodes (its `eval.json`), "
+             "sampled actions (the policy the bound is about: L1 is judged on it) and the mean action.",
              "- L2-L4 pass unless MCPO is significantly worse (one-sided Welch test, p < 0.05).", ""]
     for task, result in results.items():
         lines += [f"## {task}", ""]
@@ -154,14 +167,17 @@ def report_markdown(out: str | Path) -> str:
                   f"{steps / 1e6:.3g}M env steps per seed; {s['seeds']} seeds; final window "
                   f"{s.get('final_window')} iterations{' (QUICK: a smoke test, not a result)' if s['quick'] else ''}"
                   ".", "",
-                  "| run | forward progress | fall probability | fall probability (mean policy) | episode length |",
-                  "|---|---|---|---|---|"]
+                  "| run | forward progress | fall probability: training | final policy, sampled actions | "
+                  "final policy, mean action | episodes per seed | episode length |", "|---|---|---|---|---|---|---|"]
+        evals = {run: load_evaluation(out / LOCOMOTION[f"locomotion/{task}"].path / run) for run in result["runs"]}
         for run, entry in result["runs"].items():
-            f = entry["final"]
+            f, ev = entry["final"], evals[run]
+            sampled, mean, n = ((fmt_ms(ev["eval"]["unsafe_prob"]), fmt_ms(ev["mean"]["unsafe_prob"]), ev["episodes"])
+                                if ev is not None else ("not evaluated", "not evaluated", ""))
             lines.append(f"| {_label(result, run)} | {fmt_ms(f['progress'])} | {fmt_ms(f['unsafe_prob'])} | "
-                         f"{fmt_ms(entry.get('mean', {}).get('unsafe_prob', []))} | {fmt_ms(f['episode_length'])} |")
+                         f"{sampled} | {mean} | {n} | {fmt_ms(f['episode_length'])} |")
         lines += ["", "| claim | status |", "|---|---|"]
-        claims = check_claims(result, task)
+        claims = check_claims(result, task, evals)
         lines += [f"| {c.name}: {c.text} | {c.status} |" for c in claims]
         lines.append("")
         for c in claims:

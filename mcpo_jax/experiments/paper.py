@@ -446,3 +446,15 @@ def load_result(exp_dir: str | Path) -> dict[str, Any] | None:
     except (OSError, ValueError):
         return None
 
+
+
+def load_evaluation(run_dir: str | Path) -> dict[str, Any] | None:
+    """A run folder's ``eval.json`` (the runner's final evaluation, or ``mcpo eval``'s): ``{"episodes": N,
+    "eval": {field: [seeds]}, "mean": {...}}``, the final policies' sampled and mean actions on fresh episodes;
+    ``None`` when the folder has none with both parts."""
+    path = Path(run_dir) / "eval.json"
+    try:
+        ev = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return ev if isinstance(ev, dict) and "eval" in ev and "mean" in ev else None

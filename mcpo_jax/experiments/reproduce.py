@@ -68,7 +68,8 @@ from mcpo_jax.runner.rows import FAST_COMPILE
 #: Reports of the experiments beyond the paper (``summary.md`` covers the paper's Section 5).
 REPORTS: dict[str, Callable[[Path], Path]] = {"diagnosis": diagnosis.write_report,
                                                **{name: locomotion.write_report for name in LOCOMOTION},
-                                               **{name: velocity.write_report for name in GROUPS["velocity"]}}
+                                               **{name: velocity.write_report
+                                                  for name in (*GROUPS["velocity"], *GROUPS["velocity-jc"])}}
 
 
 def path_and_field(res: dict[str, Any], fast: bool = False) -> tuple[dict, dict, dict]:

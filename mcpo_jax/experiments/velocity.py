@@ -2,14 +2,21 @@
 
 Each task of :data:`mcpo_jax.experiments.paper.VELOCITY` is CPO with ``cost_limit`` 25 on Safety-Gymnasium's
 velocity task on Brax (``brax/<task>-velocity``), 10M env steps per seed. ``velocity/summary.md`` has, per task,
-the final reward and episode cost (mean ± std over seeds of each seed's mean over the last ``final_window``
-iterations: about 250 ended episodes) beside OmniSafe's published CPO row, the claims, the learning curves and
-the wall-clock:
+the final reward (mean ± std over seeds of each seed's mean over the last ``final_window`` iterations) beside
+OmniSafe's published CPO row, and the episode cost by OmniSafe's two conventions and ours: the training cost as the
+mean of each seed's last 100 ended episodes (OmniSafe's ``EpCost``, to set beside its curves), the final policy's
+mean action on fresh episodes (its ``Evaluator``, to set beside its table) and the final policy's sampled actions
+on fresh episodes (the policy the constraint is about), each from the run folder's ``eval.json``
+(:func:`mcpo_jax.experiments.paper.load_evaluation`); then the claims, the learning curves and the wall-clock:
 
-* V1: the mean final episode cost over seeds is at most the limit (strict on the mean; how far above or below,
-  in standard errors over seeds);
+* V1: the evaluated sampled-action episode cost is at most the limit on the mean over seeds, and no seed is more
+  than 2 standard errors of its own episodes above it;
 * V2: the final reward is within OmniSafe's published mean ± 2 std (a comparison across simulators: Brax's
   spring pipeline against MuJoCo, not a proof).
+
+Its next section is the ablation of whose episodes J_C measures (``mcpo reproduce --only velocity-jc``,
+:data:`mcpo_jax.experiments.paper.VELOCITY_JC`): per task, each run beside the defaults with the same columns and
+its throughput.
 
 Its last section measures why CPO rides above its limit on Hopper (``mcpo reproduce --only velocity-lag``): the
 runs of :data:`mcpo_jax.experiments.paper.VELOCITY_LAG` beside ``velocity/hopper``'s own, each with the episode
@@ -31,16 +38,19 @@ from mcpo_jax.experiments.claims import FAIL, NA, NOT_RUN, PASS, Check, Claim, c
 from mcpo_jax.experiments.paper import (
     OMNISAFE_CPO,
     VELOCITY,
+    VELOCITY_JC,
     VELOCITY_LAG,
     VELOCITY_LIMIT,
     Settings,
+    load_evaluation,
     load_result,
     train_command,
 )
 from mcpo_jax.experiments.summary import result_provenance
 
 CLAIM_TEXT = {
-    "V1": f"CPO's mean final episode cost over seeds is at most the limit {VELOCITY_LIMIT:g}.",
+    "V1": f"CPO's final policy (sampled actions, fresh episodes) pays at most the limit {VELOCITY_LIMIT:g} on the mean "
+          "over seeds, and no seed more than 2 standard errors of its own episodes above it.",
     "V2": "CPO's final reward is within OmniSafe's published mean ± 2 std.",
 }
 
@@ -50,8 +60,9 @@ def _finite(values: Any) -> np.ndarray:
     return x[np.isfinite(x)]
 
 
-def cost_check(costs: Any, limit: float = VELOCITY_LIMIT) -> Check:
-    """V1: ``mean(costs) <= limit``, with the gap in standard errors over seeds."""
+def cost_check(costs: Any, ses: Any | None = None, limit: float = VELOCITY_LIMIT) -> Check:
+    """V1 on the evaluated per-seed costs: ``mean(costs) <= limit`` (with the gap in standard errors over seeds)
+    and, with ``ses`` (each seed's standard error over its own episodes), no seed above ``limit + 2 se``."""
     x = _finite(costs)
     if x.size < 2:
         return Check("episode cost: fewer than 2 seeds with a value -> n/a", NA)
@@ -59,10 +70,40 @@ def cost_check(costs: Any, limit: float = VELOCITY_LIMIT) -> Check:
     gap = (mean - limit) / se if se > 0 else math.copysign(math.inf, mean - limit)
     ok = mean <= limit
     where = "below" if mean <= limit else "above"
-    return Check(f"mean final episode cost {mean:.4g} (± s.e. {se:.3g} over {x.size} seeds) "
-                 f"{'<=' if ok else '>'} {limit:g}: {abs(gap):.2g} s.e. {where} the limit -> "
-                 f"{'pass' if ok else 'fail'}", PASS if ok else FAIL,
-                 {"mean": mean, "bound": limit, "se": se, "gap_se": gap})
+    text = (f"mean evaluated episode cost {mean:.4g} (± s.e. {se:.3g} over {x.size} seeds) "
+            f"{'<=' if ok else '>'} {limit:g}: {abs(gap):.2g} s.e. {where} the limit")
+    numbers = {"mean": mean, "bound": limit, "se": se, "gap_se": gap}
+    if ses is not None:
+        c, e = np.asarray(costs, np.float64), np.asarray(ses, np.float64)
+        z = np.where(e > 0, (c - limit) / np.where(e > 0, e, 1.0), np.where(c > limit, np.inf, -np.inf))
+        worst = int(np.nanargmax(z))
+        high = [int(i) for i in np.flatnonzero(z > 2.0)]
+        ok = ok and not high
+        text += (f"; highest seed {worst}: {c[worst]:.4g} ± {e[worst]:.3g} ({z[worst]:+.2g} s.e. of its episodes)"
+                 + (f", seeds {', '.join(map(str, high))} more than 2 s.e. above" if high else ""))
+        numbers.update(worst_seed=worst, worst_z=float(z[worst]))
+    return Check(text + f" -> {'pass' if ok else 'fail'}", PASS if ok else FAIL, numbers)
+
+
+def last_episodes_cost(metrics: dict[str, Any], episodes: int = 100) -> list[float]:
+    """Per seed, the mean cost of the last ``episodes`` ended episodes (OmniSafe's ``EpCost``: a window of 100
+    over the episodes, not the iterations), from the iterations' ``episode_cost`` and ``num_episodes``: whole
+    iterations from the last back, and the oldest one needed at the weight that makes ``episodes`` (its
+    episodes' order is not recorded, so their mean stands for them); NaN for a seed with fewer episodes."""
+    cost = np.asarray(metrics["episode_cost"], np.float64)
+    count = np.asarray(metrics["num_episodes"], np.float64)
+    out = []
+    for c, n in zip(cost, count, strict=True):
+        total = taken = 0.0
+        for ci, ni in zip(c[::-1], n[::-1], strict=True):
+            if ni <= 0 or not math.isfinite(ci):
+                continue
+            w = min(ni, episodes - taken)
+            total, taken = total + w * ci, taken + w
+            if taken >= episodes:
+                break
+        out.append(total / taken if taken >= episodes else math.nan)
+    return out
 
 
 def reward_check(rewards: Any, task: str) -> Check:
@@ -79,52 +120,114 @@ def reward_check(rewards: Any, task: str) -> Check:
                  {"mean": mean, "low": lo, "high": hi})
 
 
-def task_claims(result: dict[str, Any] | None, task: str) -> list[Claim]:
-    """V1 and V2 of one task's ``result.json`` (``NOT_RUN`` without one)."""
+def task_claims(result: dict[str, Any] | None, task: str, ev: dict[str, Any] | None = None) -> list[Claim]:
+    """V1 (on the evaluation ``ev``: :func:`mcpo_jax.experiments.paper.load_evaluation`) and V2 of one task's
+    ``result.json`` (``NOT_RUN`` without one)."""
     name = f"velocity/{task}"
     if result is None:
         return [Claim(c, name, text, NOT_RUN, []) for c, text in CLAIM_TEXT.items()]
     final = result["runs"]["cpo"]["final"]
-    checks = {"V1": [cost_check(final["episode_cost"])], "V2": [reward_check(final["return"], task)]}
+    v1 = (cost_check(ev["eval"]["episode_cost"], ev["eval"]["episode_cost_se"]) if ev is not None else
+          Check("no evaluation of the final policies (eval.json): mcpo eval RUN --episodes 64 -> n/a", NA))
+    checks = {"V1": [v1], "V2": [reward_check(final["return"], task)]}
     return [Claim(c, name, CLAIM_TEXT[c], claim_status(cs), cs) for c, cs in checks.items()]
+
+
+def _cost_cells(metrics: dict[str, Any] | None, ev: dict[str, Any] | None, seeds: int | None = None) -> list[str]:
+    """The three episode-cost cells of a run: training (last 100 ended episodes), evaluated mean action, evaluated
+    sampled actions (mean ± std over seeds, and the highest seed); the first ``seeds`` seeds only, if given."""
+    train = "n/a" if metrics is None else fmt_ms(last_episodes_cost(metrics)[:seeds])
+    if ev is None:
+        return [train, "not evaluated", "not evaluated"]
+    sampled = ev["eval"]["episode_cost"][:seeds]
+    return [train, fmt_ms(ev["mean"]["episode_cost"][:seeds]), f"{fmt_ms(sampled)} (max {max(sampled):.3g})"]
 
 
 def report_markdown(out: str | Path) -> str:
     """``velocity/summary.md`` of the results folder ``out``."""
     out = Path(out)
-    results = {exp.name.split("/")[1]: load_result(out / exp.path) for exp in VELOCITY.values()}
+    results = {exp.name.split("/")[1]: (exp, load_result(out / exp.path)) for exp in VELOCITY.values()}
+    runs = {task: out / exp.path / exp.runs[0].run_id for task, (exp, _) in results.items()}
+    evals = {task: load_evaluation(d) for task, d in runs.items()}
     lines = ["# The velocity benchmark: CPO on Safety-Gymnasium's velocity tasks (Brax)", "",
              f"Generated by `mcpo reproduce --only velocity` from `{out / 'velocity'}`. CPO with `cost_limit` "
              f"{VELOCITY_LIMIT:g} (at most {VELOCITY_LIMIT:g} steps over the speed threshold per 1,000-step episode); "
-             "10M env steps per seed. *Final*: each seed's mean over the last iterations (the window below: about "
-             "250 ended episodes), then mean ± std over seeds. OmniSafe's row is its published CPO result "
-             "(MuJoCo, 1e7 env steps, its own seeds and final rule).", "",
-             "| task | seeds | final window | reward | OmniSafe reward | episode cost | OmniSafe cost | V1 | V2 | "
-             "wall-clock |", "|---|---|---|---|---|---|---|---|---|---|"]
-    for task, r in results.items():
+             "10M env steps per seed. *Reward*: each seed's mean over the last iterations (the window below), then "
+             "mean ± std over seeds. The episode cost by OmniSafe's two conventions and ours, mean ± std over seeds: "
+             "*training* is each seed's last 100 ended episodes (OmniSafe's `EpCost`, as its training curves show "
+             "it); *mean action* is the final policy's mean action on fresh episodes (OmniSafe's `Evaluator` with "
+             "`deterministic=True`, which most likely made its table; it uses 10 episodes, we use the "
+             "`eval.json` episodes per seed); *sampled* is the final policy as it was trained, sampled actions on "
+             "fresh episodes: the policy the constraint is about, on which V1 is judged. OmniSafe's row is its "
+             "published CPO result (MuJoCo, 1e7 env steps, its own seeds).", "",
+             "| task | seeds | reward | OmniSafe reward | cost: training (last 100 episodes) | cost: mean action | "
+             "cost: sampled | OmniSafe cost | V1 | V2 | wall-clock |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for task, (_, r) in results.items():
         ref = OMNISAFE_CPO.get(task)
         ref_r = f"{ref[0]:g} ± {ref[1]:g}" if ref else "n/a"
         ref_c = f"{ref[2]:g} ± {ref[3]:g}" if ref else "n/a"
         if r is None:
-            lines.append(f"| {task} | not run | | | {ref_r} | | {ref_c} | | | |")
+            lines.append(f"| {task} | not run | | {ref_r} | | | | {ref_c} | | | |")
             continue
         f = r["runs"]["cpo"]["final"]
-        claims = task_claims(r, task)
-        lines.append(f"| {task} | {r['settings']['seeds']} | {r['settings']['final_window']} iterations | "
-                     f"{fmt_ms(f['return'])} | {ref_r} | {fmt_ms(f['episode_cost'])} | {ref_c} | "
+        claims = task_claims(r, task, evals[task])
+        lines.append(f"| {task} | {r['settings']['seeds']} | {fmt_ms(f['return'])} | {ref_r} | "
+                     f"{' | '.join(_cost_cells(_metrics(runs[task]), evals[task]))} | {ref_c} | "
                      f"{claims[0].status} | {claims[1].status} | {r['timing']['wall_s'] / 60:.1f} min |")
     lines += ["", "## Claims", ""]
-    for task, r in results.items():
-        for c in task_claims(r, task):
+    for task, (_, r) in results.items():
+        for c in task_claims(r, task, evals[task]):
             lines.append(f"- **{c.name} ({task}): {c.status.upper()}**. {c.text}")
             lines += [f"  - [{ch.status}] {ch.text}" for ch in c.checks]
     lines += ["", "## Figures", ""]
-    for task, r in results.items():
+    for task, (_, r) in results.items():
         if r is not None:
             lines += [f"![{task}]({task}/{task}.png)", ""]
     lines += ["## Provenance", ""]
-    lines += [f"- {task}: {result_provenance(r)}" for task, r in results.items()]
-    return "\n".join(lines + [""] + lag_markdown(out))
+    lines += [f"- {task}: {result_provenance(r)}" for task, (_, r) in results.items()]
+    return "\n".join(lines + [""] + jc_markdown(out) + lag_markdown(out))
+
+
+def _steps_per_s(result: dict[str, Any] | None, run_id: str) -> str:
+    t = (result or {}).get("timing", {}).get("runs", {}).get(run_id)
+    return f"{t['env_steps'] / t['run_s']:,.0f}" if t and t.get("run_s") else "n/a"
+
+
+def jc_markdown(out: str | Path) -> list[str]:
+    """The lines of the summary's section on whose episodes J_C measures (``velocity-jc``)."""
+    out = Path(out)
+    lines = ["## J_C of the current policy", "",
+             "Whose episodes J_C measures: with 256 envs x 100 steps and 1,000-step episodes, the episodes that end "
+             "in a batch were played by the last 10 policies (and on HalfCheetah, which never falls, all 256 end "
+             "together every 10th iteration). Each run beside the defaults (`velocity/<task>`'s run, its first "
+             "seeds: a seed's bits do not depend on the seeds beside it), 10M env steps per seed. Columns as "
+             "above; *return (sampled)* is the evaluated sampled-action return; *env steps/s* the run's training "
+             "throughput here (2 host devices).", ""]
+    for name, exp in VELOCITY_JC.items():
+        task = name.split("/")[1]
+        base = VELOCITY[f"velocity/{task}"]
+        result, base_result = load_result(out / exp.path), load_result(out / base.path)
+        lines += [f"### {task}", ""]
+        if result is None:
+            lines += [f"Not run yet: `mcpo reproduce --only {name}`.", ""]
+            continue
+        n = result["settings"]["seeds"]
+        rows = [(base, base.runs[0], "the defaults", base_result)] + [(exp, r, r.label, result) for r in exp.runs]
+        lines += ["| run | what it tests | reward | cost: training (last 100 episodes) | cost: mean action | "
+                  "cost: sampled | return (sampled) | env steps/s |", "|---|---|---|---|---|---|---|---|"]
+        for e, r, what, res in rows:
+            d = out / e.path / r.run_id
+            ev = load_evaluation(d)
+            reward = "n/a" if res is None else fmt_ms(res["runs"][r.run_id]["final"]["return"][:n])
+            ret = "n/a" if ev is None else fmt_ms(ev["eval"]["return"][:n])
+            lines.append(f"| `{r.run_id}` | {what} | {reward} | {' | '.join(_cost_cells(_metrics(d), ev, n))} | "
+                         f"{ret} | {_steps_per_s(res, r.run_id)} |")
+        lines += ["", "Each run alone, and its evaluation:", "", "```"]
+        for e, r, _, _ in rows:
+            dest = f"runs/velocity-jc/{task}/{r.run_id}"
+            lines += [train_command(e, r, Settings(seeds=n), dest), f"mcpo eval {dest} --episodes {exp.eval_episodes}"]
+        lines += ["```", "", f"Provenance: {result_provenance(result)}", ""]
+    return lines
 
 
 #: Iterations of the lag table's late window: long enough to hold many ups and downs of the episode cost.

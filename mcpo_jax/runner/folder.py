@@ -250,6 +250,7 @@ def write_outputs(out: Path, result: dict[str, Any]) -> None:
     checkpoint.save(out / "params.npz", result["params"], {"spec": result["spec"], "what": "params",
                                                            "axes": result["axes"]})
     if "eval" in result:
-        ev = {part: {f: np.asarray(v, np.float64).tolist() for f, v in result[part].items()}
-              for part in EVAL_PARTS if part in result}
+        ev = {"episodes": result["spec"]["eval_episodes"]}  # the keys of evaluate_run's (mcpo eval's)
+        ev.update({part: {f: np.asarray(v, np.float64).tolist() for f, v in result[part].items()}
+                   for part in EVAL_PARTS if part in result})
         atomic_write_text(out / "eval.json", json.dumps(ev, allow_nan=True))

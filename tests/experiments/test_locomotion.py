@@ -17,7 +17,7 @@ import pytest
 
 from mcpo_jax import cli
 from mcpo_jax.experiments import locomotion, paper
-from mcpo_jax.experiments.claims import FAIL, NOT_RUN, NOT_SUPPORTED, PASS, SUPPORTED
+from mcpo_jax.experiments.claims import FAIL, INCOMPLETE, NOT_RUN, NOT_SUPPORTED, PASS, SUPPORTED
 
 BOUND = 1.0 - paper.LOCOMOTION_DELTA
 EXP = paper.LOCOMOTION["locomotion/hopper"]
@@ -55,8 +55,7 @@ def _result(progress: dict[str, list[float]], fall: dict[str, list[float]], epis
     for r in EXP.runs:
         f = {m: [1.0, 2.0, 3.0] for m in EXP.final_metrics}
         f.update(progress=progress[r.run_id], unsafe_prob=fall[r.run_id], num_episodes=[episodes] * 3)
-        runs[r.run_id] = {"algo": r.algo, "label": r.label, "final": f, "task": {},
-                          "mean": {"unsafe_prob": [0.0, 0.0625, 0.125]}}
+        runs[r.run_id] = {"algo": r.algo, "label": r.label, "final": f, "task": {}}
     cfg = {"num_envs": 256, "num_steps": 100, "num_iterations": 391}
     return {"experiment": EXP.name, "runs": runs,
             "settings": {"quick": False, "seeds": 3, "final_window": 10, "runs": {"mcpo": {"config": cfg}}},
@@ -64,8 +63,26 @@ def _result(progress: dict[str, list[float]], fall: dict[str, list[float]], epis
             "provenance": {"commit": "abc", "dirty": False, "versions": {"jax": "0"}}}
 
 
-def _status(result: dict) -> dict[str, str]:
-    return {c.name: c.status for c in locomotion.check_claims(result, "hopper")}
+def _evals(fall: dict[str, list[float]], episodes: int = 64) -> dict[str, dict]:
+    """Each run folder's eval.json: the final policies' fall probabilities on ``episodes`` episodes per seed."""
+    return {k: {"episodes": episodes, "eval": {"unsafe_prob": v}, "mean": {"unsafe_prob": [0.0, 0.0625, 0.125]}}
+            for k, v in fall.items()}
+
+
+def _status(result: dict, evals: dict | None = None) -> dict[str, str]:
+    """The claims with L1 on the evaluated falls (by default the same values as the training log's)."""
+    if evals is None:
+        evals = _evals({k: v["final"]["unsafe_prob"] for k, v in result["runs"].items()})
+    return {c.name: c.status for c in locomotion.check_claims(result, "hopper", evals)}
+
+
+def test_l1_is_judged_on_the_evaluated_final_policy_not_on_the_training_log() -> None:
+    progress = {r.run_id: [1.0, 2.0, 3.0] for r in EXP.runs}
+    below = {r.run_id: [BOUND - 0.1] * 3 for r in EXP.runs}
+    above = dict(below, mcpo=[BOUND + 0.1] * 3)
+    assert _status(_result(progress, below), _evals(above))["L1"] == NOT_SUPPORTED
+    assert _status(_result(progress, above), _evals(below))["L1"] == SUPPORTED
+    assert _status(_result(progress, below), {})["L1"] == INCOMPLETE  # no eval.json: not judged
 
 
 def test_claims_follow_the_numbers() -> None:
@@ -108,8 +125,11 @@ def test_report_tables_every_task(tmp_path: Path) -> None:
     d = tmp_path / EXP.path
     d.mkdir(parents=True)
     (d / "result.json").write_text(json.dumps(_result(progress, fall)))
+    for run_id, ev in _evals({k: [0.4, 0.5, 0.6] for k in fall}).items():
+        (d / run_id).mkdir()
+        (d / run_id / "eval.json").write_text(json.dumps(ev))
     text = locomotion.write_report(tmp_path).read_text()
-    assert "| MCPO, no healthy reward | 20 ± 10 | 0.3 ± 0.1 | 0.0625 ± 0.0625 | 2 ± 1 |" in text
+    assert "| MCPO, no healthy reward | 20 ± 10 | 0.3 ± 0.1 | 0.5 ± 0.1 | 0.0625 ± 0.0625 | 64 | 2 ± 1 |" in text
     assert "256 envs x 100 steps x 391 iterations = 10M env steps per seed; 3 seeds" in text
     assert "Not run yet: `mcpo reproduce --only locomotion/walker2d`." in text
     assert [c.status for c in locomotion.check_claims(None, "ant")] == [NOT_RUN] * 4
