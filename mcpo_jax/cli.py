@@ -207,9 +207,13 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     names = paper.parse_only(args.only)
     out = Path(args.out)
     if args.summary_only:
-        from mcpo_jax.experiments.reproduce import REPORTS
+        from mcpo_jax.experiments.reproduce import REPORTS, redraw
         from mcpo_jax.experiments.summary import write_summary
 
+        for name in names if args.only else paper.EXPERIMENTS:  # the curve figures, from the run folders
+            fig = redraw(paper.EXPERIMENTS[name], out)
+            if fig is not None:
+                print(f"{name}: {fig}")
         print(f"summary: {write_summary(out)}")
         written = set()
         for name, write_report in REPORTS.items():  # the experiments beyond the paper that have run

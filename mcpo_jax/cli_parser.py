@@ -194,7 +194,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="results", help="results folder (default results)")
     p.add_argument("--eval-episodes", type=int, default=None,
                    help="task episodes per seed (default: the experiment's, 1000 for Section 5)")
-    p.add_argument("--summary-only", action="store_true", help="only rebuild summary.md from the results on disk")
+    p.add_argument("--summary-only", action="store_true",
+                   help="only rebuild the reports and the curve figures from the results on disk (no training)")
     p.add_argument("--force", action="store_true", help="replace results and checkpoints of other settings")
     _size_flags(p, "default: the experiment's, 10 for Section 5, 4 for diagnosis, 6 for locomotion and velocity; "
                    "--quick 2")

@@ -45,9 +45,9 @@ def report_markdown(out: str | Path) -> str:
         f"{' (QUICK: a smoke test, not a result)' if s['quick'] else ''}.",
         f"- *Final*: the mean over the last {result['settings']['final_window']} iterations of each seed, then "
         f"mean ± std over seeds. *Mean policy*: the final deterministic policy on "
-        f"{s.get('mean_eval_episodes') or s.get('eval_episodes', 0)} episodes per seed. *p*: one-sided Welch tests against the defaults of "
-        "the ablation's algorithm, that it falls less often (beside the fall probability) and that it makes more "
-        "forward progress (beside the progress).", "",
+        f"{s.get('mean_eval_episodes') or s.get('eval_episodes', 0)} episodes per seed. *p*: one-sided Welch tests "
+        "against the defaults of the ablation's algorithm, that it falls less often (beside the fall probability) "
+        "and that it makes more forward progress (beside the progress).", "",
         "| run | hypothesis | fall probability (training) | p | fall probability (mean policy) | forward progress "
         "| p | episode length |", "|---|---|---|---|---|---|---|---|"]
     for r in DIAGNOSIS.runs:

@@ -173,13 +173,10 @@ ABLATIONS: tuple[tuple[str, str, str, tuple[tuple[str, Any], ...]], ...] = (
     ("mcpo-combined", "mcpo", "cost discount 1, c per episode and twice the heads' fit, together",
      (("cost_gamma", 1.0), ("constraint_units", "per_episode"), ("value_epochs", 6))),
 )
-_PALETTE = ("#d62728", "#ff7f0e", "#bcbd22", "#8c564b", "#e377c2", "#7f7f7f", "#17becf", "#9467bd", "#000000",
-            "#1f77b4", "#2ca02c", "#98df8a", "#aec7e8", "#393b79", "#637939", "#e7ba52", "#843c39", "#7b4173")
-
 DIAGNOSIS = Experiment(
     "diagnosis", "Diagnosis: CPO and MCPO on Brax Hopper, no healthy reward, falling unsafe (delta 0.5)",
-    tuple(Run(run_id, algo, _HOP, _NO_HEALTHY, DIAGNOSIS_DELTA, label, color, config)
-          for (run_id, algo, label, config), color in zip(ABLATIONS, _PALETTE, strict=True)),
+    tuple(Run(run_id, algo, _HOP, _NO_HEALTHY, DIAGNOSIS_DELTA, label, config=config)
+          for run_id, algo, label, config in ABLATIONS),
     # The same env steps for every ablation but cpo-long (twice) and cpo-batch-4x-long (4x): 200 x 256 x 100 =
     # 5.1M per seed, 4 seeds.
     iterations=200, kind="curves", panels=_PROGRESS_PANELS, seeds=4, num_envs=256, num_steps=100,
@@ -267,8 +264,8 @@ VELOCITY_LAG_RUNS: tuple[tuple[str, str, tuple[tuple[str, Any], ...]], ...] = (
 VELOCITY_LAG = dataclasses.replace(
     VELOCITY["velocity/hopper"], name="velocity-lag", folder="velocity/hopper-lag", seeds=2,
     title="Why CPO rides above its limit on Hopper's velocity task",
-    runs=tuple(Run(run_id, "cpo", "brax/hopper-velocity", (), 0.5, label, color, config)
-               for (run_id, label, config), color in zip(VELOCITY_LAG_RUNS, ("#1f77b4", "#2ca02c"), strict=True)))
+    runs=tuple(Run(run_id, "cpo", "brax/hopper-velocity", (), 0.5, label, config=config)
+               for run_id, label, config in VELOCITY_LAG_RUNS))
 #: Which J_C keeps the evaluated cost of the final policy within the limit: (run id, what it tests, its Config
 #: fields), each task's runs beside ``velocity/<task>``'s own (the defaults, its first 2 seeds).
 VELOCITY_JC_RUNS: tuple[tuple[str, str, tuple[tuple[str, Any], ...]], ...] = (
@@ -286,9 +283,8 @@ def _velocity_jc(task: str) -> Experiment:
     return dataclasses.replace(
         VELOCITY[f"velocity/{task}"], name=f"velocity-jc/{task}", folder=f"velocity-jc/{task}", seeds=2,
         title=f"J_C of the current policy: CPO on {task}'s velocity task",
-        runs=tuple(Run(run_id, "cpo", f"brax/{task}-velocity", (), 0.5, label, color, config)
-                   for (run_id, label, config), color in zip(VELOCITY_JC_RUNS, ("#1f77b4", "#2ca02c", "#9467bd"),
-                                                             strict=True)))
+        runs=tuple(Run(run_id, "cpo", f"brax/{task}-velocity", (), 0.5, label, config=config)
+                   for run_id, label, config in VELOCITY_JC_RUNS))
 
 
 VELOCITY_JC = {f"velocity-jc/{task}": _velocity_jc(task) for task in VELOCITY_TASKS}

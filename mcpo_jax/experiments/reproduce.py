@@ -38,6 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import envs_jax
 from envs_jax.geometry import crossing_length
 from mcpo_jax.algo import evaluate
 from mcpo_jax.atomic import atomic_write_text
@@ -135,7 +136,6 @@ def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, forc
     curves: dict[str, dict[str, np.ndarray]] = {}
     task: dict[str, np.ndarray] = {}
     field_panels: list[dict[str, Any]] = []
-    styles: dict[str, tuple[str, str]] = {}
     files = ["result.json", "timing.json", "final.csv", f"{exp.stem}.png", f"{exp.stem}.csv"]
     for r in exp.runs:
         res = run(run_config(exp, r, settings), r.env, r.env_overrides(), seeds=settings.seeds,
@@ -162,7 +162,6 @@ def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, forc
             field_panels.append(_field_panel(r, res["env_params"], data))
         else:
             curves[r.run_id] = metrics
-            styles[r.run_id] = (r.color or plots.color(r.algo), r.label or plots.label(r.algo))
             if "return" in tp:
                 task[r.run_id] = np.asarray(tp["return"])
         runs[r.run_id] = entry
@@ -173,11 +172,7 @@ def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, forc
     if writer and exp.kind == "fields":
         plots.vector_fields(exp_dir / f"{exp.stem}.png", exp_dir / f"{exp.stem}.csv", exp.title, field_panels)
     elif writer:
-        delta = exp.runs[0].delta
-        bounds = ({"unsafe_prob": (1.0 - delta, f"1 - delta = {1.0 - delta:g}")} if exp.bounds is None
-                  else {m: (v, label) for m, v, label in exp.bounds})
-        plots.learning_curves(exp_dir / f"{exp.stem}.png", exp_dir / f"{exp.stem}.csv", exp.title, curves,
-                              exp.panels, bounds=bounds, task=task if exp.task_panel else None, styles=styles)
+        plot_curves(exp, exp_dir, curves, task, getattr(res["env"], "max_steps", None))
     if writer:
         _write_final_csv(exp_dir / "final.csv", runs, exp.final_metrics)
     tr = timing["runs"].values()
@@ -190,6 +185,58 @@ def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, forc
         atomic_write_text(exp_dir / "timing.json", json.dumps(timing, indent=2))
         atomic_write_text(exp_dir / "result.json", json.dumps(result, indent=1))
     return result
+
+
+def run_styles(exp: Experiment) -> dict[str, tuple[str, str]]:
+    """Each run's colour and legend label: the run's own colour if set, else its algorithm's when the run is
+    the algorithm's plain run (``run_id == algo``: CPO red, MCPO blue), else the next colour of
+    :data:`mcpo_jax.report.plots.PALETTE` (never red or blue)."""
+    styles, k = {}, 0
+    for r in exp.runs:
+        if r.color:
+            c = r.color
+        elif r.run_id == r.algo:
+            c = plots.color(r.algo)
+        else:
+            c, k = plots.palette(k), k + 1
+        styles[r.run_id] = (c, r.label or plots.label(r.algo))
+    return styles
+
+
+def plot_curves(exp: Experiment, exp_dir: Path, curves: dict[str, dict[str, np.ndarray]],
+                task: dict[str, np.ndarray], max_steps: int | None) -> None:
+    """``<exp>.png`` and ``<exp>.csv`` of a curves experiment from its runs' metrics (``[seeds, iterations]``,
+    derived metrics included) and task performances; the episode length is bounded by the time limit."""
+    delta = exp.runs[0].delta
+    bounds = ({"unsafe_prob": (1.0 - delta, f"1 - delta = {1.0 - delta:g}")} if exp.bounds is None
+              else {m: (v, label) for m, v, label in exp.bounds})
+    ranges = {"episode_length": (0.0, float(max_steps))} if max_steps else None
+    plots.learning_curves(exp_dir / f"{exp.stem}.png", exp_dir / f"{exp.stem}.csv", exp.title, curves,
+                          exp.panels, bounds=bounds, task=task if exp.task_panel else None, styles=run_styles(exp),
+                          ranges=ranges)
+
+
+def redraw(exp: Experiment, out: str | Path) -> Path | None:
+    """Redraw a curves experiment's figure from what is on disk (its runs' ``metrics.json`` and the task
+    performance in ``result.json``), no training; ``None`` when it has no result or is not a curves figure."""
+    exp_dir = Path(out) / exp.path
+    result = load_result(exp_dir)
+    if result is None or exp.kind != "curves":
+        return None
+    curves, task = {}, {}
+    for r in exp.runs:
+        path = exp_dir / r.run_id / "metrics.json"
+        if not path.exists():
+            return None
+        metrics = {k: np.asarray(v, np.float64) for k, v in json.loads(path.read_text()).items()}
+        curves[r.run_id] = exp.derive(metrics, r) if exp.derive is not None else metrics
+        tp = result["runs"].get(r.run_id, {}).get("task", {})
+        if "return" in tp:
+            task[r.run_id] = np.asarray(tp["return"])
+    spec = json.loads((exp_dir / exp.runs[0].run_id / "config.json").read_text())
+    env = envs_jax.make(spec["env"], **spec["env_overrides"])[0]
+    plot_curves(exp, exp_dir, curves, task, getattr(env, "max_steps", None))
+    return exp_dir / f"{exp.stem}.png"
 
 
 def _per_seed(part: dict[str, Any]) -> dict[str, list[float]]:

@@ -1,9 +1,17 @@
 """Figures of the paper's experiments (matplotlib, Agg canvas; no pyplot state is touched).
 
-- :func:`learning_curves`: Figures 3, 4, 5 and 7: one panel per training metric (mean over seeds and
-  a t-based 95% band, ``mean +- t_{0.975, n-1} * std / sqrt(n)``, see :func:`mcpo_jax.report.significance.mean_ci`),
-  optional horizontal bound lines (the ``1 - delta`` of the unsafe probability) and optionally a final
+- :func:`learning_curves`: Figures 3, 4, 5 and 7 and the experiments beyond the paper: one panel per training
+  metric, optional horizontal bound lines (the ``1 - delta`` of the unsafe probability) and optionally a final
   panel of the rho = 0 task performance (per-seed points, the mean and its 95% interval per algorithm).
+
+One style for every curve figure: CPO red, MCPO blue, other runs from :data:`PALETTE` (which holds neither);
+with 4 or more seeds the mean over seeds and one band convention, the t-based 95% interval of the mean
+(``mean +- t_{0.975, n-1} * std / sqrt(n)``, :func:`mcpo_jax.report.significance.mean_ci`), clipped to the metric's
+range (:func:`metric_range`); with 2 or 3 seeds each seed's line instead (a t-band of 2 seeds has t = 12.7). A
+line joins the finite iterations only (an iteration where no episode ended is NaN) and carries markers when some
+points are isolated, so a series with gaps stays visible; the x axis starts at the first finite iteration; one
+figure-level legend sits below the panels, outside every axes, with short labels (a run's long text belongs to
+the report); the figure's subtitle says which convention it draws.
 - :func:`vector_fields`: Figure 2: the mean-action field of a policy on a grid, its deterministic
   trajectories and the unsafe regions, one panel per (environment, algorithm).
 
@@ -31,12 +39,50 @@ from mcpo_jax.report.significance import mean_ci
 
 COLORS = {"cpo": "#d62728", "mcpo": "#1f77b4"}
 LABELS = {"cpo": "CPO", "mcpo": "MCPO"}
+#: Colours of runs other than the algorithms' own (never CPO's red or MCPO's blue).
+PALETTE = ("#ff7f0e", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf", "#000000",
+           "#aec7e8", "#98df8a", "#c5b0d5", "#c49c94", "#f7b6d2", "#dbdb8d", "#9edae5", "#393b79", "#637939")
 DPI = 120
+#: Metrics that cannot be negative (their bands are clipped at 0); a ``*_prob`` metric lies in [0, 1].
+NONNEGATIVE = ("episode_cost", "episode_length", "num_episodes", "cost_estimate", "kl", "entropy_bits")
+#: Legend labels longer than this are replaced by the curve's key (the long text is the report's).
+MAX_LABEL = 32
+#: Seeds up to which each seed's line is drawn instead of the mean and its band.
+SEED_LINES = 3
 
 
 def color(algo: str) -> str:
     """The colour of an algorithm (grey for anything else)."""
     return COLORS.get(algo, "#7f7f7f")
+
+
+def palette(i: int) -> str:
+    """The ``i``-th colour for a run that is not an algorithm's own (cycling through :data:`PALETTE`)."""
+    return PALETTE[i % len(PALETTE)]
+
+
+def metric_range(metric: str, ranges: Mapping[str, tuple[float, float]] | None = None) -> tuple[float, float]:
+    """The range a metric's values can take: ``ranges[metric]`` if given, [0, 1] for a ``*_prob``, [0, inf) for
+    :data:`NONNEGATIVE`, else unbounded. Bands are clipped to it."""
+    if ranges and metric in ranges:
+        return ranges[metric]
+    if metric.endswith("_prob"):
+        return 0.0, 1.0
+    return (0.0, np.inf) if metric in NONNEGATIVE else (-np.inf, np.inf)
+
+
+def _isolated(finite: np.ndarray) -> bool:
+    """Whether some finite point has no finite neighbour (a line alone would not show it)."""
+    prev = np.concatenate([[False], finite[:-1]])
+    nxt = np.concatenate([finite[1:], [False]])
+    return bool(np.any(finite & ~prev & ~nxt))
+
+
+def _plot_finite(ax: Any, it: np.ndarray, y: np.ndarray, **kw: Any) -> Any:
+    """A line over the finite points of ``y`` only, with markers when some are isolated."""
+    f = np.isfinite(y)
+    marker = {"marker": "o", "ms": 2.5} if _isolated(f) else {}
+    return ax.plot(it[f], y[f], **marker, **kw)[0]
 
 
 def label(algo: str) -> str:
@@ -82,21 +128,25 @@ def learning_curves(png: str | Path, csv_path: str | Path, title: str,
                     bounds: Mapping[str, tuple[float, str]] | None = None,
                     task: Mapping[str, np.ndarray] | None = None,
                     task_label: str = "task performance (rho = 0)",
-                    styles: Mapping[str, tuple[str, str]] | None = None) -> None:
-    """Panels of training curves (and a task-performance panel) with their CSV.
+                    styles: Mapping[str, tuple[str, str]] | None = None,
+                    ranges: Mapping[str, tuple[float, float]] | None = None) -> Figure:
+    """Panels of training curves (and a task-performance panel) with their CSV, in the style of the module
+    docstring; returns the drawn figure.
 
-    ``curves[algo][metric]`` is ``[seeds, iterations]``; ``panels`` lists ``(metric, y label)``;
-    ``bounds[metric] = (value, label)`` draws a dashed horizontal line; ``task[algo]`` is the per-seed
-    task performance ``[seeds]`` for the last panel. The CSV has one row per (panel, algorithm,
-    iteration): ``mean``, ``ci_low``, ``ci_high`` (95%, t-based), ``n`` (seeds with a value) and the
-    per-seed values; the task panel uses ``iteration = final``; bound lines are rows with
-    ``algo = bound``. ``styles[key] = (colour, label)`` draws a curve key other than an algorithm's
-    (default: :func:`color` and :func:`label` of the key).
+    ``curves[key][metric]`` is ``[seeds, iterations]``; ``panels`` lists ``(metric, y label)``;
+    ``bounds[metric] = (value, label)`` draws a dashed horizontal line; ``task[key]`` is the per-seed
+    task performance ``[seeds]`` for the last panel; ``ranges[metric] = (low, high)`` overrides
+    :func:`metric_range` (e.g. the episode length's time limit). The CSV has one row per (panel, key,
+    iteration): ``mean``, ``ci_low``, ``ci_high`` (95%, t-based, not clipped), ``n`` (seeds with a value) and the
+    per-seed values; the task panel uses ``iteration = final``; bound lines are rows with ``algo = bound``.
+    ``styles[key] = (colour, label)`` draws a curve key other than an algorithm's (default: :func:`color` and
+    :func:`label` of the key).
     """
     styles = dict(styles or {})
 
     def style(key: str) -> tuple[str, str]:
-        return styles.get(key, (color(key), label(key)))
+        c, name = styles.get(key, (color(key), label(key)))
+        return c, (name if len(name) <= MAX_LABEL else key)
 
     bounds = dict(bounds or {})
     metrics = [m for m, _ in panels]
@@ -104,12 +154,15 @@ def learning_curves(png: str | Path, csv_path: str | Path, title: str,
     if task is not None:
         seeds = max([seeds] + [np.asarray(v).shape[0] for v in task.values()])
     n_panels = len(panels) + (task is not None)
-    fig = Figure(figsize=(4.6 * n_panels, 3.8))
+    fig = Figure(figsize=(4.6 * n_panels, 4.4), layout="constrained")
     axes = fig.subplots(1, n_panels, squeeze=False)[0]
     header = ["panel", "metric", "algo", "iteration", "mean", "ci_low", "ci_high", "n",
               *(f"seed_{s}" for s in range(seeds))]
     rows: list[list[Any]] = []
     letters = "abcdefgh"
+    legend: dict[str, Any] = {}
+    curve_seeds = max(np.asarray(per[m]).shape[0] for per in curves.values() for m in metrics)
+    lines = curve_seeds <= SEED_LINES
 
     def seed_cols(values: np.ndarray) -> list[float]:
         vals = [float(v) for v in values]
@@ -117,34 +170,53 @@ def learning_curves(png: str | Path, csv_path: str | Path, title: str,
 
     for p, (metric, ylabel) in enumerate(panels):
         ax = axes[p]
-        for algo, per_metric in curves.items():
+        low, high = metric_range(metric, ranges)
+        first, last = np.inf, -np.inf
+        for key, per_metric in curves.items():
             y = np.asarray(per_metric[metric], dtype=np.float64)
             mean, lo, hi, n = mean_ci(y, axis=0)
             it = np.arange(1, y.shape[1] + 1)
-            c, name = style(algo)
-            ax.plot(it, mean, color=c, label=name, lw=1.6)
-            ax.fill_between(it, lo, hi, color=c, alpha=0.2, lw=0)
+            c, name = style(key)
+            if lines:
+                for s in range(y.shape[0]):
+                    h = _plot_finite(ax, it, y[s], color=c, lw=1.1, alpha=0.85)
+            else:
+                f = n > 0
+                h = _plot_finite(ax, it, mean, color=c, lw=1.6)
+                ax.fill_between(it[f], np.clip(lo[f], low, high), np.clip(hi[f], low, high), color=c, alpha=0.2,
+                                lw=0)
+            legend.setdefault(name, h)
+            finite_it = it[np.isfinite(y).any(axis=0)]
+            if finite_it.size:
+                first, last = min(first, finite_it[0]), max(last, finite_it[-1])
             for i in range(y.shape[1]):
-                rows.append([letters[p], metric, algo, int(it[i]), mean[i], lo[i], hi[i], int(n[i]),
+                rows.append([letters[p], metric, key, int(it[i]), mean[i], lo[i], hi[i], int(n[i]),
                              *seed_cols(y[:, i])])
         if metric in bounds:
             value, blabel = bounds[metric]
-            ax.axhline(value, color="k", ls="--", lw=1.0, label=blabel)
+            legend.setdefault(blabel, ax.axhline(value, color="k", ls="--", lw=1.0))
             rows.append([letters[p], metric, "bound", "", float(value), "", "", "", *([""] * seeds)])
-        if metric.endswith("_prob"):  # a probability: the band is drawn within [0, 1] (the CSV is not clipped)
+        if metric.endswith("_prob"):
             ax.set_ylim(-0.03, 1.03)
+        if np.isfinite(first):
+            ax.set_xlim(first, max(last, first + 1))
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_xlabel("iteration")
         ax.set_ylabel(ylabel)
         ax.set_title(f"({letters[p]}) {ylabel}")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
     if task is not None:
         rows += _task_panel(axes[len(panels)], letters[len(panels)], task, task_label, style, seed_cols)
-    fig.suptitle(title)
-    fig.tight_layout()
+    band = ("lines: each seed" if lines else
+            f"lines: mean over {curve_seeds} seeds; bands: 95% t-interval of the mean")
+    fig.suptitle(f"{title}\n{band}", fontsize=11)
+    labels = list(legend)
+    width = max(len(t) for t in labels) * 4.8 + 36.0  # points per entry at fontsize 8
+    ncols = int(max(1, min(len(labels), fig.get_figwidth() * 72 // width)))
+    fig.legend([legend[k] for k in labels], labels, loc="outside lower center", ncols=ncols, fontsize=8)
     write_csv(csv_path, header, rows)
     save_png(fig, png)
+    return fig
 
 
 def _task_panel(ax: Any, letter: str, task: Mapping[str, np.ndarray], task_label: str,
