@@ -246,7 +246,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def cmd_table1(args: argparse.Namespace) -> int:
-    """``mcpo table1``: Table 1 as Markdown on stdout, ``OUT/table1.md`` and ``OUT/table1.png``."""
+    """``mcpo table1``: Table 1 as Markdown on stdout; with ``--out OUT``, also ``OUT/table1.md`` and
+    ``OUT/table1.png``."""
     from mcpo_jax.experiments import table1_report
 
     print(table1_report.write_table1(args.out, search_layouts=args.search))

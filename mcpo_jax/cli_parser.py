@@ -202,7 +202,8 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
 
     p = sub.add_parser("table1", help="the gridworld of Section 3 and its Table 1 (exact policy evaluation)")
-    p.add_argument("--out", default="results/table1", help="output folder (default results/table1)")
+    p.add_argument("--out", default=None,
+                   help="also write table1.md and table1.png into this folder (default: print only)")
     p.add_argument("--search", action="store_true",
                    help="rerun the exhaustive single-rate layout search (about half a minute)")
 

@@ -148,9 +148,10 @@ def _draw(ax, layout: Layout, title: str) -> None:
     for (x, y), p in risk.items():
         ax.add_patch(plt_rect((x - 0.5, y - 0.5), 1, 1, color="0.92", zorder=0))
         ax.scatter([x], [y], marker="v", s=400, color="0.55", zorder=1)
-        ax.text(x, y - 0.38, f"rho={p:g}", ha="center", va="bottom", fontsize=7, color="0.3")
+        # in the tile's top-left corner, clear of the paths (drawn at the centre and 0.12 either side of it)
+        ax.text(x - 0.46, y + 0.46, f"\u03c1={p:g}", ha="left", va="top", fontsize=7, color="0.3")
     for c, name in ((g.start, "S"), (g.goal, "G")):
-        ax.text(c[0], c[1] + 0.3, name, ha="center", va="center", fontsize=12, weight="bold")
+        ax.text(c[0] - 0.32, c[1] + 0.3, name, ha="center", va="center", fontsize=12, weight="bold")
     vals = policy_values(layout)
     style = {"g": ("tab:green", "-", 0.0), "r": ("tab:red", "--", 0.12), "b": ("tab:blue", ":", -0.12)}
     for k in NAMES:
@@ -191,14 +192,17 @@ def picture(path: str) -> None:
             os.remove(tmp)
 
 
-def write_table1(out: str | os.PathLike = "results/table1", *, search_layouts: bool = False) -> str:
-    """Write ``OUT/table1.md`` and ``OUT/table1.png`` (atomically) and return the Markdown. ``search_layouts``
-    reruns the exhaustive single-rate layout search (about half a minute) and lists its best layouts."""
+def write_table1(out: str | os.PathLike | None = None, *, search_layouts: bool = False) -> str:
+    """The Markdown of Table 1; with ``out``, also write ``OUT/table1.md`` and ``OUT/table1.png`` (atomically).
+    ``search_layouts`` reruns the exhaustive single-rate layout search (about half a minute) and lists its best
+    layouts."""
     for lay in (LAYOUT, TWO_RATE):
         bad = check_layout(lay)
         if bad:  # pragma: no cover - the layouts are constants, checked by the tests
             raise ValueError("\n".join(bad))
     found = search() if search_layouts else None
+    if out is None:
+        return markdown(found=found)
     os.makedirs(out, exist_ok=True)
     png = os.path.join(out, "table1.png")
     picture(png)
