@@ -169,54 +169,75 @@ def learning_curves(png: str | Path, csv_path: str | Path, title: str,
         return vals + [float("nan")] * (seeds - len(vals))
 
     for p, (metric, ylabel) in enumerate(panels):
-        ax = axes[p]
-        low, high = metric_range(metric, ranges)
-        first, last = np.inf, -np.inf
-        for key, per_metric in curves.items():
-            y = np.asarray(per_metric[metric], dtype=np.float64)
+        series = {key: np.asarray(per[metric], dtype=np.float64) for key, per in curves.items()}
+        drawn = curve_panel(axes[p], f"({letters[p]}) {ylabel}", ylabel, series, style, metric_range(metric, ranges),
+                            lines, bounds.get(metric))
+        legend.update({k: v for k, v in drawn.items() if k not in legend})
+        for key, y in series.items():
             mean, lo, hi, n = mean_ci(y, axis=0)
-            it = np.arange(1, y.shape[1] + 1)
-            c, name = style(key)
-            if lines:
-                for s in range(y.shape[0]):
-                    h = _plot_finite(ax, it, y[s], color=c, lw=1.1, alpha=0.85)
-            else:
-                f = n > 0
-                h = _plot_finite(ax, it, mean, color=c, lw=1.6)
-                ax.fill_between(it[f], np.clip(lo[f], low, high), np.clip(hi[f], low, high), color=c, alpha=0.2,
-                                lw=0)
-            legend.setdefault(name, h)
-            finite_it = it[np.isfinite(y).any(axis=0)]
-            if finite_it.size:
-                first, last = min(first, finite_it[0]), max(last, finite_it[-1])
             for i in range(y.shape[1]):
-                rows.append([letters[p], metric, key, int(it[i]), mean[i], lo[i], hi[i], int(n[i]),
-                             *seed_cols(y[:, i])])
+                rows.append([letters[p], metric, key, i + 1, mean[i], lo[i], hi[i], int(n[i]), *seed_cols(y[:, i])])
         if metric in bounds:
-            value, blabel = bounds[metric]
-            legend.setdefault(blabel, ax.axhline(value, color="k", ls="--", lw=1.0))
-            rows.append([letters[p], metric, "bound", "", float(value), "", "", "", *([""] * seeds)])
-        if metric.endswith("_prob"):
-            ax.set_ylim(-0.03, 1.03)
-        if np.isfinite(first):
-            ax.set_xlim(first, max(last, first + 1))
-        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-        ax.set_xlabel("iteration")
-        ax.set_ylabel(ylabel)
-        ax.set_title(f"({letters[p]}) {ylabel}")
-        ax.grid(alpha=0.3)
+            rows.append([letters[p], metric, "bound", "", float(bounds[metric][0]), "", "", "", *([""] * seeds)])
     if task is not None:
         rows += _task_panel(axes[len(panels)], letters[len(panels)], task, task_label, style, seed_cols)
-    band = ("lines: each seed" if lines else
-            f"lines: mean over {curve_seeds} seeds; bands: 95% t-interval of the mean")
-    fig.suptitle(f"{title}\n{band}", fontsize=11)
-    labels = list(legend)
-    width = max(len(t) for t in labels) * 4.8 + 36.0  # points per entry at fontsize 8
-    ncols = int(max(1, min(len(labels), fig.get_figwidth() * 72 // width)))
-    fig.legend([legend[k] for k in labels], labels, loc="outside lower center", ncols=ncols, fontsize=8)
+    fig.suptitle(f"{title}\n{convention(curve_seeds)}", fontsize=11)
+    figure_legend(fig, legend)
     write_csv(csv_path, header, rows)
     save_png(fig, png)
     return fig
+
+
+def convention(seeds: int) -> str:
+    """What a curve figure with ``seeds`` seeds draws (its subtitle)."""
+    return ("lines: each seed" if seeds <= SEED_LINES else
+            f"lines: mean over {seeds} seeds; bands: 95% t-interval of the mean")
+
+
+def curve_panel(ax: Any, title: str, ylabel: str, series: Mapping[str, np.ndarray],
+                style: Callable[[str], tuple[str, str]], value_range: tuple[float, float], lines: bool,
+                bound: tuple[float, str] | None = None) -> dict[str, Any]:
+    """One panel of curves in the module's style: ``series[key]`` is ``[seeds, iterations]`` (iteration 1
+    first), each seed's line (``lines``) or the mean and its band clipped to ``value_range``; a dashed ``bound``
+    ``(value, label)``. Returns the legend's handles by label."""
+    low, high = value_range
+    first, last = np.inf, -np.inf
+    handles: dict[str, Any] = {}
+    for key, y in series.items():
+        mean, lo, hi, n = mean_ci(y, axis=0)
+        it = np.arange(1, y.shape[1] + 1)
+        c, name = style(key)
+        if lines:
+            for s in range(y.shape[0]):
+                h = _plot_finite(ax, it, y[s], color=c, lw=1.1, alpha=0.85)
+        else:
+            f = n > 0
+            h = _plot_finite(ax, it, mean, color=c, lw=1.6)
+            ax.fill_between(it[f], np.clip(lo[f], low, high), np.clip(hi[f], low, high), color=c, alpha=0.2, lw=0)
+        handles.setdefault(name, h)
+        finite_it = it[np.isfinite(y).any(axis=0)]
+        if finite_it.size:
+            first, last = min(first, finite_it[0]), max(last, finite_it[-1])
+    if bound is not None:
+        handles.setdefault(bound[1], ax.axhline(bound[0], color="k", ls="--", lw=1.0))
+    if low == 0.0 and high == 1.0:
+        ax.set_ylim(-0.03, 1.03)
+    if np.isfinite(first):
+        ax.set_xlim(first, max(last, first + 1))
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlabel("iteration")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    return handles
+
+
+def figure_legend(fig: Figure, handles: Mapping[str, Any]) -> None:
+    """One legend for the figure, below its panels (outside every axes), as many columns as fit its width."""
+    labels = list(handles)
+    width = max(len(t) for t in labels) * 4.8 + 36.0  # points per entry at fontsize 8
+    ncols = int(max(1, min(len(labels), fig.get_figwidth() * 72 // width)))
+    fig.legend([handles[k] for k in labels], labels, loc="outside lower center", ncols=ncols, fontsize=8)
 
 
 def _task_panel(ax: Any, letter: str, task: Mapping[str, np.ndarray], task_label: str,
@@ -251,8 +272,11 @@ def draw_regions(ax: Any, regions: Any, *, goal: Sequence[float] | None = None, 
                                color="#8fb8de", alpha=0.6, lw=0))
     if goal is not None:
         ax.add_patch(Circle((float(goal[0]), float(goal[1])), goal_radius, fill=False, color="green", lw=1.5))
-    ax.set_xlim(-bound, bound)
-    ax.set_ylim(-bound, bound)
+    # the world's edge drawn, and a margin beyond it, so that paths along the edge and the goal disc are not clipped
+    ax.add_patch(Rectangle((-bound, -bound), 2 * bound, 2 * bound, fill=False, color="0.4", lw=0.8))
+    margin = 0.04 * 2 * bound
+    ax.set_xlim(-bound - margin, bound + margin)
+    ax.set_ylim(-bound - margin, bound + margin)
     ax.set_aspect("equal")
 
 

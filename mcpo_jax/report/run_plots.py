@@ -25,16 +25,29 @@ def _curve_label(run: Any, idx: tuple[int, ...], names: dict[Path, str]) -> str:
     return f"{name} ({', '.join(extra)})" if extra else name
 
 
+def curve_colors(algos: Sequence[str]) -> list[str]:
+    """A colour per curve: the first curve of an algorithm gets its colour (CPO red, MCPO blue), every other curve
+    the next colour of :data:`mcpo_jax.report.plots.PALETTE` (never red or blue)."""
+    seen: set[str] = set()
+    out, k = [], 0
+    for algo in algos:
+        if algo in plots.COLORS and algo not in seen:
+            out.append(plots.color(algo))
+            seen.add(algo)
+        else:
+            out.append(plots.palette(k))
+            k += 1
+    return out
+
+
 def plot_runs(runs: Sequence[Any], png: str | Path, title: str | None = None) -> Path:
     """One PNG of ``runs``: a row of learning-curve panels (return, unsafe probability with the bound
-    ``1 - delta`` of every run, safe return; mean over seeds with a t-based 95% band, one curve per run and
-    grid point) and, when the runs are navigation envs, a row with the deterministic paths (risks off, from
-    the env's start) of every seed's final policy over the layout, one panel per run and grid point (seed 0
-    bold). Written atomically; returns ``png``."""
+    ``1 - delta`` of every run, safe return; one curve per run and grid point, in the style of
+    :mod:`mcpo_jax.report.plots`: each seed's line with up to 3 seeds, else the mean over seeds with a t-based 95%
+    band) and, when the runs are navigation envs, a row with the deterministic paths (risks off, from the env's
+    start) of every seed's final policy over the layout, one panel per run and grid point (seed 0 bold).
+    Written atomically; returns ``png``."""
     from matplotlib.figure import Figure
-    from matplotlib.ticker import MaxNLocator
-
-    from mcpo_jax.report.significance import mean_ci
 
     if not runs:
         raise ValueError("plot_runs needs at least one run")
@@ -43,31 +56,24 @@ def plot_runs(runs: Sequence[Any], png: str | Path, title: str | None = None) ->
         name = r.path.name
         names[r.path] = name if sum(x.path.name == name for x in runs) == 1 else f"{r.path.parent.name}/{name}"
     curves = [(r, idx) for r in runs for idx in r.points]
+    keys = [_curve_label(r, idx, names) for r, idx in curves]
+    colors = dict(zip(keys, curve_colors([r.config.algo for r, _ in curves]), strict=True))
     nav = [(r, idx) for r, idx in curves if hasattr(r.env_params, "regions")]
     cols = max(len(PLOT_PANELS), min(len(nav), 6))
-    fig = Figure(figsize=(4.6 * cols, 3.9 * (2 if nav else 1)))
+    fig = Figure(figsize=(4.6 * cols, 4.2 * (2 if nav else 1)), layout="constrained")
     axes = fig.subplots(2 if nav else 1, cols, squeeze=False)
-    cycle = [f"C{i}" for i in range(10)]
+    seeds = max(r.seeds for r in runs)
+    legend: dict[str, Any] = {}
     for p, (metric, ylabel) in enumerate(PLOT_PANELS):
-        ax = axes[0][p]
-        bounds: set[float] = set()
-        for c, (r, idx) in enumerate(curves):
-            y = np.asarray(r.metrics[metric][idx], np.float64)  # [seeds, done]
-            mean, lo, hi, _ = mean_ci(y, axis=0)
-            it = np.arange(y.shape[1])
-            ax.plot(it, mean, color=cycle[c % 10], lw=1.6, label=_curve_label(r, idx, names))
-            ax.fill_between(it, lo, hi, color=cycle[c % 10], alpha=0.2, lw=0)
-            bounds.add(round(1.0 - r.point(idx)[0].delta, 12))
-        if metric == "unsafe_prob":
-            for b in sorted(bounds):
-                ax.axhline(b, color="k", ls="--", lw=1.0, label=f"1 - delta = {b:g}")
-            ax.set_ylim(-0.03, 1.03)
-        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-        ax.set_xlabel("iteration")
-        ax.set_ylabel(ylabel)
-        ax.set_title(ylabel)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        series = {k: np.asarray(r.metrics[metric][idx], np.float64) for k, (r, idx) in zip(keys, curves, strict=True)}
+        bounds = sorted({round(1.0 - r.point(idx)[0].delta, 12) for r, idx in curves})
+        bound = (bounds[0], f"1 - delta = {bounds[0]:g}") if metric == "unsafe_prob" and len(bounds) == 1 else None
+        drawn = plots.curve_panel(axes[0][p], ylabel, ylabel, series, lambda k: (colors[k], k),
+                                  plots.metric_range(metric), seeds <= plots.SEED_LINES, bound)
+        if metric == "unsafe_prob" and len(bounds) > 1:
+            for b in bounds:
+                drawn[f"1 - delta = {b:g}"] = axes[0][p].axhline(b, color="k", ls="--", lw=1.0)
+        legend.update({k: v for k, v in drawn.items() if k not in legend})
     for ax in axes[0][len(PLOT_PANELS):]:
         ax.set_visible(False)
     for p, (r, idx) in enumerate(nav[:cols]):
@@ -82,17 +88,20 @@ def plot_runs(runs: Sequence[Any], png: str | Path, title: str | None = None) ->
         pos, reached = jax.device_get(jax.jit(jax.vmap(path))(pp))
         plots.draw_regions(ax, jax.device_get(ep.regions), goal=np.asarray(ep.goal),
                            goal_radius=float(np.asarray(ep.goal_radius)), bound=float(np.asarray(ep.bound)))
-        color = cycle[curves.index((r, idx)) % 10]
+        color = colors[keys[curves.index((r, idx))]]
         for s in range(pos.shape[0]):
             xy = np.asarray(pos[s])[np.asarray(reached[s], bool)]
             ax.plot(xy[:, 0], xy[:, 1], color=color, lw=2.2 if s == 0 else 0.8, alpha=1.0 if s == 0 else 0.5)
         start = np.asarray(ep.start)
         ax.plot([start[0]], [start[1]], "ko", ms=5)
+        ax.set_xlabel("x")
+        ax.set_ylabel("y")
         ax.set_title(f"{_curve_label(r, idx, names)}: paths", fontsize=9)
     if nav:
         for ax in axes[1][len(nav[:cols]):]:
             ax.set_visible(False)
-    fig.suptitle(title or ", ".join(f"{names[r.path]}: {r.env_name}" for r in runs))
-    fig.tight_layout()
+    fig.suptitle(f"{title or ', '.join(f'{names[r.path]}: {r.env_name}' for r in runs)}\n"
+                 f"{plots.convention(seeds)}", fontsize=11)
+    plots.figure_legend(fig, legend)
     plots.save_png(fig, png)
     return Path(png)
