@@ -85,6 +85,9 @@ CONFIG: dict[str, tuple[st.SearchStrategy, list[Any]]] = {
     "cost_confidence": (_floats(0.0, 3.0), [-0.1, -1e-9, math.nan, math.inf, "1", True, None, [1.0]]),
     # None (the algorithm's own) or "scalar" are valid with both algorithms; "heads" is MCPO's (tested apart).
     "value_model": (st.sampled_from([None, "scalar"]), ["head", "", 1, True]),
+    # both True is refused (one or the other: tests/algo/test_episode_starts.py), so one is drawn True at most
+    "stagger_starts": (st.booleans(), [1, "yes", None, 0.0]),
+    "reset_each_iteration": (st.just(False), [1, "no", None, [True]]),
 }
 
 _POINT = st.tuples(_floats(-4.0, 4.0), _floats(-4.0, 4.0))

@@ -232,7 +232,7 @@ def test_the_command_selects_the_quick_and_paper_settings(tmp_path: Path, monkey
     own = paper.resolve(paper.EXPERIMENTS["fig3"], settings)  # PAPER is each experiment at its own size
     assert (own.seeds, own.num_envs, own.num_steps, own.eval_episodes, own.iterations) == (10, 500, 100, 1000, 100)
     hop = paper.resolve(paper.EXPERIMENTS["locomotion/hopper"], settings)
-    assert (hop.seeds, hop.eval_episodes, hop.iterations) == (6, 0, 391)
+    assert (hop.seeds, hop.eval_episodes, hop.iterations) == (6, 64, 391)
     assert quick_names == ["fig3", "fig5"]
     assert quick.quick and quick.seeds == 3 and quick.num_envs == 32 and quick.num_steps == 50 and quick.iterations == 4
     assert quick.config_overrides == (("n_heads", 4),)

@@ -114,10 +114,12 @@ def test_mcpo_eval_with_the_runs_episodes_gives_the_runners_evaluation(
     before = json.loads((out / "eval.json").read_text())
     capsys.readouterr()
     assert cli.main(["eval", str(out), "--episodes", str(EPISODES), "--jax-cache", "none"]) == 0
-    assert "task (risks 0, 16 episodes x 2 seeds): return" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "task (sampled actions, risks 0, 16 episodes x 2 seeds): return" in printed
+    assert "mean (mean action, true risk, 16 episodes x 2 seeds): return" in printed
     after = json.loads((out / "eval.json").read_text())
-    assert after["episodes"] == EPISODES
-    for part in ("task", "eval"):
+    assert after["episodes"] == EPISODES == before["episodes"]
+    for part in ("task", "eval", "mean"):
         for f in EVAL_FIELDS:
             np.testing.assert_allclose(after[part][f], before[part][f], rtol=1e-5, atol=1e-6, err_msg=f"{part} {f}")
     assert cli.main(["eval", str(out), "--episodes", "8", "--zero-risk", "--jax-cache", "none"]) == 0
@@ -134,7 +136,7 @@ def test_mcpo_plot_draws_two_runs_with_their_paths(runs: tuple[Path, Path], tmp_
     assert cli.main(["plot", str(runs[0]), str(runs[1]), "--out", str(png), "--jax-cache", "none"]) == 0
     image = imread(png)
     # three curve panels (return, unsafe probability, safe return) over a row of two path panels
-    assert image.shape[:2] == (round(2 * 3.9 * 120), round(3 * 4.6 * 120))
+    assert image.shape[:2] == (round(2 * 4.2 * 120), round(3 * 4.6 * 120))
     assert image[..., :3].std() > 0.05
     assert cli.main(["plot", str(runs[0]), "--out", str(tmp_path / "x.jpg"), "--jax-cache", "none"]) == 2
 
