@@ -384,6 +384,8 @@ def train_command(exp: Experiment, run: Run, settings: Settings, out: str) -> st
               f"--iterations {fields.pop('num_iterations', s.iterations)}"]
     if s.seed0:
         parts.append(f"--seed0 {s.seed0}")
+    if s.eval_episodes:  # part of the run's identity: the same folder as the experiment's run
+        parts.append(f"--eval-episodes {s.eval_episodes}")
     parts += [f"{_TRAIN_FLAGS[k]} {v}" if k in _TRAIN_FLAGS else f"--set {k}={_flag_value(v)}"
               for k, v in fields.items()]
     return " ".join(parts + ["--host-devices 2", f"--out {out}"])

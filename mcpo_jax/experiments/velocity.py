@@ -222,10 +222,10 @@ def jc_markdown(out: str | Path) -> list[str]:
             ret = "n/a" if ev is None else fmt_ms(ev["eval"]["return"][:n])
             lines.append(f"| `{r.run_id}` | {what} | {reward} | {' | '.join(_cost_cells(_metrics(d), ev, n))} | "
                          f"{ret} | {_steps_per_s(res, r.run_id)} |")
-        lines += ["", "Each run alone, and its evaluation:", "", "```"]
+        lines += ["", "Each run alone (trained and evaluated; the defaults' stored run was evaluated afterwards by "
+                  f"`mcpo eval RUN --episodes {exp.eval_episodes}`, the same keys):", "", "```"]
         for e, r, _, _ in rows:
-            dest = f"runs/velocity-jc/{task}/{r.run_id}"
-            lines += [train_command(e, r, Settings(seeds=n), dest), f"mcpo eval {dest} --episodes {exp.eval_episodes}"]
+            lines.append(train_command(e, r, Settings(seeds=n), f"runs/velocity-jc/{task}/{r.run_id}"))
         lines += ["```", "", f"Provenance: {result_provenance(result)}", ""]
     return lines
 

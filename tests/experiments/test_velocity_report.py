@@ -112,7 +112,7 @@ def test_jc_table_puts_each_run_beside_the_defaults(tmp_path: Path) -> None:
     assert set(rows) == {"cpo", *(r.run_id for r in exp.runs)}
     assert rows["cpo"][3:9] == ["0.5 ± 0.707", "30 ± 0", "1 ± 0", "45 ± 7.07 (max 50)", "3 ± 0", "20,000"]
     assert rows["cpo-stagger"][4:8] == ["21 ± 1.41", "3 ± 1.41", "25 ± 1.41 (max 26)", "6 ± 1.41"]
-    assert "--set stagger_starts=true" in text and "mcpo eval runs/velocity-jc/ant/cpo-episodes --episodes 64" in text
+    assert "--set stagger_starts=true" in text and "--eval-episodes 64" in text
     assert "--num-envs 32 --num-steps 1000 --iterations 312" in text
 
 
@@ -133,6 +133,7 @@ def test_each_lag_command_trains_the_experiments_run(exp: paper.Experiment, run:
     env, config, overrides, kwargs = cli._run_settings(args, cli.SIZES, {}, args.algo)  # as cmd_train does
     assert (env, config, overrides) == (run.env, paper.run_config(exp, run, s), {})
     assert (kwargs["seeds"], kwargs["seed0"], kwargs["vmap_rows"]) == (s.seeds, s.seed0, 1)
+    assert kwargs["eval_episodes"] == s.eval_episodes  # the same spec, so the same run folder
 
 
 def test_lag_runs_differ_from_the_defaults_only_in_their_own_fields() -> None:
