@@ -269,13 +269,16 @@ VELOCITY_LAG = dataclasses.replace(
 #: Which J_C keeps the evaluated cost of the final policy within the limit: (run id, what it tests, its Config
 #: fields), each task's runs beside ``velocity/<task>``'s own (the defaults, its first 2 seeds).
 VELOCITY_JC_RUNS: tuple[tuple[str, str, tuple[tuple[str, Any], ...]], ...] = (
+    # 32 x 1,000 x 312 = 10.0M env steps, as the others; each batch is whole episodes of the current policy
+    ("cpo-episodes", "(b) episode-aligned batches: 32 envs x 1,000 steps, fresh episodes every iteration",
+     (("reset_each_iteration", True), ("num_envs", 32), ("num_steps", 1000), ("num_iterations", 312))),
+    ("cpo-episodes-ucb", "(b) + J_C one standard error up (cost_confidence 1): the step aims the upper bound at d",
+     (("reset_each_iteration", True), ("num_envs", 32), ("num_steps", 1000), ("num_iterations", 312),
+      ("cost_confidence", 1.0))),
     ("cpo-stagger", "(a) staggered first episodes: each env starts at a random step of its time limit",
      (("stagger_starts", True),)),
     ("cpo-stagger-life-table", "(a) + (c) staggered starts and J_C from a life table of the batch's steps",
      (("stagger_starts", True), ("cost_estimator", "life_table"))),
-    # 32 x 1,000 x 312 = 10.0M env steps, as the others; each batch is whole episodes of the current policy
-    ("cpo-episodes", "(b) episode-aligned batches: 32 envs x 1,000 steps, fresh episodes every iteration",
-     (("reset_each_iteration", True), ("num_envs", 32), ("num_steps", 1000), ("num_iterations", 312))),
 )
 
 
