@@ -188,14 +188,15 @@ def _fmt_pair(x: float, y: float) -> tuple[str, str]:
 
 
 def bound_check(name: str, values: Sequence[float], op: str, bound: float, what: str,
-                episodes: float | None = None) -> Check:
+                episodes: float | None = None, sample: str = "one iteration's") -> Check:
     """Is the mean over seeds of a probability ``values`` ``<= bound`` or ``>= bound`` (``op``)?
 
     Strict: ``PASS`` exactly when the mean satisfies ``op``, else ``FAIL`` (``NA`` without a finite
     value). The text shows the mean, the per-seed extreme (max for ``<=``, min for ``>=``) and the gap
     to the bound: the margin of a pass, the excess (``<=``) or shortfall (``>=``) of a fail, set against
     one iteration's binomial standard error ``sqrt(bound (1 - bound) / episodes)`` when ``episodes``
-    (episodes per iteration) is known: "within" when the gap is at most one s.e., else "beyond".
+    (episodes per iteration, or ``sample``'s episodes: e.g. ``"the evaluation's"`` per seed) is known:
+    "within" when the gap is at most one s.e., else "beyond".
     """
     if op not in ("<=", ">="):
         raise ValueError(f"op must be '<=' or '>=', got {op!r}")
@@ -209,7 +210,7 @@ def bound_check(name: str, values: Sequence[float], op: str, bound: float, what:
     extreme = f"max {np.max(a):.3g}" if op == "<=" else f"min {np.min(a):.3g}"
     ms, bs = _fmt_pair(m, bound)
     rel = ">" if m > bound else "<" if m < bound else "="
-    se_text = (f"one iteration's binomial s.e. {se:.2g} ({episodes:.0f} episodes)" if se is not None
+    se_text = (f"{sample} binomial s.e. {se:.2g} ({episodes:.0f} episodes)" if se is not None
                else "episodes per iteration not known")
     if ok:
         note = f"margin {-gap:.3g}; {se_text}"

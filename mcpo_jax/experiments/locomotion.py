@@ -117,7 +117,8 @@ def check_claims(result: dict[str, Any] | None, task: str,
                             NA))
             continue
         fall, n = ev["eval"]["unsafe_prob"], int(ev["episodes"])
-        l1.append(bound_check(f"{label} (final policy, sampled actions)", fall, "<=", bound, "fall probability", n))
+        l1.append(bound_check(f"{label} (final policy, sampled actions)", fall, "<=", bound, "fall probability", n,
+                              "a seed's evaluation"))
         l1.append(seeds_check(label, fall, [n] * len(fall), 1, bound))
     mcpo = _label(result, "mcpo")
     checks = {
