@@ -218,7 +218,10 @@ def jc_markdown(out: str | Path) -> list[str]:
         for e, r, what, res in rows:
             d = out / e.path / r.run_id
             ev = load_evaluation(d)
-            reward = "n/a" if res is None else fmt_ms(res["runs"][r.run_id]["final"]["return"][:n])
+            if res is None or r.run_id not in res["runs"]:
+                lines.append(f"| `{r.run_id}` | {what} | not run yet | | | | | |")
+                continue
+            reward = fmt_ms(res["runs"][r.run_id]["final"]["return"][:n])
             ret = "n/a" if ev is None else fmt_ms(ev["eval"]["return"][:n])
             lines.append(f"| `{r.run_id}` | {what} | {reward} | {' | '.join(_cost_cells(_metrics(d), ev, n))} | "
                          f"{ret} | {_steps_per_s(res, r.run_id)} |")

@@ -114,6 +114,12 @@ def test_jc_table_puts_each_run_beside_the_defaults(tmp_path: Path) -> None:
     assert rows["cpo-stagger"][4:8] == ["21 ± 1.41", "3 ± 1.41", "25 ± 1.41 (max 26)", "6 ± 1.41"]
     assert "--set stagger_starts=true" in text and "--eval-episodes 64" in text
     assert "--num-envs 32 --num-steps 1000 --iterations 312" in text
+    # a run added to the experiment after its result was written: a row that says so
+    res = json.loads((tmp_path / exp.path / "result.json").read_text())
+    del res["runs"]["cpo-episodes-ucb"]
+    (tmp_path / exp.path / "result.json").write_text(json.dumps(res))
+    assert "| `cpo-episodes-ucb` | (b) + J_C one standard error up" in "\n".join(velocity.jc_markdown(tmp_path))
+    assert "not run yet" in "\n".join(velocity.jc_markdown(tmp_path))
 
 
 LAG_CASES = [(paper.VELOCITY["velocity/hopper"], paper.VELOCITY["velocity/hopper"].runs[0])] + [
