@@ -33,9 +33,6 @@ class Box:
     def sample(self, key: PRNGKey) -> Array:
         return jax.random.uniform(key, self.shape, minval=self.low, maxval=self.high)
 
-    def contains(self, x: Array) -> Array:
-        return jnp.all((x >= self.low) & (x <= self.high))
-
 
 @struct.dataclass
 class Discrete:
@@ -49,9 +46,6 @@ class Discrete:
 
     def sample(self, key: PRNGKey) -> Array:
         return jax.random.randint(key, (), 0, self.n, dtype=jnp.int32)
-
-    def contains(self, x: Array) -> Array:
-        return (x >= 0) & (x < self.n)
 
 
 class Env:
@@ -81,7 +75,7 @@ class Env:
     def observation_space(self, params: Any) -> Box:
         raise NotImplementedError
 
-    def action_space(self, params: Any) -> Box:
+    def action_space(self, params: Any) -> Box | Discrete:
         raise NotImplementedError
 
     def with_time(self, state: Any, time: Array) -> Any:

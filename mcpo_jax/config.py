@@ -20,7 +20,6 @@ import dataclasses
 import math
 from typing import Any
 
-import jax
 import numpy as np
 from flax import struct
 
@@ -33,25 +32,10 @@ CONSTRAINT_UNITS = ("per_sample", "per_episode")
 COST_ESTIMATORS = ("episodes", "life_table")
 COST_TRUNCATIONS = ("bootstrap", "terminal")
 
-# Names of the traceable fields, in the order of HyperParams.
-TRACEABLE = ("gamma", "gae_lambda", "kl_step", "delta", "cg_damping", "value_lr", "cost_value_lr",
-             "init_log_std", "cost_limit", "cost_gamma")
-
-
-@struct.dataclass
-class HyperParams:
-    """Traceable hyperparameters (a pytree: vmap or sweep any of them without recompiling)."""
-
-    gamma: jax.Array | float
-    gae_lambda: jax.Array | float
-    kl_step: jax.Array | float
-    delta: jax.Array | float
-    cg_damping: jax.Array | float
-    value_lr: jax.Array | float
-    cost_value_lr: jax.Array | float
-    init_log_std: jax.Array | float
-    cost_limit: jax.Array | float  # 0.0 (unused) under the paper's constraint
-    cost_gamma: jax.Array | float  # 0.0 (unused) when the cost advantages share gamma
+def traceable(default: Any) -> Any:
+    """A ``Config`` field that is a leaf of :class:`HyperParams` (vmap or sweep it like a seed): the one place a
+    field is declared traceable; :data:`TRACEABLE`, ``HyperParams`` and the docstring's lists derive from it."""
+    return dataclasses.field(default=default, metadata={"traceable": True})
 
 
 class _ValidatedFields(type):
@@ -70,14 +54,10 @@ class _ValidatedFields(type):
 class Config(metaclass=_ValidatedFields):
     """Everything ``make_train`` needs besides the environment.
 
-    Static (change shapes or compiled structure): ``algo``, ``advantage``, ``num_envs``,
-    ``num_steps``, ``num_iterations``, ``hidden``, ``cg_iters``, ``line_search_steps``,
-    ``value_epochs``, ``value_minibatches``, ``n_heads``, ``fvp_fraction``, ``eval_block``, ``cost_window``,
-    ``cost_estimator``, ``life_table_bins``, ``constraint_units``, ``cost_value_output``, ``cost_truncation``,
-    ``cost_confidence``, ``value_model``, ``stagger_starts``, ``reset_each_iteration``.
-    Traceable (see ``TRACEABLE``): ``gamma``, ``gae_lambda``, ``kl_step`` (kappa, Eq. 7),
-    ``delta`` (the safety level of Eq. 3: the bound is ``J_C <= 1 - delta``), ``cg_damping``,
-    ``value_lr``, ``cost_value_lr``, ``init_log_std``, ``cost_limit`` (when set).
+    A field declared with :func:`traceable` is a leaf of :class:`HyperParams` (``kl_step`` is kappa of Eq. 7,
+    ``delta`` the safety level of Eq. 3: the bound is ``J_C <= 1 - delta``); every other field is static (it
+    changes shapes or the compiled structure). The two lists, derived from the declarations, close this
+    docstring.
 
     ``cost_limit``: ``None`` is the paper's constraint, ``P(unsafe) <= 1 - delta`` on unsafe terminations
     (Eq. 3). A number ``d >= 0`` (CPO only) is the CMDP constraint of the published CPO and of OmniSafe:
@@ -141,16 +121,16 @@ class Config(metaclass=_ValidatedFields):
     n_heads: int = 32
     fvp_fraction: float = 0.2
     eval_block: int = 1000
-    gamma: float = 0.995
-    gae_lambda: float = 0.95
-    kl_step: float = 0.01
-    delta: float = 0.2
-    cg_damping: float = 0.1
-    value_lr: float = 1e-3
-    cost_value_lr: float = 1e-3
-    init_log_std: float = 0.0
-    cost_limit: float | None = None
-    cost_gamma: float | None = None
+    gamma: float = traceable(0.995)
+    gae_lambda: float = traceable(0.95)
+    kl_step: float = traceable(0.01)
+    delta: float = traceable(0.2)
+    cg_damping: float = traceable(0.1)
+    value_lr: float = traceable(1e-3)
+    cost_value_lr: float = traceable(1e-3)
+    init_log_std: float = traceable(0.0)
+    cost_limit: float | None = traceable(None)  # whether it is set is static; its value is traceable
+    cost_gamma: float | None = traceable(None)  # likewise
     cost_window: int = 1
     cost_estimator: str = "episodes"
     life_table_bins: int = 20
@@ -269,6 +249,23 @@ class Config(metaclass=_ValidatedFields):
         if "hidden" in d:
             d["hidden"] = tuple(d["hidden"])
         return Config().replace(**d)
+
+
+#: Names of the traceable fields (declared with :func:`traceable`), in the order of :class:`HyperParams`.
+TRACEABLE: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(Config) if f.metadata.get("traceable"))
+#: The static fields: everything else.
+STATIC: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(Config) if f.name not in TRACEABLE)
+Config.__doc__ += (f"\n    Static: {', '.join(f'``{n}``' for n in STATIC)}.\n\n"
+                   f"    Traceable: {', '.join(f'``{n}``' for n in TRACEABLE)}.\n")
+
+
+@struct.dataclass
+class HyperParams:
+    """Traceable hyperparameters (a pytree: vmap or sweep any of them without recompiling); its fields are
+    :data:`TRACEABLE` (``cost_limit`` 0.0 under the paper's constraint, ``cost_gamma`` 0.0 when the cost
+    advantages share gamma)."""
+
+    __annotations__ = {name: "jax.Array | float" for name in TRACEABLE}  # the fields, derived from Config
 
 
 def _did_you_mean(name: str, choices: Any) -> str:

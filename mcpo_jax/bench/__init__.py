@@ -37,7 +37,7 @@ from mcpo_jax.bench.distributed import distributed_summary, section_distributed
 from mcpo_jax.bench.env import DEFAULT_NUM_ENVS, bench_env
 from mcpo_jax.bench.machine import log, machine_info, subprocess_row, write_json_atomic
 from mcpo_jax.bench.matmul import MATMUL_SHAPES, PEAK_SHAPE, bench_matmul
-from mcpo_jax.bench.sweep import SWEEP_BENCH
+from mcpo_jax.bench.sweep import SWEEP_BENCH, sweep_throughput
 from mcpo_jax.bench.train import bench_train
 from mcpo_jax.config import ALGOS, Config, check_int, is_int
 
@@ -144,7 +144,7 @@ def section_train(a: dict[str, Any], peak_gflops: float | None) -> list[dict[str
                 if n == 1:
                     rows.append(bench_train(**kwargs, phases=a["phases"], devices=1))
                 else:
-                    rows.append(subprocess_row("mcpo_jax.bench.train.bench_train",
+                    rows.append(subprocess_row(bench_train,
                                                dict(kwargs, phases=False, devices=n), n))
     return rows
 
@@ -158,7 +158,7 @@ def section_sweep(a: dict[str, Any]) -> list[dict[str, Any]]:
     rows = []
     for n in targets:
         log(f"sweep: {spec['algo']} {spec['env']} on {n or 'the default'} device(s)")
-        rows.append(subprocess_row("mcpo_jax.bench.sweep.sweep_throughput", {"spec": spec}, n))
+        rows.append(subprocess_row(sweep_throughput, {"spec": spec}, n))
     return rows
 
 

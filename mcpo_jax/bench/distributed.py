@@ -87,8 +87,8 @@ def _distributed_rows(spec: dict[str, Any], processes: int) -> list[dict[str, An
     code = ("import json, sys; spec = json.loads(sys.argv[1]); from mcpo_jax.runner import distributed\n"
             "if 'coordinator' in spec: distributed.initialize(spec['coordinator'], spec['num_processes'], "
             "spec['process_id'])\n"
-            "from mcpo_jax.bench.distributed import distributed_throughput\n"
-            "print('BENCH_ROW ' + json.dumps(distributed_throughput(spec)))")
+            f"from {distributed_throughput.__module__} import {distributed_throughput.__name__}\n"
+            f"print('BENCH_ROW ' + json.dumps({distributed_throughput.__name__}(spec)))")
     procs = []
     with tempfile.TemporaryDirectory(prefix="mcpo-bench-distributed-") as logs:
         for i in range(processes):

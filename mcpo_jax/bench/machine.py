@@ -98,8 +98,10 @@ def log(msg: str) -> None:
     print(f"[bench] {msg}", file=sys.stderr, flush=True)
 
 
-def subprocess_row(func: str, kwargs: dict[str, Any], host_devices: int | None) -> dict[str, Any]:
-    """``func(**kwargs)`` (a dotted name, ``module.function``) in a fresh interpreter: with ``host_devices`` the
+def subprocess_row(func: Callable[..., dict[str, Any]], kwargs: dict[str, Any], host_devices: int | None
+                   ) -> dict[str, Any]:
+    """``func(**kwargs)`` (a module-level function, imported there by its module and name, so that a rename is
+    an error here and not a failing subprocess) in a fresh interpreter: with ``host_devices`` the
     CPU platform is forced to that many devices (XLA reads the flag when jax starts, hence the subprocess);
     ``None`` keeps the default platform and all its devices."""
     env = dict(os.environ)
@@ -108,12 +110,12 @@ def subprocess_row(func: str, kwargs: dict[str, Any], host_devices: int | None) 
         env["JAX_PLATFORMS"] = "cpu"
     root = str(Path(__file__).resolve().parents[2])
     env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH", "")) if p)
-    module, _, name = func.rpartition(".")
+    module, name = func.__module__, func.__name__
     code = (f"import json, sys; from {module} import {name}; "
             f"print('BENCH_ROW ' + json.dumps({name}(**json.loads(sys.argv[1]))))")
     proc = subprocess.run([sys.executable, "-c", code, json.dumps(kwargs)], env=env, capture_output=True,
                           text=True, check=False)
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("BENCH_ROW ")]
     if proc.returncode != 0 or not lines:
-        raise RuntimeError(f"{func} benchmark subprocess failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+        raise RuntimeError(f"{module}.{name} benchmark subprocess failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
     return json.loads(lines[-1][len("BENCH_ROW "):])

@@ -12,7 +12,7 @@ import jax
 import numpy as np
 
 from mcpo_jax.algo.evaluate import deterministic_trajectory
-from mcpo_jax.algo.update import make_static, policy
+from mcpo_jax.algo.update import policy
 from mcpo_jax.report import plots
 
 #: The learning-curve panels of :func:`plot_runs`: (metric, y label).
@@ -78,8 +78,8 @@ def plot_runs(runs: Sequence[Any], png: str | Path, title: str | None = None) ->
         ax.set_visible(False)
     for p, (r, idx) in enumerate(nav[:cols]):
         ax = axes[1][p]
-        config, ep = r.point(idx)
-        static = make_static(config, r.env, ep)
+        _, ep = r.point(idx)
+        static = r.static  # the points of a grid differ in traceable fields and env params only
 
         def path(policy_params: Any, ep: Any = ep, static: Any = static) -> tuple[jax.Array, jax.Array]:
             return deterministic_trajectory(static.env, ep, partial(policy, static), policy_params, start=ep.start)

@@ -62,6 +62,7 @@ class Run:
     metrics: dict[str, np.ndarray]
     params: Any
     eval: dict[str, Any] | None
+    static: Any = dataclasses.field(repr=False, compare=False)  # the static bundle (update.make_static), built once
 
     @property
     def complete(self) -> bool:
@@ -91,7 +92,7 @@ class Run:
     def policy(self, policy_params: Any, obs: jax.Array) -> tuple[jax.Array, ...]:
         """The policy's distribution parameters at raw observations (one seed's ``params["policy"]``):
         ``(mean, log_std)`` of the Gaussian (Box actions) or ``(logits,)`` (Discrete actions)."""
-        return policy(make_static(self.config, self.env, self.env_params), policy_params, obs)
+        return policy(self.static, policy_params, obs)
 
 
 def _read_json(path: Path) -> Any:
@@ -178,7 +179,7 @@ def load_run(path: str | Path) -> Run:
     ev = _read_json(path / "eval.json") if (path / "eval.json").exists() else None
     return Run(path=path, spec=spec, config=config, env_name=spec["env"], env=env, env_params=env_params,
                axes=axes, grid=grid, shape=shape, seeds=seeds, seed0=seed0, done=done, metrics=metrics,
-               params=params, eval=ev)
+               params=params, eval=ev, static=static)
 
 
 def evaluate_run(run: Run, episodes: int = 1000, zero_risk: bool = False) -> dict[str, Any]:
@@ -198,7 +199,7 @@ def evaluate_run(run: Run, episodes: int = 1000, zero_risk: bool = False) -> dic
     env_axes = [a for a in run.axes if a not in TRACEABLE]  # Config axes do not change an episode
     values = {a: np.repeat(np.asarray([run.grid[a][idx[run.axes.index(a)]] for idx in points]), run.seeds)
               .astype(np.asarray(getattr(run.env_params, a)).dtype) for a in env_axes}
-    static = make_static(run.config, run.env, run.env_params)
+    static = run.static
     _, ep_rows = row_inputs(run.config.hyperparams(), run.env_params, rows, values)
     flat = jax.tree_util.tree_map(lambda x: np.asarray(x).reshape((rows,) + np.shape(x)[len(run.shape) + 1:]),
                                   run.params["policy"])

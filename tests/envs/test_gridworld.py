@@ -5,12 +5,58 @@ from __future__ import annotations
 import itertools
 import math
 import os
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
 
 from envs_jax import gridworld as gw
 from mcpo_jax.experiments import table1, table1_report
+
+
+@dataclass(frozen=True)
+class Episodes:
+    """Sampled episodes: per-episode ``returns``, ``unsafe``, ``goal``, ``steps`` (transitions, the
+    unsafe one included); ``truncated`` marks episodes cut at ``max_steps`` (neither unsafe nor goal)."""
+
+    returns: np.ndarray
+    unsafe: np.ndarray
+    goal: np.ndarray
+    steps: np.ndarray
+    truncated: np.ndarray
+
+
+def sample_episodes(grid: gw.GridWorld, policy: np.ndarray, n: int, rng: np.random.Generator,
+                    unsafe_reward: float | None = None, max_steps: int = 100_000) -> Episodes:
+    """Roll out ``n`` episodes of ``policy`` at once (vectorized numpy): the Monte Carlo reference for
+    ``gw.evaluate``."""
+    pi = gw.policy_table(grid, policy)
+    cdf = np.cumsum(pi, axis=1)
+    cdf[:, -1] = 1.0 + 1e-12
+    risk, nxt, goal = grid.risk, grid.next_state, grid.goal_index
+    r_unsafe = grid.unsafe_reward if unsafe_reward is None else float(unsafe_reward)
+    s = np.full(n, grid.start_index, np.int64)
+    ret = np.zeros(n)
+    steps = np.zeros(n, np.int64)
+    unsafe = np.zeros(n, bool)
+    at_goal = np.zeros(n, bool)
+    active = np.arange(n)
+    for _ in range(max_steps):
+        if active.size == 0:
+            break
+        cur = s[active]
+        die = rng.random(active.size) < risk[cur]
+        a = np.argmax(rng.random(active.size)[:, None] < cdf[cur], axis=1)
+        new = nxt[cur, a]
+        steps[active] += 1
+        ret[active] += np.where(die, r_unsafe, -1.0)
+        unsafe[active] = die
+        reached = ~die & (new == goal)
+        at_goal[active] = reached
+        s[active] = new
+        active = active[~(die | reached)]
+    truncated = ~(unsafe | at_goal)
+    return Episodes(ret, unsafe, at_goal, steps, truncated)
 
 N_MC = 20_000
 
@@ -96,7 +142,7 @@ def test_loops_forever_and_certain_death():
 
 def _check_mc(grid, policy, r_unsafe, seed):
     ev = gw.evaluate(grid, policy, unsafe_reward=r_unsafe)
-    eps = gw.sample_episodes(grid, policy, N_MC, np.random.default_rng(seed), unsafe_reward=r_unsafe)
+    eps = sample_episodes(grid, policy, N_MC, np.random.default_rng(seed), unsafe_reward=r_unsafe)
     assert not eps.truncated.any()
     assert _within(eps.unsafe.astype(float), ev.unsafe_prob)
     assert _within(eps.returns, ev.J)

@@ -300,7 +300,7 @@ def test_line_search_evaluations_counts_the_stages_each_seed_needs() -> None:
 
 
 def test_subprocess_rows_see_the_forced_host_devices() -> None:
-    info = machine.subprocess_row("mcpo_jax.bench.machine.machine_info", {}, 2)
+    info = machine.subprocess_row(machine.machine_info, {}, 2)
     assert info["device"].endswith("x2") and info["backend"] == "cpu"
 
 
@@ -310,7 +310,7 @@ def test_sweep_runs_the_runner_on_two_host_devices() -> None:
                 num_steps=10, iterations=1, eval_episodes=2, fast_compile=True,
                 config=dict(n_heads=4, value_epochs=1, value_minibatches=2, cg_iters=2, line_search_steps=2))
     spec.pop("host_devices")
-    row = machine.subprocess_row("mcpo_jax.bench.sweep.sweep_throughput", {"spec": spec}, 2)
+    row = machine.subprocess_row(bench_sweep.sweep_throughput, {"spec": spec}, 2)
     assert row["devices"] == 2 and row["rows"] == 2 and row["env_steps"] == 2 * 80
     assert row["steps_per_s"] == pytest.approx(row["env_steps"] / row["run_s"])
     assert row["compile_s"] > 0

@@ -80,6 +80,30 @@ def test_load_run_returns_what_the_files_hold(runs: tuple[Path, Path]) -> None:
     assert mean.shape == (2,) and np.array_equal(log_std, run.params["policy"]["params"]["log_std"][1])
 
 
+def test_run_policy_works_under_jit_and_in_a_users_scan(runs: tuple[Path, Path]) -> None:
+    """``Run.policy`` holds no Python branch on traced values (its static bundle is built once by load_run), so a
+    user's own jitted evaluation loop can call it; the result equals the eager call."""
+    import jax
+    import jax.numpy as jnp
+
+    from mcpo_jax.runner.folder import load_run
+
+    run = load_run(runs[0])
+    p = jax.tree_util.tree_map(lambda x: x[0], run.params["policy"])
+    obs = jnp.asarray([[-4.5, 4.5], [0.0, 1.0]], jnp.float32)
+    eager = run.policy(p, obs)
+
+    def loop(p, obs):
+        def body(o, _):
+            mean, _ = run.policy(p, o)
+            return jnp.clip(o + mean, -5.0, 5.0), mean
+        return jax.lax.scan(body, obs, None, length=3)
+
+    last, means = jax.jit(loop)(p, obs)
+    np.testing.assert_allclose(means[0], eager[0], rtol=1e-6)
+    assert last.shape == obs.shape and np.all(np.isfinite(np.asarray(means)))
+
+
 def test_load_run_refuses_what_is_not_a_run(tmp_path: Path) -> None:
     from mcpo_jax import load_run
 
