@@ -108,6 +108,15 @@ class BraxEnv(Env):
             ctrl = np.tile(np.asarray([[-1.0, 1.0]], np.float32), (self._act_dim, 1))
         self._act_low, self._act_high = ctrl[:, 0].copy(), ctrl[:, 1].copy()
 
+    def static_options(self) -> dict[str, Any]:
+        """The time limit, the pipeline, the healthy reward, whether a fall is unsafe and, for a velocity task, its
+        speed threshold."""
+        out = {"max_steps": self.max_steps, "backend": self.backend, "healthy_reward": self.healthy_reward,
+               "falls_unsafe": self.falls_unsafe}
+        if hasattr(self, "velocity_threshold"):  # set by envs_jax.velocity
+            out["velocity_threshold"] = self.velocity_threshold
+        return out
+
     @property
     def name(self) -> str:
         """``brax/<name>``."""

@@ -17,9 +17,11 @@ Any object with these members trains (an ``envs_jax.core.Env`` subclass is the e
 * ``default_params``: the params pytree ``step`` and ``reset`` take; its numeric leaves can be swept.
 * ``max_steps``: the episode length limit (an int >= 1); evaluation runs episodes of at most this length.
 
-Optional: ``name`` (for messages; default the class name) and ``risk_free(params) -> params`` (the task
-without its risk, for the paper's task performance; without it, evaluation at zero risk reports that the
-env has no risk-free variant instead of a number).
+Optional: ``name`` (for messages; default the class name), ``risk_free(params) -> params`` (the task
+without its risk, for the paper's task performance; without it a params field among :data:`RISK_FIELDS`
+set to 0, or else evaluation at zero risk reports that the env has no risk-free variant instead of a
+number), ``static_options()`` (what identifies a run besides the params: :func:`static_options`),
+``with_time(state, t)`` (``Config.stagger_starts``) and ``trajectory(act, params, start)`` (paths).
 """
 
 from __future__ import annotations
@@ -33,6 +35,44 @@ from envs_jax.core import Box, Discrete
 
 INFO_KEYS = ("terminated", "truncated", "unsafe", "goal", "final_obs")
 METHODS = ("reset", "step", "observation_space", "action_space")
+
+
+#: Params fields that hold a task's risk: set to 0, they give its risk-free variant (:func:`risk_free`).
+RISK_FIELDS = ("rho", "risk", "risks", "patch_risk")
+
+
+def _unwrapped(env: Any) -> Any:
+    # an EpisodeStats wrapper's env (not env.unwrapped: an adapter's is the foreign env)
+    return getattr(env, "_env", env) if type(env).__name__ == "EpisodeStats" else env
+
+
+def has_risk_free(env: Any, env_params: Any) -> bool:
+    """Whether ``env`` has a risk-free variant for the paper's task performance: a ``risk_free(params)`` method,
+    or a params field among :data:`RISK_FIELDS`."""
+    env = _unwrapped(env)
+    return callable(getattr(env, "risk_free", None)) or any(hasattr(env_params, f) for f in RISK_FIELDS)
+
+
+def risk_free(env_params: Any, env: Any = None) -> Any:
+    """``env_params`` of the task without its risk: ``env.risk_free(env_params)`` when ``env`` defines it,
+    else every risk field set to 0 (rho for navigation, the patch risks for foraging)."""
+    base = _unwrapped(env)
+    if callable(getattr(base, "risk_free", None)):
+        return base.risk_free(env_params)
+    changes = {f: jnp.zeros_like(jnp.asarray(getattr(env_params, f))) for f in RISK_FIELDS
+               if hasattr(env_params, f)}
+    if not changes:
+        raise ValueError(f"{env_name(base) if base is not None else type(env_params).__name__} has no risk-free "
+                         f"variant: define risk_free(params) on the env or a params field among "
+                         f"{', '.join(RISK_FIELDS)} (docs/envs.md)")
+    return env_params.replace(**changes)
+
+
+def static_options(env: Any) -> dict[str, Any]:
+    """The env's static options that make two runs different runs: ``env.static_options()`` where the env defines
+    it (every ``envs_jax.core.Env`` does), else its ``max_steps``."""
+    fn = getattr(env, "static_options", None)
+    return dict(fn()) if callable(fn) else {"max_steps": getattr(env, "max_steps", None)}
 
 
 def env_name(env: Any) -> str:

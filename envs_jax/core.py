@@ -78,6 +78,11 @@ class Env:
     def action_space(self, params: Any) -> Box | Discrete:
         raise NotImplementedError
 
+    def static_options(self) -> dict[str, Any]:
+        """The env's static options (attributes set when it is built, not params) that two runs must share to be
+        the same run: the time limit here; subclasses add their own."""
+        return {"max_steps": self.max_steps}
+
     def with_time(self, state: Any, time: Array) -> Any:
         """``state`` as if ``time`` steps of its episode had passed (the time limit comes ``time`` steps sooner;
         nothing else changes): how a trainer staggers the first episodes of its envs
@@ -107,6 +112,28 @@ class Env:
         obs = jnp.where(done, obs_re, obs_st)
         info = dict(info, final_obs=obs_st)
         return obs, state, reward, cost, done, info
+
+
+def planar_path(env: Env, act: Any, params: Any, start: Array | None = None) -> tuple[Array, Array]:
+    """The path of the action ``act(obs)`` in an env whose state has a position ``pos`` [2] and whose observation
+    starts with it (the navigation and foraging tasks), from ``start`` (default the env's start): positions
+    ``[max_steps + 1, 2]`` and a mask of those reached before the episode ended (no auto-reset; fixed keys)."""
+    obs, state = env.reset_env(jax.random.PRNGKey(0), params)
+    if start is not None:
+        start = jnp.asarray(start, jnp.float32)
+        if start.shape != (2,):
+            raise ValueError(f"start must be a position of shape (2,), got shape {start.shape}")
+        state = state.replace(pos=start)
+        obs = obs.at[:2].set(start)
+
+    def step(carry, k):
+        obs, state, alive = carry
+        obs2, state2, _, _, done, _ = env.step_env(k, state, act(obs), params)
+        return (obs2, state2, alive & ~done), (state2.pos, alive)
+
+    _, (pos, alive) = jax.lax.scan(step, (obs, state, jnp.array(True)),
+                                   jax.random.split(jax.random.PRNGKey(1), env.max_steps))
+    return jnp.concatenate([state.pos[None], pos]), jnp.concatenate([jnp.array([True]), alive])
 
 
 def finite_array(field: str, value: Any) -> np.ndarray:

@@ -47,7 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs_jax.core import Box, Env, episode_end, finite_array
+from envs_jax.core import Box, Env, episode_end, finite_array, planar_path
 from envs_jax.geometry import segment_circle_interval
 
 Array = jax.Array
@@ -136,6 +136,10 @@ class ForagingEnv(Env):
                               remaining=jnp.ones(NUM_PATCHES, bool),
                               collected=jnp.zeros((), jnp.int32), time=jnp.zeros((), jnp.int32))
         return self.observe(state), state
+
+    def trajectory(self, act, params: ForagingParams, start=None):
+        """The path of the action ``act(obs)`` from ``start`` (:func:`envs_jax.core.planar_path`)."""
+        return planar_path(self, act, params, start)
 
     def step_env(self, key, state: ForagingState, action, params: ForagingParams):
         m = params.max_action

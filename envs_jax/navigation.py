@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs_jax.core import Box, Env, did_you_mean, episode_end, finite_array
+from envs_jax.core import Box, Env, did_you_mean, episode_end, finite_array, planar_path
 from envs_jax.geometry import Regions, crossing_length, point_in_regions
 
 Array = jax.Array
@@ -59,6 +59,14 @@ class NavigationEnv(Env):
         self._name = name
         self._regions = regions
         self._param_defaults = param_defaults
+
+    def static_options(self) -> dict[str, Any]:
+        """``max_steps`` and ``random_start``."""
+        return {"max_steps": self.max_steps, "random_start": self.random_start}
+
+    def trajectory(self, act: Any, params: NavParams, start: Array | None = None) -> tuple[Array, Array]:
+        """The path of the action ``act(obs)`` from ``start`` (:func:`envs_jax.core.planar_path`)."""
+        return planar_path(self, act, params, start)
 
     @property
     def name(self) -> str:

@@ -91,6 +91,12 @@ class EpisodeStats(Env):
         )
         return obs, new_state, reward, cost, done, info
 
+    def static_options(self) -> dict[str, Any]:
+        """The wrapped env's (:func:`envs_jax.contract.static_options`)."""
+        from envs_jax.contract import static_options
+
+        return static_options(self._env)
+
     def with_time(self, state: EpisodeStatsState, time: Any) -> EpisodeStatsState:
         """The wrapped env's ``with_time`` (:meth:`envs_jax.core.Env.with_time`) on the episode's state."""
         inner = getattr(self._env, "with_time", None)

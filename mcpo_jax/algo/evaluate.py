@@ -10,9 +10,9 @@
   the sampled-action policy with every risk set to 0 (the task performance).
 Episodes run for a fixed ``max_steps`` under the env's ``step`` with an "alive" mask (what follows the end
 of an episode is ignored), so everything is a fixed-cost scan and any env of the contract
-(``envs_jax.contract``) can be evaluated. The task performance needs the env's risk-free variant: its
-``risk_free(params)`` method, or else a ``rho``/``risk``/``patch_risk`` field set to 0
-(:func:`has_risk_free`).
+(``envs_jax.contract``) can be evaluated. The task performance needs the env's risk-free variant
+(:func:`envs_jax.contract.risk_free`, re-exported here); the mean-action path of Fig. 2 the env's
+``trajectory`` method (the navigation tasks': :meth:`envs_jax.navigation.NavigationEnv.trajectory`).
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from envs_jax.contract import env_name
+from envs_jax.contract import RISK_FIELDS, env_name, has_risk_free, risk_free  # noqa: F401 - public re-exports
 from envs_jax.wrappers import without_stats
 from mcpo_jax.algo import distributions, update
 from mcpo_jax.config import check_int
@@ -34,7 +34,6 @@ from mcpo_jax.config import check_int
 Array = jax.Array
 PolicyFn = Callable[[Any, Array], tuple[Array, ...]]
 
-RISK_FIELDS = ("rho", "risk", "risks", "patch_risk")
 #: Folded into each seed's key for the final evaluations (so they do not reuse training randomness).
 EVAL_SALT = 0x5EED
 #: Folded into each seed's key for the mean-action evaluation (``mean``).
@@ -47,29 +46,8 @@ EVAL_PARTS = ("task", "eval", "mean")
 EVAL_FIELDS = ("return", "unsafe_prob", "goal_prob", "length", "episode_cost", "episode_cost_se")
 
 
-def has_risk_free(env: Any, env_params: Any) -> bool:
-    """Whether ``env`` has a risk-free variant for the task performance (see the module docstring)."""
-    env = without_stats(env)
-    return callable(getattr(env, "risk_free", None)) or any(hasattr(env_params, f) for f in RISK_FIELDS)
-
-
-def risk_free(env_params: Any, env: Any = None) -> Any:
-    """``env_params`` of the task without its risk: ``env.risk_free(env_params)`` when ``env`` defines it,
-    else every risk field set to 0 (rho for navigation, the patch risks for foraging)."""
-    base = without_stats(env)
-    if callable(getattr(base, "risk_free", None)):
-        return base.risk_free(env_params)
-    changes = {f: jnp.zeros_like(jnp.asarray(getattr(env_params, f))) for f in RISK_FIELDS
-               if hasattr(env_params, f)}
-    if not changes:
-        raise ValueError(f"{env_name(base) if base is not None else type(env_params).__name__} has no risk-free "
-                         f"variant: define risk_free(params) on the env or a params field among "
-                         f"{', '.join(RISK_FIELDS)} (docs/envs.md)")
-    return env_params.replace(**changes)
-
-
 def _check_env_params(env: Any, env_params: Any) -> None:
-    """``env_params`` must be the params type of ``env`` (e.g. not Foraging's params for LakeWorld)."""
+    """``env_params`` must be the params type of ``env`` (not another env's params)."""
     expected = type(env.default_params)
     if not isinstance(env_params, expected):
         raise ValueError(f"env_params must be the params of {env_name(env)} (a {expected.__name__}), "
@@ -129,28 +107,16 @@ def evaluate(env: Any, env_params: Any, policy: PolicyFn, policy_params: Any, ke
 def deterministic_trajectory(env: Any, env_params: Any, policy: PolicyFn, policy_params: Any,
                              start: Array | None = None, zero_risk: bool = True) -> tuple[Array, Array]:
     """Positions ``[max_steps + 1, 2]`` of the mean-action path from ``start`` (default: the env's
-    start) and a mask ``[max_steps + 1]`` of the positions reached before the episode ended.
-    By default risks are off, so the drawn path is the one the policy intends, not one cut short."""
+    start) and a mask ``[max_steps + 1]`` of the positions reached before the episode ended: the env's
+    ``trajectory(act, params, start)`` with ``act`` the policy's mean action. By default risks are off, so the
+    drawn path is the one the policy intends, not one cut short."""
     env = without_stats(env)
     _check_env_params(env, env_params)
+    if not callable(getattr(env, "trajectory", None)):
+        raise ValueError(f"{env_name(env)} has no trajectory(act, params, start): paths are drawn for envs with "
+                         f"a position (the navigation tasks)")
     ep = risk_free(env_params, env) if zero_risk else env_params
-    obs, state = env.reset_env(jax.random.PRNGKey(0), ep)
-    if start is not None:
-        start = jnp.asarray(start, jnp.float32)
-        if start.shape != (2,):
-            raise ValueError(f"start must be a position of shape (2,), got shape {start.shape}")
-        state = state.replace(pos=start)
-        obs = obs.at[:2].set(start)
-
-    def step(carry, k):
-        obs, state, alive = carry
-        mean, _ = policy(policy_params, obs)
-        obs2, state2, _, _, done, _ = env.step_env(k, state, mean, ep)
-        return (obs2, state2, alive & ~done), (state2.pos, alive)
-
-    (_, _, _), (pos, alive) = jax.lax.scan(step, (obs, state, jnp.array(True)),
-                                           jax.random.split(jax.random.PRNGKey(1), env.max_steps))
-    return jnp.concatenate([state.pos[None], pos]), jnp.concatenate([jnp.array([True]), alive])
+    return env.trajectory(lambda obs: policy(policy_params, obs)[0], ep, start)
 
 
 def vector_field(policy: PolicyFn, policy_params: Any, *, bound: float = 5.0, n: int = 21,

@@ -20,14 +20,13 @@ import jax
 import numpy as np
 
 import envs_jax
+from envs_jax.contract import static_options
 from mcpo_jax.config import Config, check_int
 from mcpo_jax.runner import checkpoint
 from mcpo_jax.runner.grid import Axis, validate_grid
 
 #: Version of the run folder layout; folders of another version are refused, not converted.
 FORMAT = 3
-#: Static env options (attributes of the env, not params) that two runs must share to be the same run.
-STATIC_ENV_OPTIONS = ("max_steps", "random_start", "backend", "healthy_reward", "velocity_threshold", "falls_unsafe")
 #: The fields of a run's ``config.json`` that :func:`read_config_file` reads.
 CONFIG_FILE_FIELDS = ("format", "config", "env", "env_overrides", "grid", "seeds", "seed0", "eval_episodes",
                       "vmap_rows", "fast_compile")
@@ -108,7 +107,7 @@ def _resolved(spec: Any) -> Any:
         return spec
     leaves = jax.tree_util.tree_flatten_with_path(params)[0]
     resolved = {jax.tree_util.keystr(path): np.asarray(x).tolist() for path, x in leaves}
-    static = {k: getattr(env, k) for k in STATIC_ENV_OPTIONS if hasattr(env, k)}
+    static = static_options(env)  # the env's own list (envs_jax.contract.static_options)
     return dict(spec, env_overrides={"params": resolved, "static": static})
 
 
