@@ -15,9 +15,11 @@ from typing import Any
 
 import jax
 import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
 
 from mcpo_jax.algo.evaluate import EVAL_FIELDS
 from mcpo_jax.atomic import atomic_write_bytes, atomic_write_text
+from mcpo_jax.report import plots
 from mcpo_jax.report.provenance import provenance
 
 
@@ -109,35 +111,39 @@ def _curves(summary: list[dict[str, Any]], axis: str, others: Sequence[str]):
 
 def plot_axis(results: Mapping[str, dict[str, Any]], axis: str, env_name: str) -> bytes:
     """PNG bytes of the figure for one swept field, every algorithm (and every value of the other swept
-    fields) one line with a band of one standard error over seeds.
+    fields with more than one value) one line with a band of one standard error over seeds, in the style of
+    :mod:`mcpo_jax.report.plots` (CPO red, MCPO blue, solid; one legend below the panels; ticks at the swept
+    values).
 
     ``unsafe_reward``: rho = 0 task performance and achieved unsafe probability against the unsafe
-    reward (symlog x axis; the bound 1 - delta dashed). ``delta``: achieved unsafe probability (and task
-    performance) against the bound 1 - delta, with the line y = x. Other fields: the same two panels
-    against the field."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    reward (symlog x axis; the bound 1 - delta dashed), MCPO's invariance in the subtitle. ``delta``: achieved
+    unsafe probability (and task performance) against the bound 1 - delta, with the line y = x. Other fields:
+    the same two panels against the field."""
+    from matplotlib.figure import Figure
 
     summary = point_summary(results)
-    others = sorted({n for res in results.values() for n in res["axes"] if n != axis})
+    # a field swept at one value only (e.g. --deltas 0.2) is a setting, not a line of its own
+    others = sorted({n for res in results.values() for n in res["axes"] if n != axis and len(res["grid"][n]) > 1})
     lines = _curves(summary, axis, others)
-    fig, (ax_task, ax_risk) = plt.subplots(1, 2, figsize=(10, 4))
-    colors = {"cpo": "tab:red", "mcpo": "tab:blue"}
+    fig = Figure(figsize=(10, 4.6), layout="constrained")
+    ax_task, ax_risk = fig.subplots(1, 2)
     styles = ["-", "--", ":", "-."]
+    ticks: set[float] = set()
     for i, ((algo, *other_vals), rows) in enumerate(sorted(lines.items(), key=lambda kv: str(kv[0]))):
         xs = np.asarray([r[axis] for r in rows], np.float64)
         if axis == "delta":
             xs = 1.0 - xs
+        ticks.update(xs.tolist())
         label = algo.upper() + "".join(f", {o}={v:g}" for o, v in zip(others, other_vals, strict=True))
-        style = dict(color=colors.get(algo), linestyle=styles[i % len(styles)] if others else "-", marker="o",
+        style = dict(color=plots.color(algo), linestyle=styles[i % len(styles)] if others else "-", marker="o",
                      label=label)
         for ax, key in ((ax_task, "task_return"), (ax_risk, "eval_unsafe_prob")):
             y = np.asarray([r[key] for r in rows])
             e = np.asarray([r[f"{key}_sem"] for r in rows])
             ax.plot(xs, y, **style)
-            ax.fill_between(xs, y - e, y + e, color=style["color"], alpha=0.15, linewidth=0)
+            low, high = plots.metric_range("unsafe_prob" if key == "eval_unsafe_prob" else "return")
+            ax.fill_between(xs, np.clip(y - e, low, high), np.clip(y + e, low, high), color=style["color"],
+                            alpha=0.15, linewidth=0)
     if axis == "delta":
         lo, hi = ax_risk.get_xlim()
         grid = np.linspace(max(lo, 0.0), min(hi, 1.0), 2)
@@ -153,26 +159,27 @@ def plot_axis(results: Mapping[str, dict[str, Any]], axis: str, env_name: str) -
             deltas = {res["config"].delta for res in results.values()}
             for d in sorted(deltas):
                 ax_risk.axhline(1.0 - d, color="gray", linestyle="--", label=f"bound 1 - delta = {1 - d:g}")
+    for ax in (ax_task, ax_risk):
+        ax.set_xticks(sorted(ticks), [f"{t:g}" for t in sorted(ticks)])
+        ax.grid(alpha=0.3)
     ax_task.set_ylabel("task performance (return at rho = 0)")
     ax_risk.set_ylabel("unsafe probability (final policy)")
     ax_risk.set_ylim(-0.02, 1.02)
+    notes = []
     if axis == "unsafe_reward":
-        notes = []
         for algo, res in results.items():
             inv = invariance(res, axis)
             if inv is not None:
                 notes.append(f"{algo.upper()}: " + ("bit-identical at every unsafe reward" if inv["identical"]
                                                    else f"differs ({len(inv['differing'])} quantities)"))
-        ax_task.text(0.02, 0.02, "\n".join(notes), transform=ax_task.transAxes, fontsize=8, va="bottom")
     ax_task.set_title(f"{env_name}: task performance")
     ax_risk.set_title(f"{env_name}: unsafe probability")
-    for ax in (ax_task, ax_risk):
-        ax.grid(alpha=0.3)
-    ax_risk.legend(fontsize=8)
-    fig.tight_layout()
+    fig.suptitle("mean over seeds, bands ± 1 s.e." + (f"; {'; '.join(notes)}" if notes else ""), fontsize=9)
+    handles, labels = ax_risk.get_legend_handles_labels()
+    plots.figure_legend(fig, dict(zip(labels, handles, strict=True)))
     buf = io.BytesIO()
+    FigureCanvasAgg(fig)
     fig.savefig(buf, format="png", dpi=120)
-    plt.close(fig)
     return buf.getvalue()
 
 
