@@ -167,7 +167,15 @@ def _sweep_grid(args: argparse.Namespace, file: dict[str, Any]) -> dict[str, lis
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    """``mcpo sweep``: ``runner.sweep.sweep``, one run per algorithm over the grid, then its tables."""
+    """``mcpo sweep``: ``runner.sweep.sweep``, one run per algorithm over the grid, then its tables; with
+    ``--redraw``, only the figures of the finished sweep in ``--out``."""
+    if args.redraw:
+        if not args.out:
+            raise ValueError("--redraw needs --out, the finished sweep's folder")
+        from mcpo_jax.report import sweep_report
+
+        print("wrote " + ", ".join(str(p) for p in sweep_report.redraw(Path(args.out))))
+        return 0
     file = _config_of(args, allow_grid=True)
     algos = _names(args.algo)
     env_name, config, overrides, kwargs = _run_settings(args, QUICK_SWEEP if args.quick else

@@ -183,6 +183,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--grid", action="append", default=[], metavar="FIELD=V1,V2",
                    help="any other traceable field, e.g. --grid rho=0.1,0.25")
     p.add_argument("--quick", action="store_true", help="tiny sizes (a minute or two on a CPU)")
+    p.add_argument("--redraw", action="store_true",
+                   help="only redraw the figures of the finished sweep in --out from its run folders (no training)")
     _run_flags(p, eval_default="default 1000; --quick 100", out_help="output folder (default results/sweeps/<env>)")
 
     p = sub.add_parser("reproduce", help="the experiments of the paper's Section 5: figures, data, summary.md")

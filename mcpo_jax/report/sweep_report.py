@@ -68,7 +68,8 @@ def point_summary(results: Mapping[str, dict[str, Any]]) -> list[dict[str, Any]]
             row.update({n: res["grid"][n][i] for n, i in zip(res["axes"], idx, strict=True)})
             for part in ("task", "eval"):
                 for f in EVAL_FIELDS:
-                    row[f"{part}_{f}"], row[f"{part}_{f}_sem"] = _mean_sem(_part(res, part)[f][idx])
+                    if f in _part(res, part):  # an evaluation of an older version may lack a field
+                        row[f"{part}_{f}"], row[f"{part}_{f}_sem"] = _mean_sem(_part(res, part)[f][idx])
             for m in ("return", "unsafe_prob", "safe_return"):
                 row[f"final_{m}"], row[f"final_{m}_sem"] = _mean_sem(res["metrics"][m][idx][:, -1])
             out.append(row)
@@ -160,7 +161,8 @@ def plot_axis(results: Mapping[str, dict[str, Any]], axis: str, env_name: str) -
             for d in sorted(deltas):
                 ax_risk.axhline(1.0 - d, color="gray", linestyle="--", label=f"bound 1 - delta = {1 - d:g}")
     for ax in (ax_task, ax_risk):
-        ax.set_xticks(sorted(ticks), [f"{t:g}" for t in sorted(ticks)])
+        # at the swept values, slanted: on a symlog axis -500 and -1000 stand close
+        ax.set_xticks(sorted(ticks), [f"{t:g}" for t in sorted(ticks)], rotation=35, ha="right")
         ax.grid(alpha=0.3)
     ax_task.set_ylabel("task performance (return at rho = 0)")
     ax_risk.set_ylabel("unsafe probability (final policy)")
@@ -219,3 +221,28 @@ def write_outputs(out: Path, results: Mapping[str, dict[str, Any]], env_name: st
     return written
 
 
+
+
+def redraw(out: Path) -> list[Path]:
+    """Redraw the figures of a finished sweep folder from its run folders (``<out>/<algo>/``: metrics, final
+    parameters' evaluation ``eval.json``, spec), no training and no other file rewritten; returns the PNGs."""
+    from mcpo_jax.runner.folder import load_run
+
+    out = Path(out)
+    meta = json.loads((out / "sweep.json").read_text())
+    results = {}
+    for algo in meta["algos"]:
+        run = load_run(out / algo)
+        if run.eval is None or not run.complete:
+            raise ValueError(f"{out / algo} is not a finished, evaluated run: rerun the sweep instead")
+        res = {"axes": run.axes, "grid": run.grid, "shape": run.shape, "seeds": run.seeds, "spec": run.spec,
+               "config": run.config, "metrics": run.metrics, "params": run.params}
+        res.update({part: {f: np.asarray(v, np.float64) for f, v in run.eval[part].items()}
+                    for part in ("task", "eval") if part in run.eval})
+        results[algo] = res
+    written = []
+    for axis in [n for n in results[meta["algos"][0]]["axes"] if len(results[meta["algos"][0]]["grid"][n]) > 1]:
+        path = out / f"{axis}.png"
+        atomic_write_bytes(path, plot_axis(results, axis, meta["env"]))
+        written.append(path)
+    return written

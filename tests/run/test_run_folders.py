@@ -244,3 +244,18 @@ def test_help_starts_no_jax_backend(sub_env: dict[str, str]) -> None:
     proc = subprocess.run([sys.executable, "-c", code], env=sub_env, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.strip().splitlines()[-1] == "True False False", proc.stdout
+
+
+def test_sweep_redraw_draws_the_committed_sweep_from_its_run_folders(tmp_path: Path) -> None:
+    """``mcpo sweep --redraw`` redraws a finished sweep's figure from its run folders and writes nothing else."""
+    from matplotlib.image import imread
+
+    root = Path(__file__).resolve().parents[2] / "results" / "sweeps" / "lake_delta"
+    out = tmp_path / "lake_delta"
+    shutil.copytree(root, out)
+    (out / "delta.png").unlink()
+    before = {p.name: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert cli.main(["sweep", "--redraw", "--out", str(out)]) == 0
+    assert imread(out / "delta.png")[..., :3].std() > 0.05
+    assert {p.name: p.read_bytes() for p in out.rglob("*") if p.is_file() and p.name != "delta.png"} == before
+    assert cli.main(["sweep", "--redraw"]) == 2  # --redraw needs the folder
