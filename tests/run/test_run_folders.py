@@ -255,7 +255,7 @@ def test_sweep_redraw_draws_the_committed_sweep_from_its_run_folders(tmp_path: P
     shutil.copytree(root, out)
     (out / "delta.png").unlink()
     before = {p.name: p.read_bytes() for p in out.rglob("*") if p.is_file()}
-    assert cli.main(["sweep", "--redraw", "--out", str(out)]) == 0
+    assert cli.main(["sweep", "--redraw", "--out", str(out), "--jax-cache", "none"]) == 0
     assert imread(out / "delta.png")[..., :3].std() > 0.05
     assert {p.name: p.read_bytes() for p in out.rglob("*") if p.is_file() and p.name != "delta.png"} == before
-    assert cli.main(["sweep", "--redraw"]) == 2  # --redraw needs the folder
+    assert cli.main(["sweep", "--redraw", "--jax-cache", "none"]) == 2  # --redraw needs the folder
