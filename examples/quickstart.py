@@ -35,7 +35,6 @@ print("mcpo-jax", mcpo_jax.__version__)
 # %%
 import os
 import time
-import warnings
 from pathlib import Path
 
 import jax
@@ -47,6 +46,7 @@ import envs_jax
 from envs_jax.navigation import straight_path_risk
 from mcpo_jax import Config, run
 from mcpo_jax.algo.evaluate import deterministic_trajectory, evaluate, vector_field
+from mcpo_jax.report.plots import PALETTE, draw_regions, learning_curves
 
 FAST = os.environ.get("MCPO_QUICKSTART_FAST") == "1"  # the test suite's setting: a few seconds of training
 HERE = Path(__file__).resolve().parent if "__file__" in globals() else Path.cwd()
@@ -103,24 +103,10 @@ print(f"compile {timing['compile_s']:.1f}s, run {timing['run_s']:.1f}s "
 
 # %%
 panels = [("return", "return"), ("safe_return", "safe return"), ("unsafe_prob", "P(unsafe)")]
-fig, axes = plt.subplots(1, len(panels), figsize=(12, 3.4))
-iters = np.arange(1, config.num_iterations + 1)
-for ax, (name, title) in zip(axes, panels, strict=True):
-    values = np.asarray(metrics[name], np.float64)  # NaN where a seed had no such episode in an iteration
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns stay NaN (a gap in the curve)
-        mean, lo, hi = np.nanmean(values, axis=0), np.nanmin(values, axis=0), np.nanmax(values, axis=0)
-    ax.plot(iters, mean, color="#1f77b4", label="MCPO (mean)")
-    ax.fill_between(iters, lo, hi, color="#1f77b4", alpha=0.2, label=f"range over {seeds} seeds")
-    if name == "unsafe_prob":
-        ax.axhline(1.0 - config.delta, color="k", ls="--", lw=1, label="bound 1 - delta")
-        ax.set_ylim(-0.02, 1.02)
-    ax.set_title(title)
-    ax.set_xlabel("iteration")
-axes[0].legend(fontsize=8)
-axes[2].legend(fontsize=8)
-fig.tight_layout()
-fig.savefig(FIGURES / "learning_curves.png", dpi=110)
+# The library's own figure (mcpo_jax.report.plots): each seed's line with up to 3 seeds, else the mean over seeds
+# and its 95% t-interval; lines join the iterations in which an episode ended; its CSV holds the plotted numbers.
+learning_curves(FIGURES / "learning_curves.png", FIGURES / "learning_curves.csv", "MCPO on LakeWorld",
+                {"mcpo": metrics}, panels, bounds={"unsafe_prob": (1.0 - config.delta, "bound 1 - delta")})
 
 # %% [markdown]
 # ## Evaluation
@@ -165,19 +151,18 @@ X, Y, U, V = jax.device_get(vector_field(policy, p0, bound=5.0, n=21))
 paths = jax.device_get(jax.jit(jax.vmap(lambda p: deterministic_trajectory(env, env_params, policy, p)))(
     policy_params))  # positions [seeds, max_steps + 1, 2] and a mask of those reached
 
-fig, ax = plt.subplots(figsize=(5.2, 5.2))
-ax.add_patch(plt.Circle((0.0, 0.0), 3.0, color="#9ecae1", alpha=0.6, label="lake"))
+fig, ax = plt.subplots(figsize=(5.6, 6.0), layout="constrained")
+draw_regions(ax, env_params.regions, goal=np.asarray(env_params.goal), goal_radius=float(env_params.goal_radius),
+             bound=float(env_params.bound))
 ax.quiver(X, Y, U, V, color="0.35", angles="xy", scale_units="xy", scale=2.5, width=0.004)
+# one colour and width per seed, the widest first, so that paths that coincide stay visible
 for s, (pos, reached) in enumerate(zip(*paths, strict=True)):
-    ax.plot(pos[reached, 0], pos[reached, 1], "-", lw=2, label=f"seed {s} path")
-ax.add_patch(plt.Circle(tuple(np.asarray(env_params.goal)), float(env_params.goal_radius), color="#31a354",
-                        label="goal"))
+    ax.plot(pos[reached, 0], pos[reached, 1], "-", lw=5.0 - 1.5 * s, alpha=0.8, color=PALETTE[s],
+            label=f"seed {s} path")
 ax.plot(*np.asarray(env_params.start), "ko", label="start")
-ax.set_xlim(-5, 5)
-ax.set_ylim(-5, 5)
-ax.set_aspect("equal")
-ax.set_title("MCPO on LakeWorld: mean action and paths")
-ax.legend(loc="upper right", fontsize=7)
-fig.tight_layout()
+ax.set_xlabel("x")
+ax.set_ylabel("y")
+ax.set_title("MCPO on LakeWorld: mean action (arrows) and paths")
+fig.legend(loc="outside lower center", ncols=4, fontsize=8)
 fig.savefig(FIGURES / "vector_field.png", dpi=110)
 print("figures:", sorted(p.name for p in FIGURES.glob("*.png")))
