@@ -107,6 +107,12 @@ panels = [("return", "return"), ("safe_return", "safe return"), ("unsafe_prob", 
 # and its 95% t-interval; lines join the iterations in which an episode ended; its CSV holds the plotted numbers.
 learning_curves(FIGURES / "learning_curves.png", FIGURES / "learning_curves.csv", "MCPO on LakeWorld",
                 {"mcpo": metrics}, panels, bounds={"unsafe_prob": (1.0 - config.delta, "bound 1 - delta")})
+try:  # in a notebook, show the figure it wrote
+    from IPython.display import Image, display
+
+    display(Image(filename=str(FIGURES / "learning_curves.png")))
+except ImportError:  # a plain script: the file is the figure
+    pass
 
 # %% [markdown]
 # ## Evaluation

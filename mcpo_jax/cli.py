@@ -172,9 +172,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if args.redraw:
         if not args.out:
             raise ValueError("--redraw needs --out, the finished sweep's folder")
-        from mcpo_jax.report import sweep_report
+        from mcpo_jax.runner.sweep import redraw
 
-        print("wrote " + ", ".join(str(p) for p in sweep_report.redraw(Path(args.out))))
+        print("wrote " + ", ".join(str(p) for p in redraw(Path(args.out))))
         return 0
     file = _config_of(args, allow_grid=True)
     algos = _names(args.algo)

@@ -222,27 +222,3 @@ def write_outputs(out: Path, results: Mapping[str, dict[str, Any]], env_name: st
 
 
 
-
-def redraw(out: Path) -> list[Path]:
-    """Redraw the figures of a finished sweep folder from its run folders (``<out>/<algo>/``: metrics, final
-    parameters' evaluation ``eval.json``, spec), no training and no other file rewritten; returns the PNGs."""
-    from mcpo_jax.runner.folder import load_run
-
-    out = Path(out)
-    meta = json.loads((out / "sweep.json").read_text())
-    results = {}
-    for algo in meta["algos"]:
-        run = load_run(out / algo)
-        if run.eval is None or not run.complete:
-            raise ValueError(f"{out / algo} is not a finished, evaluated run: rerun the sweep instead")
-        res = {"axes": run.axes, "grid": run.grid, "shape": run.shape, "seeds": run.seeds, "spec": run.spec,
-               "config": run.config, "metrics": run.metrics, "params": run.params}
-        res.update({part: {f: np.asarray(v, np.float64) for f, v in run.eval[part].items()}
-                    for part in ("task", "eval") if part in run.eval})
-        results[algo] = res
-    written = []
-    for axis in [n for n in results[meta["algos"][0]]["axes"] if len(results[meta["algos"][0]]["grid"][n]) > 1]:
-        path = out / f"{axis}.png"
-        atomic_write_bytes(path, plot_axis(results, axis, meta["env"]))
-        written.append(path)
-    return written

@@ -5,13 +5,18 @@ sweep's tables and figures (:mod:`mcpo_jax.report.sweep_report`) with the proven
 from __future__ import annotations
 
 import contextlib
+import json
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from mcpo_jax.atomic import atomic_write_bytes
 from mcpo_jax.config import Config
 from mcpo_jax.report import sweep_report
 from mcpo_jax.runner import distributed, lock, loggers, loop
+from mcpo_jax.runner.folder import load_run
 
 
 def sweep(configs: Mapping[str, Config], env_name: str, grid: Mapping[str, Sequence[float]],
@@ -40,3 +45,26 @@ def sweep(configs: Mapping[str, Config], env_name: str, grid: Mapping[str, Seque
             results[algo] = res
         written = sweep_report.write_outputs(out, results, env_name) if writer else []
     return results, written
+
+
+def redraw(out: Path) -> list[Path]:
+    """Redraw the figures of a finished sweep folder from its run folders (``<out>/<algo>/``: metrics, final
+    parameters' evaluation ``eval.json``, spec), no training and no other file rewritten; returns the PNGs."""
+    out = Path(out)
+    meta = json.loads((out / "sweep.json").read_text())
+    results = {}
+    for algo in meta["algos"]:
+        run = load_run(out / algo)
+        if run.eval is None or not run.complete:
+            raise ValueError(f"{out / algo} is not a finished, evaluated run: rerun the sweep instead")
+        res = {"axes": run.axes, "grid": run.grid, "shape": run.shape, "seeds": run.seeds, "spec": run.spec,
+               "config": run.config, "metrics": run.metrics, "params": run.params}
+        res.update({part: {f: np.asarray(v, np.float64) for f, v in run.eval[part].items()}
+                    for part in ("task", "eval") if part in run.eval})
+        results[algo] = res
+    written = []
+    for axis in [n for n in results[meta["algos"][0]]["axes"] if len(results[meta["algos"][0]]["grid"][n]) > 1]:
+        path = out / f"{axis}.png"
+        atomic_write_bytes(path, sweep_report.plot_axis(results, axis, meta["env"]))
+        written.append(path)
+    return written
