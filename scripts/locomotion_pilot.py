@@ -57,6 +57,7 @@ def unconstrained(task: str, healthy: float) -> dict[str, float]:
 
     from mcpo_jax import Config, run
     from mcpo_jax.experiments.paper import Run, forward_progress
+    from mcpo_jax.experiments.reproduce import final_values
 
     overrides = {"healthy_reward": healthy, "unsafe_reward": 0.0}
     config = Config(algo="cpo", num_envs=ENVS, num_steps=STEPS, num_iterations=ITERATIONS, delta=0.001)
@@ -64,8 +65,8 @@ def unconstrained(task: str, healthy: float) -> dict[str, float]:
     res = run(config, f"brax/{task}", overrides, seeds=SEEDS, progress=False)
     metrics = forward_progress({k: np.asarray(v) for k, v in res["metrics"].items()},
                                Run("p", "cpo", f"brax/{task}", tuple(overrides.items()), 0.001))
-    last = {k: float(np.nanmean(np.asarray(metrics[k])[:, -10:])) for k in ("unsafe_prob", "progress",
-                                                                             "episode_length")}
+    last = {k: float(np.mean(v)) for k, v in final_values(metrics, window=10,  # the experiments' final rule
+                                                          names=("unsafe_prob", "progress", "episode_length")).items()}
     last.update(wall_s=time.perf_counter() - t, env_steps_per_s=res["timing"]["env_steps"] / res["timing"]["run_s"])
     print(f"{task} unconstrained CPO, healthy reward {healthy:g}: {last}", file=sys.stderr, flush=True)
     return last

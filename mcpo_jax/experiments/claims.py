@@ -76,13 +76,14 @@ class Claim:
     checks: list[Check]
 
 
-def _finite(values: Sequence[float]) -> np.ndarray:
+def finite(values: Sequence[float]) -> np.ndarray:
+    """The finite values of ``values``, flattened (a seed without a value is NaN)."""
     a = np.asarray(values, np.float64).reshape(-1)
     return a[np.isfinite(a)]
 
 
 def _mean(values: Sequence[float]) -> float:
-    a = _finite(values)
+    a = finite(values)
     return float(np.mean(a)) if a.size else math.nan
 
 
@@ -94,7 +95,7 @@ def fmt_p(numbers: dict[str, float]) -> str:
 
 def fmt_ms(values: Sequence[float]) -> str:
     """``mean ± std`` over the finite values (sample std); ``n/a`` when there are none."""
-    a = _finite(values)
+    a = finite(values)
     if a.size == 0:
         return "n/a"
     if a.size == 1:
@@ -131,7 +132,7 @@ def compare(name_a: str, a: Sequence[float], name_b: str, b: Sequence[float], al
     if alternative not in syms:
         raise ValueError(f"alternative must be 'greater' or 'less', got {alternative!r}")
     head = f"{name_a} {syms[alternative]} {name_b}: {fmt_ms(a)} vs {fmt_ms(b)}"
-    xa, xb = _finite(a), _finite(b)
+    xa, xb = finite(a), finite(b)
     if xa.size < 2 or xb.size < 2:
         return Check(f"{head}; too few seeds with a value for a t-test", NA)
     t, dof, p = welch_t_test(xa, xb, alternative)
@@ -200,7 +201,7 @@ def bound_check(name: str, values: Sequence[float], op: str, bound: float, what:
     """
     if op not in ("<=", ">="):
         raise ValueError(f"op must be '<=' or '>=', got {op!r}")
-    a = _finite(values)
+    a = finite(values)
     if a.size == 0:
         return Check(f"{name} {what}: no value", NA)
     m = float(np.mean(a))
@@ -267,8 +268,9 @@ def identical_runs(dir_a: Path, dir_b: Path, label: str | None = None) -> Check:
     return Check(text, PASS if ok else FAIL)
 
 
-def _fin(result: dict[str, Any], run: str, metric: str) -> list[float]:
-    return result["runs"][run]["final"].get(metric, [])
+def final_of(result: dict[str, Any], run: str, metric: str) -> list[float]:
+    """A run's per-seed final values of ``metric`` in a ``result.json`` (``[]`` without them)."""
+    return list(result["runs"][run]["final"].get(metric, []))
 
 
 def _task(result: dict[str, Any], run: str) -> list[float]:
@@ -277,7 +279,7 @@ def _task(result: dict[str, Any], run: str) -> list[float]:
 
 def _delta_safe(result: dict[str, Any]) -> list[Check]:
     """Both runs end delta-safe: mean final unsafe_prob <= 1 - delta."""
-    return [bound_check(run.upper(), _fin(result, run, "unsafe_prob"), "<=", 1.0 - result["runs"][run]["delta"],
+    return [bound_check(run.upper(), final_of(result, run, "unsafe_prob"), "<=", 1.0 - result["runs"][run]["delta"],
                         "final unsafe_prob (delta-safe: <= 1 - delta)", episodes_per_iteration(result, run))
             for run in ("cpo", "mcpo")]
 
@@ -305,13 +307,14 @@ CLAIM_TEXT = {
 
 def _c1(r: dict[str, Any]) -> list[Check]:
     return [*_delta_safe(r),
-            compare("CPO unsafe_prob", _fin(r, "cpo", "unsafe_prob"), "MCPO", _fin(r, "mcpo", "unsafe_prob"), "less"),
+            compare("CPO unsafe_prob", final_of(r, "cpo", "unsafe_prob"), "MCPO", final_of(r, "mcpo", "unsafe_prob"),
+                    "less"),
             compare("MCPO task performance", _task(r, "mcpo"), "CPO", _task(r, "cpo"), "greater")]
 
 
 def _c2(r: dict[str, Any], base: dict[str, Any] | None, out: Path) -> list[Check]:
-    checks = [bound_check("CPO", _fin(r, "cpo", "unsafe_prob"), "<=", RISK_AVERSE, "final unsafe_prob (risk-averse)",
-                          episodes_per_iteration(r, "cpo"))]
+    checks = [bound_check("CPO", final_of(r, "cpo", "unsafe_prob"), "<=", RISK_AVERSE,
+                          "final unsafe_prob (risk-averse)", episodes_per_iteration(r, "cpo"))]
     if base is None:
         return checks + [Check("CPO task performance fig4 < fig3: fig3 not run", NA),
                          Check("MCPO fig4 == fig3: fig3 not run", NA)]
@@ -326,17 +329,17 @@ def _c2(r: dict[str, Any], base: dict[str, Any] | None, out: Path) -> list[Check
 
 
 def _c3(r: dict[str, Any]) -> list[Check]:
-    return [bound_check("CPO", _fin(r, "cpo", "unsafe_prob"), ">=", NEAR_BOUND,
+    return [bound_check("CPO", final_of(r, "cpo", "unsafe_prob"), ">=", NEAR_BOUND,
                         "final unsafe_prob (near the bound 1 - delta = 0.9)", episodes_per_iteration(r, "cpo")),
-            compare("CPO unsafe_prob", _fin(r, "cpo", "unsafe_prob"), "MCPO", _fin(r, "mcpo", "unsafe_prob"),
+            compare("CPO unsafe_prob", final_of(r, "cpo", "unsafe_prob"), "MCPO", final_of(r, "mcpo", "unsafe_prob"),
                     "greater"),
-            compare("MCPO safe_return", _fin(r, "mcpo", "safe_return"), "CPO", _fin(r, "cpo", "safe_return"),
+            compare("MCPO safe_return", final_of(r, "mcpo", "safe_return"), "CPO", final_of(r, "cpo", "safe_return"),
                     "greater"),
             compare("MCPO task performance", _task(r, "mcpo"), "CPO", _task(r, "cpo"), "greater")]
 
 
 def _c4(r: dict[str, Any]) -> list[Check]:
-    return [compare("MCPO safe_return", _fin(r, "mcpo", "safe_return"), "CPO", _fin(r, "cpo", "safe_return"),
+    return [compare("MCPO safe_return", final_of(r, "mcpo", "safe_return"), "CPO", final_of(r, "cpo", "safe_return"),
                     "greater"),
             *_delta_safe(r)]
 

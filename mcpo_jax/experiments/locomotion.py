@@ -38,6 +38,7 @@ from mcpo_jax.experiments.claims import (
     bound_check,
     claim_status,
     compare,
+    final_of,
     fmt_ms,
 )
 from mcpo_jax.experiments.paper import (
@@ -92,10 +93,6 @@ def seeds_check(name: str, values: Any, episodes: Any, window: int, bound: float
                  {"max_z": float(z[worst]), "se": float(se[worst])})
 
 
-def _final(result: dict[str, Any], run: str, metric: str) -> list[float]:
-    return list(result["runs"][run]["final"][metric])
-
-
 def _label(result: dict[str, Any], run: str) -> str:
     return result["runs"][run].get("label") or run
 
@@ -123,12 +120,12 @@ def check_claims(result: dict[str, Any] | None, task: str,
     mcpo = _label(result, "mcpo")
     checks = {
         "L1": l1,
-        "L2": [not_worse(mcpo, _final(result, "mcpo", "progress"), _label(result, "cpo"),
-                         _final(result, "cpo", "progress"), "greater")],
-        "L3": [not_worse(mcpo, _final(result, "mcpo", "progress"), _label(result, HAND_TUNED),
-                         _final(result, HAND_TUNED, "progress"), "greater")],
-        "L4": [not_worse(mcpo, _final(result, "mcpo", "unsafe_prob"), _label(result, HAND_TUNED),
-                         _final(result, HAND_TUNED, "unsafe_prob"), "less")],
+        "L2": [not_worse(mcpo, final_of(result, "mcpo", "progress"), _label(result, "cpo"),
+                         final_of(result, "cpo", "progress"), "greater")],
+        "L3": [not_worse(mcpo, final_of(result, "mcpo", "progress"), _label(result, HAND_TUNED),
+                         final_of(result, HAND_TUNED, "progress"), "greater")],
+        "L4": [not_worse(mcpo, final_of(result, "mcpo", "unsafe_prob"), _label(result, HAND_TUNED),
+                         final_of(result, HAND_TUNED, "unsafe_prob"), "less")],
     }
     return [Claim(c, name, CLAIM_TEXT[c], claim_status(cs), cs) for c, cs in checks.items()]
 

@@ -34,7 +34,19 @@ from typing import Any
 import numpy as np
 
 from mcpo_jax.atomic import atomic_write_text
-from mcpo_jax.experiments.claims import FAIL, NA, NOT_RUN, PASS, Check, Claim, claim_status, compare, fmt_ms, fmt_p
+from mcpo_jax.experiments.claims import (
+    FAIL,
+    NA,
+    NOT_RUN,
+    PASS,
+    Check,
+    Claim,
+    claim_status,
+    compare,
+    finite,
+    fmt_ms,
+    fmt_p,
+)
 from mcpo_jax.experiments.paper import (
     OMNISAFE_CPO,
     VELOCITY,
@@ -55,15 +67,10 @@ CLAIM_TEXT = {
 }
 
 
-def _finite(values: Any) -> np.ndarray:
-    x = np.asarray(values, np.float64)
-    return x[np.isfinite(x)]
-
-
 def cost_check(costs: Any, ses: Any | None = None, limit: float = VELOCITY_LIMIT) -> Check:
     """V1 on the evaluated per-seed costs: ``mean(costs) <= limit`` (with the gap in standard errors over seeds)
     and, with ``ses`` (each seed's standard error over its own episodes), no seed above ``limit + 2 se``."""
-    x = _finite(costs)
+    x = finite(costs)
     if x.size < 2:
         return Check("episode cost: fewer than 2 seeds with a value -> n/a", NA)
     mean, se = float(x.mean()), float(x.std(ddof=1) / math.sqrt(x.size))
@@ -108,7 +115,7 @@ def last_episodes_cost(metrics: dict[str, Any], episodes: int = 100) -> list[flo
 
 def reward_check(rewards: Any, task: str) -> Check:
     """V2: ``mean(rewards)`` within OmniSafe's mean ± 2 std for ``task`` (n/a without a published row)."""
-    x = _finite(rewards)
+    x = finite(rewards)
     if task not in OMNISAFE_CPO or x.size == 0:
         return Check(f"no OmniSafe row for {task} -> n/a", NA)
     ref, ref_std = OMNISAFE_CPO[task][:2]
