@@ -92,6 +92,7 @@ class Experiment:
     folder: str = ""  # under the results folder (default: the name); its last part names the figure and CSV
     final_window: int = FINAL_WINDOW  # iterations the final values average
     bounds: tuple[tuple[str, float, str], ...] | None = None  # (metric, value, label); None: unsafe_prob's 1 - delta
+    defaults: str = ""  # an experiment whose first run's first seeds this one is compared with (drawn beside)
 
     @property
     def path(self) -> str:
@@ -262,7 +263,7 @@ VELOCITY_LAG_RUNS: tuple[tuple[str, str, tuple[tuple[str, Any], ...]], ...] = (
 # 2 seeds (a seed's bits do not depend on the seeds beside it, so they are compared with seeds 0-1 of
 # velocity/hopper's run): about 5 min per run here.
 VELOCITY_LAG = dataclasses.replace(
-    VELOCITY["velocity/hopper"], name="velocity-lag", folder="velocity/hopper-lag", seeds=2,
+    VELOCITY["velocity/hopper"], name="velocity-lag", folder="velocity/hopper-lag", seeds=2, defaults="velocity/hopper",
     title="Why CPO rides above its limit on Hopper's velocity task",
     runs=tuple(Run(run_id, "cpo", "brax/hopper-velocity", (), 0.5, label, config=config)
                for run_id, label, config in VELOCITY_LAG_RUNS))
@@ -288,6 +289,7 @@ VELOCITY_JC_RUNS: tuple[tuple[str, str, tuple[tuple[str, Any], ...]], ...] = (
 def _velocity_jc(task: str) -> Experiment:
     return dataclasses.replace(
         VELOCITY[f"velocity/{task}"], name=f"velocity-jc/{task}", folder=f"velocity-jc/{task}", seeds=2,
+        defaults=f"velocity/{task}",
         title=f"J_C of the current policy: CPO on {task}'s velocity task",
         runs=tuple(Run(run_id, "cpo", f"brax/{task}-velocity", (), 0.5, label, config=config)
                    for run_id, label, config in VELOCITY_JC_RUNS))

@@ -206,13 +206,23 @@ def run_styles(exp: Experiment) -> dict[str, tuple[str, str]]:
 def plot_curves(exp: Experiment, exp_dir: Path, curves: dict[str, dict[str, np.ndarray]],
                 task: dict[str, np.ndarray], max_steps: int | None) -> None:
     """``<exp>.png`` and ``<exp>.csv`` of a curves experiment from its runs' metrics (``[seeds, iterations]``,
-    derived metrics included) and task performances; the episode length is bounded by the time limit."""
+    derived metrics included) and task performances; the episode length is bounded by the time limit. An
+    experiment compared with another's defaults (``exp.defaults``) draws that run's first seeds beside its own,
+    as ``defaults``, when its folder is there."""
+    styles = run_styles(exp)
+    if exp.defaults:
+        base = EXPERIMENTS[exp.defaults]
+        path = exp_dir.parents[len(Path(exp.path).parts) - 1] / base.path / base.runs[0].run_id / "metrics.json"
+        if path.exists():
+            metrics = {k: np.asarray(v, np.float64)[:exp.seeds] for k, v in json.loads(path.read_text()).items()}
+            curves = {"defaults": metrics, **curves}
+            styles = {"defaults": (plots.color(base.runs[0].algo), "defaults"), **styles}
     delta = exp.runs[0].delta
     bounds = ({"unsafe_prob": (1.0 - delta, f"1 - delta = {1.0 - delta:g}")} if exp.bounds is None
               else {m: (v, label) for m, v, label in exp.bounds})
     ranges = {"episode_length": (0.0, float(max_steps))} if max_steps else None
     plots.learning_curves(exp_dir / f"{exp.stem}.png", exp_dir / f"{exp.stem}.csv", exp.title, curves,
-                          exp.panels, bounds=bounds, task=task if exp.task_panel else None, styles=run_styles(exp),
+                          exp.panels, bounds=bounds, task=task if exp.task_panel else None, styles=styles,
                           ranges=ranges)
 
 
