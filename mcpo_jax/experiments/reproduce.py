@@ -25,6 +25,7 @@ XLA's backend optimisation off (compilation dominates a smoke run). The claims a
 from __future__ import annotations
 
 import contextlib
+import csv
 import json
 import math
 import sys
@@ -227,12 +228,15 @@ def plot_curves(exp: Experiment, exp_dir: Path, curves: dict[str, dict[str, np.n
 
 
 def redraw(exp: Experiment, out: str | Path) -> Path | None:
-    """Redraw a curves experiment's figure from what is on disk (its runs' ``metrics.json`` and the task
-    performance in ``result.json``), no training; ``None`` when it has no result or is not a curves figure."""
+    """Redraw an experiment's figure from what is on disk, no training: a curves figure from its runs'
+    ``metrics.json`` and the task performance in ``result.json``, Fig. 2 from its CSV (the plotted field and
+    paths); ``None`` when it has no result."""
     exp_dir = Path(out) / exp.path
     result = load_result(exp_dir)
-    if result is None or exp.kind != "curves":
+    if result is None:
         return None
+    if exp.kind == "fields":
+        return _redraw_fields(exp, exp_dir)
     curves, task = {}, {}
     for r in exp.runs:
         path = exp_dir / r.run_id / "metrics.json"
@@ -246,6 +250,33 @@ def redraw(exp: Experiment, out: str | Path) -> Path | None:
     spec = json.loads((exp_dir / exp.runs[0].run_id / "config.json").read_text())
     env = envs_jax.make(spec["env"], **spec["env_overrides"])[0]
     plot_curves(exp, exp_dir, curves, task, getattr(env, "max_steps", None))
+    return exp_dir / f"{exp.stem}.png"
+
+
+def _redraw_fields(exp: Experiment, exp_dir: Path) -> Path | None:
+    """Fig. 2 from ``<exp>.csv`` (its panels in the order of ``exp.runs``) and each run's env layout."""
+    path = exp_dir / f"{exp.stem}.csv"
+    if not path.exists():
+        return None
+    with open(path) as f:
+        rows = list(csv.DictReader(f))
+    panels = []
+    for letter, r in zip("abcdefgh", exp.runs, strict=False):
+        field = [row for row in rows if row["panel"] == letter and row["kind"] == "field"]
+        n = int(round(math.sqrt(len(field))))
+        grid = {k: np.asarray([float(row[k.lower() if k in "XY" else k.lower()]) for row in field]).reshape(n, n)
+                for k in ("X", "Y", "U", "V")}
+        seeds = sorted({int(row["seed"]) for row in rows if row["panel"] == letter and row["kind"] == "trajectory"})
+        paths = [np.asarray([[float(row["x"]), float(row["y"])] for row in rows if row["panel"] == letter
+                             and row["kind"] == "trajectory" and int(row["seed"]) == s]) for s in seeds]
+        length = max(len(q) for q in paths)
+        traj = np.zeros((len(paths), length, 2))
+        reached = np.zeros((len(paths), length), bool)
+        for s, q in enumerate(paths):  # the reached positions are a prefix of each path
+            traj[s, : len(q)], reached[s, : len(q)] = q, True
+        ep = envs_jax.make(r.env, **r.env_overrides())[1]
+        panels.append(_field_panel(r, ep, {**{k: v[None] for k, v in grid.items()}, "pos": traj, "reached": reached}))
+    plots.vector_fields(exp_dir / f"{exp.stem}.png", path, exp.title, panels)
     return exp_dir / f"{exp.stem}.png"
 
 

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Rectangle
 from matplotlib.ticker import MaxNLocator
 
@@ -293,7 +294,7 @@ def vector_fields(png: str | Path, csv_path: str | Path, title: str, panels: Seq
         raise ValueError("panels must not be empty")
     cols = 2 if len(panels) > 1 else 1
     nrows = (len(panels) + cols - 1) // cols
-    fig = Figure(figsize=(5.0 * cols, 5.0 * nrows))
+    fig = Figure(figsize=(5.0 * cols, 5.0 * nrows + 0.8), layout="constrained")
     axes = fig.subplots(nrows, cols, squeeze=False).ravel()
     rows: list[list[Any]] = []
     letters = "abcdefgh"
@@ -316,9 +317,18 @@ def vector_fields(png: str | Path, csv_path: str | Path, title: str, panels: Seq
         start = np.asarray(panel["start"], dtype=np.float64)
         ax.plot([start[0]], [start[1]], "ko", ms=5)
         ax.set_title(f"({letters[p]}) {panel['title']}")
+        ax.set_xlabel("x")
+        ax.set_ylabel("y")
     for ax in axes[len(panels):]:
         ax.set_visible(False)
     fig.suptitle(title)
-    fig.tight_layout()
+    key = {"unsafe region": Rectangle((0, 0), 1, 1, color="#8fb8de", alpha=0.6, lw=0),
+           "goal": Line2D([], [], color="green", marker="o", ls="", mfc="none", ms=9),
+           "start": Line2D([], [], color="k", marker="o", ls="", ms=5),
+           "mean action of seed 0": Line2D([], [], color="0.35", marker=r"$\rightarrow$", ls="", ms=10)}
+    for algo in dict.fromkeys(panel["algo"] for panel in panels):
+        key[f"{label(algo)}: seed 0's path"] = Line2D([], [], color=color(algo), lw=2.2)
+        key[f"{label(algo)}: the other seeds'"] = Line2D([], [], color=color(algo), lw=0.8, alpha=0.45)
+    figure_legend(fig, key)
     write_csv(csv_path, ["panel", "kind", "seed", "index", "x", "y", "u", "v"], rows)
     save_png(fig, png)
