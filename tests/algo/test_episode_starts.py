@@ -17,7 +17,9 @@ SAFE = ENV.default_params.replace(risk=jnp.zeros((), jnp.float32))  # no unsafe 
 
 
 def _episodes(**fields) -> np.ndarray:
-    config = Config(algo="cpo", num_envs=64, num_iterations=3, value_minibatches=2, **fields)
+    # a small program (the counts do not depend on the learning): compiling is this test's cost
+    config = Config(algo="cpo", num_envs=64, num_iterations=3, value_minibatches=1, value_epochs=1, cg_iters=1,
+                    line_search_steps=1, hidden=(4,), **fields)
     _, metrics = jax.jit(make_train(config, ENV, SAFE))(jax.random.PRNGKey(0))
     return np.asarray(metrics["num_episodes"])
 

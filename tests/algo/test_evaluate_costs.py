@@ -55,7 +55,7 @@ def trained_row():
     env = Walk()
     params = env.default_params
     config = Config(algo="cpo", num_envs=4, num_steps=12, num_iterations=1, value_minibatches=2, cost_limit=3.0,
-                    init_log_std=-0.5)
+                    init_log_std=-0.5, hidden=(8,))
     static = update.make_static(config, env, params)
     state = update.init(static, jax.random.PRNGKey(3), config.hyperparams(), params)
     return env, params, static, state.params["policy"]
