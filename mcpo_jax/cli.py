@@ -32,7 +32,6 @@ from mcpo_jax.cli_parser import (  # noqa: F401
     SIZES,
     _assignments,
     _check_env,
-    _env_delta,
     _floats,
     _ints,
     _names,
@@ -164,6 +163,14 @@ def _sweep_grid(args: argparse.Namespace, file: dict[str, Any]) -> dict[str, lis
     if not grid:
         raise ValueError("nothing to sweep: give --unsafe-rewards, --deltas or --grid FIELD=V1,V2")
     return grid
+
+
+def _env_delta(env: str) -> float:
+    """The paper's delta of a paper env (``paper.ENV_DELTA``), else Config's default: the handlers' default, so
+    that the parser reads nothing of the experiments."""
+    from mcpo_jax.experiments.paper import ENV_DELTA
+
+    return ENV_DELTA.get(env, Config().delta)
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:

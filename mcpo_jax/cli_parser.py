@@ -11,7 +11,7 @@ import json
 from collections.abc import Sequence
 from typing import Any
 
-from mcpo_jax.config import ADVANTAGES, ALGOS, Config
+from mcpo_jax.config import ADVANTAGES, ALGOS
 from mcpo_jax.runner import distributed
 
 COMMANDS = ("train", "sweep", "reproduce", "table1", "bench", "eval", "plot")
@@ -74,12 +74,6 @@ def _check_env(name: str) -> None:
 
     if name not in envs_jax.registered():
         envs_jax.make(name)  # raises the ValueError with the valid names and a suggestion
-
-
-def _env_delta(env: str) -> float:
-    from mcpo_jax.experiments.paper import ENV_DELTA
-
-    return ENV_DELTA.get(env, Config().delta)
 
 
 def _pick(given: Any, default: Any) -> Any:
