@@ -246,3 +246,25 @@ def test_summary_has_provenance_lines_and_negligible_statuses(tmp_path: Path) ->
     # A clean tree with only some versions recorded.
     assert summary.result_provenance({"provenance": {"commit": "abc", "dirty": False, "versions": {"jax": "0.4"}}}) == (
         "commit abc; jax 0.4")
+
+
+def test_the_shipped_reports_regenerate_from_the_committed_results(tmp_path: Path,
+                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    """``summary.md`` and the reports beyond the paper, rebuilt from the committed results (result.json, run
+    folders' eval.json and metrics, the two MCPO parameter files C2 compares), are the committed files to the
+    byte: the reports say what the results hold (a report whose text or numbers changed without a rerun fails)."""
+    import shutil
+
+    from mcpo_jax.experiments import diagnosis, locomotion, velocity
+    from mcpo_jax.experiments.summary import write_summary
+
+    root = Path(__file__).resolve().parents[2] / "results"
+    shutil.copytree(root, tmp_path / "results", ignore=shutil.ignore_patterns("*.npz", "*.png", "*.csv"))
+    for fig in ("fig3", "fig4"):
+        shutil.copy(root / fig / "mcpo" / "params.npz", tmp_path / "results" / fig / "mcpo" / "params.npz")
+    monkeypatch.chdir(tmp_path)  # the reports name the folder they were made from: `results`, as committed
+    for name, write in (("summary.md", write_summary), ("diagnosis/summary.md", diagnosis.write_report),
+                        ("locomotion/summary.md", locomotion.write_report),
+                        ("velocity/summary.md", velocity.write_report)):
+        write(Path("results"))
+        assert (tmp_path / "results" / name).read_text() == (root / name).read_text(), name
