@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mcpo_jax.experiments.reproduce import final_values
+from mcpo_jax.experiments.paper import final_values
 
 COLUMNS = ("fall", "case 0", "case 1", "accepted", "kl", "step_frac", "entropy", "cost value loss", "length")
 
@@ -42,7 +42,7 @@ def blocks(metrics: dict[str, list], size: int = 50) -> list[tuple[int, int, dic
 
 def final(metrics: dict[str, list], window: int = 10) -> dict[str, list[float]]:
     """Each seed's mean over its last ``window`` iterations of the fall probability and the return
-    (``reproduce.final_values``, the experiments' own final rule)."""
+    (``paper.final_values``, the experiments' own final rule)."""
     return final_values({k: np.asarray(v, np.float64) for k, v in metrics.items()}, window=window,
                         names=("unsafe_prob", "return"))
 

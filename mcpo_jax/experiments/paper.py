@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -464,3 +465,12 @@ def load_evaluation(run_dir: str | Path) -> dict[str, Any] | None:
     except (OSError, ValueError):
         return None
     return ev if isinstance(ev, dict) and "eval" in ev and "mean" in ev else None
+
+
+def final_values(metrics: dict[str, np.ndarray], window: int = FINAL_WINDOW,
+                 names: Sequence[str] = FINAL_METRICS) -> dict[str, list[float]]:
+    """Per-seed mean of the last ``window`` iterations (NaN iterations skipped) of the metrics ``names``."""
+    with warnings.catch_warnings():  # a seed whose window has no ended episode is NaN, on purpose
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return {name: np.nanmean(np.asarray(metrics[name], np.float64)[:, -window:], axis=1).tolist()
+                for name in names}

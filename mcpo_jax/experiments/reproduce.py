@@ -30,7 +30,6 @@ import json
 import math
 import sys
 import time
-import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -48,13 +47,13 @@ from mcpo_jax.experiments.paper import (
     EXPERIMENTS,
     FIELD_GRID,
     FINAL_METRICS,
-    FINAL_WINDOW,
     GROUPS,
     LOCOMOTION,
     START,
     Experiment,
     Settings,
     experiment_settings,
+    final_values,
     load_result,
     resolve,
     run_config,
@@ -109,15 +108,6 @@ def path_and_field(res: dict[str, Any], fast: bool = False) -> tuple[dict, dict,
         stats["risk"].append(1.0 - (1.0 - rho) ** d)
         stats["return"].append(float(out["return"][s]))
     return out, stats, {"compile_s": compile_s, "run_s": run_s}
-
-
-def final_values(metrics: dict[str, np.ndarray], window: int = FINAL_WINDOW,
-                 names: Sequence[str] = FINAL_METRICS) -> dict[str, list[float]]:
-    """Per-seed mean of the last ``window`` iterations (NaN iterations skipped) of the metrics ``names``."""
-    with warnings.catch_warnings():  # a seed whose window has no ended episode is NaN, on purpose
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return {name: np.nanmean(np.asarray(metrics[name], np.float64)[:, -window:], axis=1).tolist()
-                for name in names}
 
 
 def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, force: bool = False,

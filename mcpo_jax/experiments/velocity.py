@@ -54,6 +54,7 @@ from mcpo_jax.experiments.paper import (
     VELOCITY_LAG,
     VELOCITY_LIMIT,
     Settings,
+    final_values,
     load_evaluation,
     load_result,
     train_command,
@@ -215,29 +216,37 @@ def jc_markdown(out: str | Path) -> list[str]:
         base = VELOCITY[f"velocity/{task}"]
         result, base_result = load_result(out / exp.path), load_result(out / base.path)
         lines += [f"### {task}", ""]
-        if result is None:
+        if not any((out / exp.path / r.run_id / "metrics.json").exists() for r in exp.runs):
             lines += [f"Not run yet: `mcpo reproduce --only {name}`.", ""]
             continue
-        n = result["settings"]["seeds"]
+        n = exp.seeds
         rows = [(base, base.runs[0], "the defaults", base_result)] + [(exp, r, r.label, result) for r in exp.runs]
         lines += ["| run | what it tests | reward | cost: training (last 100 episodes) | cost: mean action | "
                   "cost: sampled | return (sampled) | env steps/s |", "|---|---|---|---|---|---|---|---|"]
         for e, r, what, res in rows:
             d = out / e.path / r.run_id
             ev = load_evaluation(d)
-            if res is None or r.run_id not in res["runs"]:
+            metrics = _metrics(d)
+            if metrics is None:  # not finished (a checkpoint, if any, resumes it)
                 lines.append(f"| `{r.run_id}` | {what} | not run yet | | | | | |")
                 continue
-            reward = fmt_ms(res["runs"][r.run_id]["final"]["return"][:n])
+            reward = fmt_ms(final_values(metrics, window=e.final_window, names=("return",))["return"][:n])
             ret = "n/a" if ev is None else fmt_ms(ev["eval"]["return"][:n])
-            lines.append(f"| `{r.run_id}` | {what} | {reward} | {' | '.join(_cost_cells(_metrics(d), ev, n))} | "
+            lines.append(f"| `{r.run_id}` | {what} | {reward} | {' | '.join(_cost_cells(metrics, ev, n))} | "
                          f"{ret} | {_steps_per_s(res, r.run_id)} |")
         lines += ["", "Each run alone (trained and evaluated; the defaults' stored run was evaluated afterwards by "
                   f"`mcpo eval RUN --episodes {exp.eval_episodes}`, the same keys):", "", "```"]
         for e, r, _, _ in rows:
             lines.append(train_command(e, r, Settings(seeds=n), f"runs/velocity-jc/{task}/{r.run_id}"))
-        lines += ["```", "", f"Provenance: {result_provenance(result)}", ""]
+        lines += ["```", "", f"Provenance: {result_provenance(result) if result else _run_provenance(out / exp.path)}",
+                  ""]
     return lines
+
+
+def _run_provenance(exp_dir: Path) -> str:
+    """Before an experiment's ``result.json`` exists: where its finished runs came from (each run folder's
+    ``config.json`` names no commit, so the experiment's result is what records it)."""
+    return f"the finished run folders under `{exp_dir}`; the commit is recorded when the experiment's result is written"
 
 
 #: Iterations of the lag table's late window: long enough to hold many ups and downs of the episode cost.

@@ -258,7 +258,7 @@ def test_summary_of_an_empty_folder_lists_everything_as_not_run(tmp_path: Path) 
 def test_final_values_average_the_last_five_iterations_skipping_nan() -> None:
     m = {k: np.array([[1, 2, 3, 4, 5, 6, 7.0], [np.nan] * 7]) for k in paper.FINAL_METRICS}
     m["safe_return"] = np.array([[np.nan, np.nan, 1, 1, 1, 1, np.nan], [0, 0, 0, 0, 0, 0, 2.0]])
-    f = reproduce.final_values(m)
+    f = paper.final_values(m)
     assert f["return"][0] == 5.0 and np.isnan(f["return"][1])
     assert f["safe_return"] == [1.0, 0.4]
 

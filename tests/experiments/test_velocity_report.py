@@ -52,7 +52,8 @@ def test_reward_check_uses_omnisafes_two_std_range() -> None:
 def _run_folder(d: Path, cost: list[list[float]], ev: dict | None) -> None:
     d.mkdir(parents=True, exist_ok=True)
     (d / "metrics.json").write_text(json.dumps({"episode_cost": cost, "cost_estimate": cost,
-                                                "num_episodes": [[100.0] * len(c) for c in cost]}))
+                                                "num_episodes": [[100.0] * len(c) for c in cost],
+                                                "return": [[float(s)] * len(c) for s, c in enumerate(cost)]}))
     if ev is not None:
         (d / "eval.json").write_text(json.dumps(ev))
 
@@ -114,10 +115,8 @@ def test_jc_table_puts_each_run_beside_the_defaults(tmp_path: Path) -> None:
     assert rows["cpo-stagger"][4:8] == ["21 ± 1.41", "3 ± 1.41", "25 ± 1.41 (max 26)", "6 ± 1.41"]
     assert "--set stagger_starts=true" in text and "--eval-episodes 64" in text
     assert "--num-envs 32 --num-steps 1000 --iterations 312" in text
-    # a run added to the experiment after its result was written: a row that says so
-    res = json.loads((tmp_path / exp.path / "result.json").read_text())
-    del res["runs"]["cpo-episodes-ucb"]
-    (tmp_path / exp.path / "result.json").write_text(json.dumps(res))
+    # a run whose folder holds no finished run (added later, or under way): a row that says so
+    (tmp_path / exp.path / "cpo-episodes-ucb" / "metrics.json").unlink()
     assert "| `cpo-episodes-ucb` | (b) + J_C one standard error up" in "\n".join(velocity.jc_markdown(tmp_path))
     assert "not run yet" in "\n".join(velocity.jc_markdown(tmp_path))
 
