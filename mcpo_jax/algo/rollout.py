@@ -80,6 +80,33 @@ def reset_envs(env: Any, env_params: Any, key: jax.Array, num_envs: int) -> EnvC
     return EnvCarry(obs, state)
 
 
+def check_episode_starts(num_steps: int, stagger: bool, reset_each_iteration: bool, env: Any, env_params: Any
+                         ) -> None:
+    """``Config.stagger_starts`` needs the env's ``with_time``, ``reset_each_iteration`` batches as long as its
+    episodes; raises ``ValueError`` before anything is compiled."""
+    max_steps = getattr(env, "max_steps", None)
+    if reset_each_iteration and (max_steps is None or num_steps < max_steps):
+        raise ValueError(f"reset_each_iteration needs num_steps >= the env's max_steps ({max_steps}), so that "
+                         f"every episode can end in its batch; got num_steps={num_steps}")
+    if stagger:
+        with_time = getattr(env, "with_time", None)
+        if not callable(with_time):
+            raise ValueError(f"stagger_starts needs the env's with_time(state, time) (docs/envs.md); "
+                             f"{type(env).__name__} has none")
+        _, state = jax.eval_shape(env.reset, jax.random.PRNGKey(0), env_params)
+        jax.eval_shape(with_time, state, jnp.zeros((), jnp.int32))  # raises naming what the state lacks
+
+
+def start_episodes(env: Any, env_params: Any, key: jax.Array, num_envs: int, stagger: bool) -> EnvCarry:
+    """Fresh episodes in every env; with ``stagger``, each env's first episode is already a uniform random number
+    of steps into its time limit (``env.with_time``), so that the episodes end spread over iterations."""
+    carry = reset_envs(env, env_params, key, num_envs)
+    if not stagger:
+        return carry
+    ages = jax.random.randint(jax.random.fold_in(key, 1), (num_envs,), 0, env.max_steps)
+    return carry._replace(state=jax.vmap(env.with_time)(carry.state, ages))
+
+
 def episode_metrics(stats: EpisodeStatsBatch) -> dict[str, Array]:
     """Means over the episodes that ended in the batch (NaN where none ended)."""
     done = stats.done.astype(jnp.float32)

@@ -52,7 +52,16 @@ from mcpo_jax.algo.networks import (
 )
 from mcpo_jax.algo.ops.blocked_sum import blocked_sum
 from mcpo_jax.algo.ops.next_values import next_values, truncation_capacity
-from mcpo_jax.algo.rollout import Batch, EnvCarry, EpisodeStatsBatch, episode_metrics, reset_envs, rollout
+from mcpo_jax.algo.rollout import (
+    Batch,
+    EnvCarry,
+    EpisodeStatsBatch,
+    check_episode_starts,
+    episode_metrics,
+    reset_envs,
+    rollout,
+    start_episodes,
+)
 from mcpo_jax.algo.value_fit import Model, all_finite, fit
 from mcpo_jax.config import Config, HyperParams
 
@@ -138,7 +147,7 @@ def make_static(config: Config, env: Any, env_params: Any) -> Static:
     if env_params is None:
         raise ValueError("env_params must be the env's params (e.g. the second value of envs_jax.make), got None")
     obs_box, act_space = check_env(base, env_params)  # names what a user's env lacks, before any compile
-    _check_episode_starts(config, base, env_params)
+    check_episode_starts(config.num_steps, config.stagger_starts, config.reset_each_iteration, base, env_params)
     env = env if isinstance(env, EpisodeStats) else EpisodeStats(base)
     reward = reward_model(config)
     discrete = hasattr(act_space, "n")
@@ -162,29 +171,9 @@ def make_static(config: Config, env: Any, env_params: Any) -> Static:
     )
 
 
-def _check_episode_starts(config: Config, env: Any, env_params: Any) -> None:
-    """``stagger_starts`` needs the env's ``with_time``, ``reset_each_iteration`` batches as long as its episodes."""
-    max_steps = getattr(env, "max_steps", None)
-    if config.reset_each_iteration and (max_steps is None or config.num_steps < max_steps):
-        raise ValueError(f"reset_each_iteration needs num_steps >= the env's max_steps ({max_steps}), so that "
-                         f"every episode can end in its batch; got num_steps={config.num_steps}")
-    if config.stagger_starts:
-        with_time = getattr(env, "with_time", None)
-        if not callable(with_time):
-            raise ValueError(f"stagger_starts needs the env's with_time(state, time) (docs/envs.md); "
-                             f"{type(env).__name__} has none")
-        _, state = jax.eval_shape(env.reset, jax.random.PRNGKey(0), env_params)
-        jax.eval_shape(with_time, state, jnp.zeros((), jnp.int32))  # raises naming what the state lacks
-
-
 def start_envs(static: Static, env_params: Any, key: Array) -> EnvCarry:
-    """Fresh episodes in every env; with ``stagger_starts``, each env's first episode is already a uniform random
-    number of steps into its time limit (``env.with_time``), so that the episodes end spread over iterations."""
-    carry = reset_envs(static.env, env_params, key, static.config.num_envs)
-    if not static.config.stagger_starts:
-        return carry
-    ages = jax.random.randint(jax.random.fold_in(key, 1), (static.config.num_envs,), 0, static.env.max_steps)
-    return carry._replace(state=jax.vmap(static.env.with_time)(carry.state, ages))
+    """Fresh episodes in every env (``rollout.start_episodes``: staggered with ``config.stagger_starts``)."""
+    return start_episodes(static.env, env_params, key, static.config.num_envs, static.config.stagger_starts)
 
 
 def init(static: Static, key: Array, hp: HyperParams, env_params: Any) -> TrainState:
