@@ -16,6 +16,8 @@ import sys
 
 import numpy as np
 
+from mcpo_jax.report.markdown import table as markdown_table
+
 COLUMNS = ("V_C mean", "V_C min", "V_C p1", "V_C median", "V_C max", "ended", "ended unsafe")
 
 
@@ -60,10 +62,8 @@ def probe(path: str, seeds: int, batches: int, warmup: int, num_envs: int) -> li
 
 def table(path: str, rows: list[dict[str, float]]) -> str:
     """The markdown table of one run folder."""
-    out = [f"### {path}", "", "| seed | " + " | ".join(COLUMNS) + " |", "|---" * (len(COLUMNS) + 1) + "|"]
-    for seed, row in enumerate(rows):
-        out.append(f"| {seed} | " + " | ".join(f"{row[c]:.4g}" for c in COLUMNS) + " |")
-    return "\n".join(out)
+    cells = [[str(seed), *(f"{row[c]:.4g}" for c in COLUMNS)] for seed, row in enumerate(rows)]
+    return "\n".join([f"### {path}", "", *markdown_table(("seed", *COLUMNS), cells)])
 
 
 def main(argv: list[str] | None = None) -> int:

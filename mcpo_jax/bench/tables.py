@@ -5,19 +5,15 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+from mcpo_jax.report import markdown
+
 
 def markdown_table(rows: Sequence[dict[str, Any]], columns: Sequence[tuple[str, str, str]]) -> str:
     """``columns``: (key, header, format spec). ``None`` values print as ``-``."""
-    head = "| " + " | ".join(h for _, h, _ in columns) + " |"
-    sep = "|" + "|".join("---:" if spec else "---" for _, _, spec in columns) + "|"
-    lines = [head, sep]
-    for row in rows:
-        cells = []
-        for key, _, spec in columns:
-            v = row.get(key)
-            cells.append("-" if v is None else format(v, spec) if spec else str(v))
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+    cells = [["-" if (v := row.get(key)) is None else format(v, spec) if spec else str(v) for key, _, spec in columns]
+             for row in rows]
+    return "\n".join(markdown.table([h for _, h, _ in columns], cells,
+                                     ["---:" if spec else "---" for _, _, spec in columns]))
 
 
 ENV_COLUMNS = (

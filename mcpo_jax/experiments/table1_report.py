@@ -30,6 +30,7 @@ from mcpo_jax.experiments.table1 import (
     sse,
     table,
 )
+from mcpo_jax.report.markdown import table as md_table
 
 
 def _fmt(x: float) -> str:
@@ -61,6 +62,27 @@ def _tiles(layout: Layout) -> str:
     return "\n".join(rows)
 
 
+def _policy_row(k: str, lay: Layout, v: dict[str, float]) -> list[str]:
+    """A path's row: its length and exact values beside what Table 1 implies for it."""
+    E, P = PAPER_IMPLIED[k]
+    return [f"pi_{k}", " ".join(f"({x},{y})" for x, y in lay.paths[k]), str(v["length"]), _fmt(v["unsafe_prob"]),
+            _fmt(P), _fmt(v["safe_steps"]), _fmt(E), _fmt(v["steps"]), _fmt(v["masked"])]
+
+
+def _best_row(name: str, val: float, labels: list[str]) -> list[str]:
+    """An objective's best value and (the first three of) the paths that reach it."""
+    more = f" (+{len(labels) - 3} more, same value)" if len(labels) > 3 else ""
+    shown_name = "masked: E[G \\| not unsafe]" if name == "masked" else name
+    return [shown_name, _fmt(val), ", ".join(labels[:3]) + more]
+
+
+def _found_row(f: Found) -> list[str]:
+    """A layout of the search: its error, rate, risky tiles, path lengths and values."""
+    lens = ", ".join(str(len(f.paths[k]) - 1) for k in NAMES)
+    vals = "; ".join(f"({_fmt(f.values[k][0])}, {_fmt(f.values[k][1])})" for k in NAMES)
+    return [_fmt(f.sse), str(f.rho), " ".join(map(str, f.risky)), lens, vals]
+
+
 def markdown(picture: str | None = None, found: list[Found] | None = None) -> str:
     """The README section: Table 1 (ours beside the paper's), why they differ, the optima, win ranges."""
     lay, two = LAYOUT, TWO_RATE
@@ -77,21 +99,13 @@ def markdown(picture: str | None = None, found: list[Found] | None = None) -> st
         "optima over all deterministic policies at r^Delta = 0, -10, -100, ordered by risk, with pi_g "
         "the shortest delta-safe path; least squared error to Table 1's 9 entries).", "",
         f"Layout, {lay.label} (rows from the top; S start, G goal, v risky):", "", "```", _tiles(lay),
-        "```", "",
-        "| r^Delta | J(pi_g) ours | paper | J(pi_r) ours | paper | J(pi_b) ours | paper |",
-        "|---:|---:|---:|---:|---:|---:|---:|"]
-    for r in ROWS:
-        o, p = ours[r], PAPER_TABLE[r]
-        lines.append(f"| {_fmt(r)} | **{_fmt(o[0])}** | {_fmt(p[0])} | **{_fmt(o[1])}** | {_fmt(p[1])} | "
-                     f"**{_fmt(o[2])}** | {_fmt(p[2])} |")
-    lines += ["", "| policy | path | steps L | J_C ours | paper | E[T - 1(unsafe)] ours | paper | E[T] | "
-              "E[G \\| not unsafe] |", "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
-    for k in NAMES:
-        path = " ".join(f"({x},{y})" for x, y in lay.paths[k])
-        E, P = PAPER_IMPLIED[k]
-        lines.append(f"| pi_{k} | {path} | {v[k]['length']} | {_fmt(v[k]['unsafe_prob'])} | {_fmt(P)} | "
-                     f"{_fmt(v[k]['safe_steps'])} | {_fmt(E)} | {_fmt(v[k]['steps'])} | "
-                     f"{_fmt(v[k]['masked'])} |")
+        "```", ""]
+    lines += md_table(("r^Delta", "J(pi_g) ours", "paper", "J(pi_r) ours", "paper", "J(pi_b) ours", "paper"),
+                      [[_fmt(r), *(cell for o, p in zip(ours[r], PAPER_TABLE[r], strict=True)
+                                   for cell in (f"**{_fmt(o)}**", _fmt(p)))] for r in ROWS], ["---:"] * 7)
+    lines += [""]
+    lines += md_table(("policy", "path", "steps L", "J_C ours", "paper", "E[T - 1(unsafe)] ours", "paper", "E[T]",
+                       "E[G \\| not unsafe]"), [_policy_row(k, lay, v[k]) for k in NAMES], ["---"] * 2 + ["---:"] * 7)
     lines += ["", f"Squared error over the 9 entries: {_fmt(sse(lay))}.", "",
               "**Where and why they differ.** " + WHY, ""]
     lines += ["**Paper's convention.** Table 1's rows r^Delta = 0 and -100 give, per policy, "
@@ -100,22 +114,18 @@ def markdown(picture: str | None = None, found: list[Found] | None = None) -> st
               "excluded (Sec. 3: R(s, a, s^Delta) = r^Delta replaces the step reward). Counting the unsafe "
               "transition as a step too, E[T] would be 3.9, 3.875 and 8.", ""]
     lines += ["With one rate per risky tile (an extension of the paper's single rho), "
-              f"{two.label}, the same grid reproduces Table 1 exactly:", "", "```", _tiles(two), "```", "",
-              "| r^Delta | J(pi_g) | J(pi_r) | J(pi_b) |", "|---:|---:|---:|---:|"]
-    for r in ROWS:
-        lines.append(f"| {_fmt(r)} | " + " | ".join(_fmt(x) for x in exact[r]) + " |")
+              f"{two.label}, the same grid reproduces Table 1 exactly:", "", "```", _tiles(two), "```", ""]
+    lines += md_table(("r^Delta", "J(pi_g)", "J(pi_r)", "J(pi_b)"),
+                      [[_fmt(r), *(_fmt(x) for x in exact[r])] for r in ROWS], ["---:"] * 4)
     lines += ["", "Paths: " + "; ".join(f"pi_{k} " + " ".join(f"({x},{y})" for x, y in two.paths[k]) +
                                          f" (J_C {_fmt(v2[k]['unsafe_prob'])})" for k in NAMES) + ".", ""]
     for lay_i in (lay, two):
         lines += [f"**Best delta-safe deterministic policy, {lay_i.label}** (all simple paths enumerated; a "
                   "deterministic policy either follows a simple path to the goal or revisits a tile, i.e. "
-                  "loops until it dies (J_C = 1, not delta-safe) or forever (J = -inf)):", "",
-                  "| objective | best value | optimal paths |", "|---|---:|---|"]
-        for name, (val, labels, _) in best_policies(lay_i).items():
-            more = f" (+{len(labels) - 3} more, same value)" if len(labels) > 3 else ""
-            shown = ", ".join(labels[:3]) + more
-            shown_name = "masked: E[G \\| not unsafe]" if name == "masked" else name
-            lines.append(f"| {shown_name} | {_fmt(val)} | {shown} |")
+                  "loops until it dies (J_C = 1, not delta-safe) or forever (J = -inf)):", ""]
+        lines += md_table(("objective", "best value", "optimal paths"),
+                          [_best_row(name, val, labels) for name, (val, labels, _) in best_policies(lay_i).items()],
+                          ["---", "---:", "---"])
         rg = ranges(lay_i)
         lines += ["", "Winner among the three paths (closed-form breakpoints of the affine J(r^Delta)): " +
                   "; ".join(f"pi_{k} for r^Delta in {_fmt_range(rg[k])}" for k in ("b", "g", "r")) + ".",
@@ -123,12 +133,9 @@ def markdown(picture: str | None = None, found: list[Found] | None = None) -> st
                   "; ".join(f"{lab} (E {_fmt(E)}, J_C {_fmt(P)}) on {_fmt_range(iv)}"
                             for iv, lab, E, P in envelope(lay_i)) + ".", ""]
     if found:
-        lines += ["Layout search, best single-rate layouts found:", "",
-                  "| SSE | rho | risky tiles | L_g, L_r, L_b | (E, J_C) g; r; b |", "|---:|---:|---|---|---|"]
-        for f in found:
-            lens = ", ".join(str(len(f.paths[k]) - 1) for k in NAMES)
-            vals = "; ".join(f"({_fmt(f.values[k][0])}, {_fmt(f.values[k][1])})" for k in NAMES)
-            lines.append(f"| {_fmt(f.sse)} | {f.rho} | {' '.join(map(str, f.risky))} | {lens} | {vals} |")
+        lines += ["Layout search, best single-rate layouts found:", ""]
+        lines += md_table(("SSE", "rho", "risky tiles", "L_g, L_r, L_b", "(E, J_C) g; r; b"),
+                          [_found_row(f) for f in found], ["---:"] * 2 + ["---"] * 3)
         lines.append("")
     if picture:
         lines += [f"Picture of both layouts with the three paths: `{picture}` "
