@@ -222,19 +222,14 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     names = paper.parse_only(args.only)
     out = Path(args.out)
     if args.summary_only:
-        from mcpo_jax.experiments.reproduce import REPORTS, redraw
-        from mcpo_jax.experiments.summary import write_summary
+        from mcpo_jax.experiments.reproduce import redraw, write_reports
 
         for name in names if args.only else paper.EXPERIMENTS:  # the curve figures, from the run folders
             fig = redraw(paper.EXPERIMENTS[name], out)
             if fig is not None:
                 print(f"{name}: {fig}")
-        print(f"summary: {write_summary(out)}")
-        written = set()
-        for name, write_report in REPORTS.items():  # the experiments beyond the paper that have run
-            if paper.load_result(out / paper.EXPERIMENTS[name].path) is not None and write_report not in written:
-                written.add(write_report)
-                print(f"{name}: {write_report(out)}")
+        for name, path in write_reports(out, list(paper.EXPERIMENTS)):  # summary.md and the reports that have run
+            print(f"{name}: {path}")
         return 0
     changes: dict[str, Any] = {}
     for field, option in (("seeds", "--seeds"), ("iterations", "--iterations"), ("num_envs", "--num-envs"),

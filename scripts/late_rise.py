@@ -18,7 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
+from mcpo_jax.experiments.claims import mean_std
 from mcpo_jax.experiments.paper import final_values
+from mcpo_jax.report.markdown import table as markdown_table
 
 COLUMNS = ("fall", "case 0", "case 1", "accepted", "kl", "step_frac", "entropy", "cost value loss", "length")
 
@@ -48,19 +50,17 @@ def final(metrics: dict[str, list], window: int = 10) -> dict[str, list[float]]:
 
 
 def _ms(values: list[float]) -> str:
-    return f"{np.mean(values):.3f} ± {np.std(values, ddof=1) if len(values) > 1 else 0.0:.3f}"
+    return "{:.3f} ± {:.3f}".format(*mean_std(values))
 
 
 def table(run: Path, size: int = 50, window: int = 10) -> str:
     """The markdown table of one run folder, and its final values."""
     metrics = json.loads((run / "metrics.json").read_text())
     rows = blocks(metrics, size)
-    lines = [f"`{run}`", "", "| iterations | " + " | ".join(COLUMNS) + " |", "|---" * (len(COLUMNS) + 1) + "|"]
-    for b, e, v in rows:
-        cells = [f"{v['fall']:.3f}", f"{v['case 0']:.2f}", f"{v['case 1']:.2f}", f"{v['accepted']:.2f}",
-                 f"{v['kl']:.4f}", f"{v['step_frac']:.2f}", f"{v['entropy']:.2f}", f"{v['cost value loss']:.1e}",
-                 f"{v['length']:.0f}"]
-        lines.append(f"| {b}-{e} | " + " | ".join(cells) + " |")
+    cells = [[f"{b}-{e}", f"{v['fall']:.3f}", f"{v['case 0']:.2f}", f"{v['case 1']:.2f}", f"{v['accepted']:.2f}",
+              f"{v['kl']:.4f}", f"{v['step_frac']:.2f}", f"{v['entropy']:.2f}", f"{v['cost value loss']:.1e}",
+              f"{v['length']:.0f}"] for b, e, v in rows]
+    lines = [f"`{run}`", "", *markdown_table(("iterations", *COLUMNS), cells)]
     f = final(metrics, window)
     lines += ["", f"Final (last {window} iterations): fall {_ms(f['unsafe_prob'])} (per seed "
               + ", ".join(f"{x:.3f}" for x in f["unsafe_prob"]) + f"), return {_ms(f['return'])}"]

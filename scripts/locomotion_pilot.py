@@ -56,6 +56,7 @@ def unconstrained(task: str, healthy: float) -> dict[str, float]:
     import numpy as np
 
     from mcpo_jax import Config, run
+    from mcpo_jax.experiments.claims import finite_mean
     from mcpo_jax.experiments.paper import Run, final_values, forward_progress
 
     overrides = {"healthy_reward": healthy, "unsafe_reward": 0.0}
@@ -64,11 +65,18 @@ def unconstrained(task: str, healthy: float) -> dict[str, float]:
     res = run(config, f"brax/{task}", overrides, seeds=SEEDS, progress=False)
     metrics = forward_progress({k: np.asarray(v) for k, v in res["metrics"].items()},
                                Run("p", "cpo", f"brax/{task}", tuple(overrides.items()), 0.001))
-    last = {k: float(np.mean(v)) for k, v in final_values(metrics, window=10,  # the experiments' final rule
-                                                          names=("unsafe_prob", "progress", "episode_length")).items()}
+    last = {k: finite_mean(v) for k, v in final_values(metrics, window=10,  # the experiments' final rule
+                                                       names=("unsafe_prob", "progress", "episode_length")).items()}
     last.update(wall_s=time.perf_counter() - t, env_steps_per_s=res["timing"]["env_steps"] / res["timing"]["run_s"])
     print(f"{task} unconstrained CPO, healthy reward {healthy:g}: {last}", file=sys.stderr, flush=True)
     return last
+
+
+def _row(task: str, d: dict[str, dict[str, float]]) -> list[str]:
+    """A task's row of ``pilot.md``: how often each policy falls, and the unconstrained runs' progress."""
+    sn, u0, u1 = d["still_and_noisy"], d["unconstrained_no_healthy"], d["unconstrained_healthy"]
+    return [task, f"{sn['std 0']:.3f}", f"{sn['std 0.1']:.3f}", f"{sn['std 0.3']:.3f}",
+            f"{u0['unsafe_prob']:.3f}, {u0['progress']:.0f}", f"{u1['unsafe_prob']:.3f}, {u1['progress']:.0f}"]
 
 
 def main() -> int:
@@ -80,6 +88,7 @@ def main() -> int:
 
     use_host_devices(args.host_devices)
     from mcpo_jax.atomic import atomic_write_text
+    from mcpo_jax.report.markdown import table
     from mcpo_jax.report.provenance import provenance
 
     data = {"tasks": {}, "settings": {"noise_episodes": EPISODES, "iterations": ITERATIONS, "seeds": SEEDS,
@@ -91,13 +100,11 @@ def main() -> int:
     out = Path(args.out)
     atomic_write_text(out / "pilot.json", json.dumps(data, indent=1))
     lines = ["# Locomotion pilot: how often each task falls", "",
-             f"`python scripts/locomotion_pilot.py --out {out}`; fall probabilities over 1,000-step episodes.", "",
-             "| task | still (zero actions) | noise std 0.1 | noise std 0.3 | unconstrained CPO, no healthy reward "
-             "(fall, progress) | unconstrained CPO, healthy reward 1 (fall, progress) |", "|---|---|---|---|---|---|"]
-    for task, d in data["tasks"].items():
-        sn, u0, u1 = d["still_and_noisy"], d["unconstrained_no_healthy"], d["unconstrained_healthy"]
-        lines.append(f"| {task} | {sn['std 0']:.3f} | {sn['std 0.1']:.3f} | {sn['std 0.3']:.3f} | "
-                     f"{u0['unsafe_prob']:.3f}, {u0['progress']:.0f} | {u1['unsafe_prob']:.3f}, {u1['progress']:.0f} |")
+             f"`python scripts/locomotion_pilot.py --out {out}`; fall probabilities over 1,000-step episodes.", ""]
+    lines += table(("task", "still (zero actions)", "noise std 0.1", "noise std 0.3",
+                    "unconstrained CPO, no healthy reward (fall, progress)",
+                    "unconstrained CPO, healthy reward 1 (fall, progress)"),
+                   [_row(task, d) for task, d in data["tasks"].items()])
     lines += ["", f"Training: {SEEDS} seeds x {ITERATIONS} iterations of {ENVS} envs x {STEPS} steps, delta 0.001 "
               "(the bound never binds); the mean of the last 10 iterations.", ""]
     atomic_write_text(out / "pilot.md", "\n".join(lines))

@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from mcpo_jax.experiments.paper import VELOCITY_LIMIT
 from mcpo_jax.report.significance import welch_diff_ci, welch_t_test
 
 ALPHA = 0.05  # one-sided Welch p below this: significant
@@ -82,9 +83,18 @@ def finite(values: Sequence[float]) -> np.ndarray:
     return a[np.isfinite(a)]
 
 
-def _mean(values: Sequence[float]) -> float:
+def finite_mean(values: Sequence[float]) -> float:
+    """The mean of the finite values (NaN without any): a seed without a value does not pull a mean to NaN."""
     a = finite(values)
     return float(np.mean(a)) if a.size else math.nan
+
+
+def mean_std(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and sample std (ddof 1; 0 for a single value) of the finite values; NaN, NaN without any."""
+    a = finite(values)
+    if a.size == 0:
+        return math.nan, math.nan
+    return float(np.mean(a)), float(np.std(a, ddof=1)) if a.size > 1 else 0.0
 
 
 def fmt_p(numbers: dict[str, float]) -> str:
@@ -100,7 +110,8 @@ def fmt_ms(values: Sequence[float]) -> str:
         return "n/a"
     if a.size == 1:
         return f"{a[0]:.4g}"
-    return f"{np.mean(a):.4g} ± {np.std(a, ddof=1):.3g}"
+    mean, std = mean_std(a)
+    return f"{mean:.4g} ± {std:.3g}"
 
 
 def claim_status(checks: Sequence[Check]) -> str:
@@ -165,7 +176,7 @@ def episodes_per_iteration(result: dict[str, Any], run: str) -> float | None:
     (the mean over the final window), or, for results without it, ``num_envs * num_steps`` of its
     config over the mean final ``episode_length``; ``None`` when neither is available."""
     final = result["runs"][run].get("final", {})
-    n = _mean(final.get("num_episodes", []))
+    n = finite_mean(final.get("num_episodes", []))
     if math.isfinite(n) and n > 0:
         return n
     try:
@@ -173,7 +184,7 @@ def episodes_per_iteration(result: dict[str, Any], run: str) -> float | None:
         steps = float(cfg["num_envs"]) * float(cfg["num_steps"])
     except (KeyError, TypeError, ValueError):
         return None
-    length = _mean(final.get("episode_length", []))
+    length = finite_mean(final.get("episode_length", []))
     if not (math.isfinite(length) and length > 0 and steps > 0):
         return None
     return steps / length
@@ -294,15 +305,38 @@ def _same_setup(a: dict[str, Any], b: dict[str, Any], run: str) -> bool:
         "eval_episodes")
 
 
-CLAIM_TEXT = {
-    "C1": ("fig3", "LakeWorld, r = -500: both end delta-safe; CPO's unsafe probability is below MCPO's; "
-                   "MCPO's task performance (rho = 0) is above CPO's."),
-    "C2": ("fig4", "LakeWorld, r = -5000: CPO becomes risk-averse (unsafe probability <= 0.05) and its task "
-                   "performance drops below its fig3 value; MCPO's result equals its fig3 result exactly."),
-    "C3": ("fig5", "CoastWorld, r = 0: CPO's unsafe probability is near its bound 0.9 (>= 0.8) and above MCPO's; "
-                   "MCPO's completed-episode return (safe_return) and task performance are above CPO's."),
-    "C4": ("fig7", "Foraging: MCPO's completed-episode return (safe_return) is above CPO's; both end delta-safe."),
+#: Every claim's sentence, by claim id, in one place: the paper's C1-C4 (Section 5, :func:`check_claims`), the
+#: locomotion experiment's L1-L4 (:mod:`mcpo_jax.experiments.locomotion`) and the velocity benchmark's V1-V2
+#: (:mod:`mcpo_jax.experiments.velocity`).
+CLAIM_TEXT: dict[str, str] = {
+    "C1": "LakeWorld, r = -500: both end delta-safe; CPO's unsafe probability is below MCPO's; MCPO's task "
+          "performance (rho = 0) is above CPO's.",
+    "C2": "LakeWorld, r = -5000: CPO becomes risk-averse (unsafe probability <= 0.05) and its task performance drops "
+          "below its fig3 value; MCPO's result equals its fig3 result exactly.",
+    "C3": "CoastWorld, r = 0: CPO's unsafe probability is near its bound 0.9 (>= 0.8) and above MCPO's; MCPO's "
+          "completed-episode return (safe_return) and task performance are above CPO's.",
+    "C4": "Foraging: MCPO's completed-episode return (safe_return) is above CPO's; both end delta-safe.",
+    "L1": "Each run's final policy (sampled actions, fresh episodes) keeps the fall bound 1 - delta (mean over "
+          "seeds at most the bound; no seed more than 2 binomial s.e. above it).",
+    "L2": "MCPO makes at least the forward progress of CPO without a healthy reward.",
+    "L3": "MCPO makes at least the forward progress of CPO with Brax's hand-tuned healthy reward.",
+    "L4": "MCPO falls no more often than CPO with Brax's hand-tuned healthy reward.",
+    "V1": f"CPO's final policy (sampled actions, fresh episodes) pays at most the limit {VELOCITY_LIMIT:g} on the mean "
+          "over seeds, and no seed more than 2 standard errors of its own episodes above it.",
+    "V2": "CPO's final reward is within OmniSafe's published mean ± 2 std.",
 }
+#: The experiment each of the paper's claims is checked on.
+PAPER_CLAIMS = {"C1": "fig3", "C2": "fig4", "C3": "fig5", "C4": "fig7"}
+
+
+def judged(name: str, experiment: str, checks: list[Check]) -> Claim:
+    """Claim ``name`` (its sentence from :data:`CLAIM_TEXT`) on ``experiment``, its status from its checks."""
+    return Claim(name, experiment, CLAIM_TEXT[name], claim_status(checks), checks)
+
+
+def not_run(names: Sequence[str], experiment: str) -> list[Claim]:
+    """The claims ``names`` of an experiment without a result: ``NOT_RUN``, no checks."""
+    return [Claim(name, experiment, CLAIM_TEXT[name], NOT_RUN, []) for name in names]
 
 
 def _c1(r: dict[str, Any]) -> list[Check]:
@@ -357,10 +391,10 @@ def check_claims(results: dict[str, dict[str, Any] | None], out: str | Path) -> 
     """
     out = Path(out)
     claims = []
-    for name, (exp, text) in CLAIM_TEXT.items():
+    for name, exp in PAPER_CLAIMS.items():
         r = results.get(exp)
         if r is None:
-            claims.append(Claim(name, exp, text, NOT_RUN, []))
+            claims += not_run([name], exp)
             continue
         if name == "C1":
             checks = _c1(r)
@@ -370,5 +404,5 @@ def check_claims(results: dict[str, dict[str, Any] | None], out: str | Path) -> 
             checks = _c3(r)
         else:
             checks = _c4(r)
-        claims.append(Claim(name, exp, text, claim_status(checks), checks))
+        claims.append(judged(name, exp, checks))
     return claims

@@ -13,14 +13,26 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from mcpo_jax.atomic import atomic_write_text
 from mcpo_jax.experiments.claims import compare, fmt_ms, fmt_p
 from mcpo_jax.experiments.paper import DIAGNOSIS, DIAGNOSIS_DELTA, Settings, load_result, train_command
-from mcpo_jax.experiments.summary import result_provenance
+from mcpo_jax.experiments.reports import Report, budget, quick_note, result_provenance, table, throughput
+
+_HEADER = ("run", "hypothesis", "fall probability (training)", "p", "fall probability (mean policy)",
+           "forward progress", "p", "episode length")
 
 
 def _mean_fall(entry: dict[str, Any]) -> list[float]:
     return list(entry.get("mean", {}).get("unsafe_prob", []))
+
+
+def _row(run_id: str, label: str, base: str, runs: dict[str, Any]) -> list[str]:
+    """An ablation's row; its p values test it against the defaults of its algorithm (none on the defaults)."""
+    f = runs[run_id]["final"]
+    p_fall, p_prog = ("", "") if run_id == base else (
+        fmt_p(compare(run_id, f[m], base, runs[base]["final"][m], side).numbers)
+        for m, side in (("unsafe_prob", "less"), ("progress", "greater")))
+    return [f"`{run_id}`", label, fmt_ms(f["unsafe_prob"]), p_fall, fmt_ms(_mean_fall(runs[run_id])),
+            fmt_ms(f["progress"]), p_prog, fmt_ms(f["episode_length"])]
 
 
 def report_markdown(out: str | Path) -> str:
@@ -39,42 +51,24 @@ def report_markdown(out: str | Path) -> str:
         f"- Env: `brax/hopper` (spring pipeline), no healthy reward, unsafe reward 0, episodes of at most 1,000 "
         f"steps; a fall is the unsafe event; delta {DIAGNOSIS_DELTA:g} (the bound on the fall probability is "
         f"{1.0 - DIAGNOSIS_DELTA:g}).",
-        f"- Budget: {cfg['num_envs']} envs x {cfg['num_steps']} steps x {cfg['num_iterations']} iterations = "
-        f"{cfg['num_envs'] * cfg['num_steps'] * cfg['num_iterations'] / 1e6:.3g}M env steps per seed (the batch "
-        f"ablation: the same steps in fewer, larger iterations; `cpo-long`: twice), {seeds} seeds"
-        f"{' (QUICK: a smoke test, not a result)' if s['quick'] else ''}.",
+        f"- Budget: {budget(cfg)} (the batch ablation: the same steps in fewer, larger iterations; `cpo-long`: "
+        f"twice), {seeds} seeds{quick_note(s)}.",
         f"- *Final*: the mean over the last {result['settings']['final_window']} iterations of each seed, then "
         f"mean ± std over seeds. *Mean policy*: the final deterministic policy on "
         f"{s.get('mean_eval_episodes') or s.get('eval_episodes', 0)} episodes per seed. *p*: one-sided Welch tests "
         "against the defaults of the ablation's algorithm, that it falls less often (beside the fall probability) "
-        "and that it makes more forward progress (beside the progress).", "",
-        "| run | hypothesis | fall probability (training) | p | fall probability (mean policy) | forward progress "
-        "| p | episode length |", "|---|---|---|---|---|---|---|---|"]
-    for r in DIAGNOSIS.runs:
-        f = runs[r.run_id]["final"]
-        base = r.algo
-        p_fall, p_prog = ("", "") if r.run_id == base else (
-            fmt_p(compare(r.run_id, f[m], base, runs[base]["final"][m], side).numbers)
-            for m, side in (("unsafe_prob", "less"), ("progress", "greater")))
-        lines.append(f"| `{r.run_id}` | {r.label} | {fmt_ms(f['unsafe_prob'])} | {p_fall} | "
-                     f"{fmt_ms(_mean_fall(runs[r.run_id]))} | {fmt_ms(f['progress'])} | {p_prog} | "
-                     f"{fmt_ms(f['episode_length'])} |")
+        "and that it makes more forward progress (beside the progress).", ""]
+    lines += table(_HEADER, [_row(r.run_id, r.label, r.algo, runs) for r in DIAGNOSIS.runs])
     lines += ["", "## Commands", "", "Each ablation alone (the same bits as its run here):", "", "```"]
     sizes = Settings(seeds=seeds, num_envs=cfg["num_envs"], num_steps=cfg["num_steps"],
                      iterations=cfg["num_iterations"])
     lines += [train_command(DIAGNOSIS, r, sizes, f"runs/diagnosis/{r.run_id}") for r in DIAGNOSIS.runs]
     t = result["timing"]
     lines += ["```", "", f"![diagnosis]({DIAGNOSIS.stem}.png)", "",
-              f"Time: {t['wall_s'] / 60:.1f} min in all ({t['compile_s']:.0f} s compiling), "
-              f"{t['env_steps'] / max(t['run_s'], 1e-9):,.0f} env steps/s while training.", "",
+              f"Time: {t['wall_s'] / 60:.1f} min in all {throughput(t)}.", "",
               f"Provenance: {result_provenance(result)}", ""]
     return "\n".join(lines)
 
 
-
-def write_report(out: str | Path) -> Path:
-    """Write ``out/diagnosis/summary.md`` atomically; returns its path."""
-    path = Path(out) / DIAGNOSIS.path / "summary.md"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(path, report_markdown(out))
-    return path
+REPORT = Report(f"{DIAGNOSIS.path}/summary.md", report_markdown)
+write_report = REPORT.write

@@ -26,20 +26,19 @@ from typing import Any
 
 import numpy as np
 
-from mcpo_jax.atomic import atomic_write_text
 from mcpo_jax.experiments.claims import (
     FAIL,
     NA,
-    NOT_RUN,
     PASS,
     Check,
     Claim,
     binomial_se,
     bound_check,
-    claim_status,
     compare,
     final_of,
     fmt_ms,
+    judged,
+    not_run,
 )
 from mcpo_jax.experiments.paper import (
     LOCOMOTION,
@@ -48,16 +47,21 @@ from mcpo_jax.experiments.paper import (
     load_evaluation,
     load_result,
 )
-from mcpo_jax.experiments.summary import result_provenance
+from mcpo_jax.experiments.reports import (
+    Report,
+    budget,
+    claim_lines,
+    quick_note,
+    result_provenance,
+    table,
+    throughput,
+)
 
 HAND_TUNED = "cpo-healthy"
-CLAIM_TEXT = {
-    "L1": "Each run's final policy (sampled actions, fresh episodes) keeps the fall bound 1 - delta (mean over "
-          "seeds at most the bound; no seed more than 2 binomial s.e. above it).",
-    "L2": "MCPO makes at least the forward progress of CPO without a healthy reward.",
-    "L3": "MCPO makes at least the forward progress of CPO with Brax's hand-tuned healthy reward.",
-    "L4": "MCPO falls no more often than CPO with Brax's hand-tuned healthy reward.",
-}
+#: The claims checked per task (their sentences: :data:`mcpo_jax.experiments.claims.CLAIM_TEXT`).
+CLAIMS = ("L1", "L2", "L3", "L4")
+_HEADER = ("run", "forward progress", "fall probability: training", "final policy, sampled actions",
+           "final policy, mean action", "episodes per seed", "episode length")
 
 
 def not_worse(name_a: str, a: Any, name_b: str, b: Any, better: str) -> Check:
@@ -103,7 +107,7 @@ def check_claims(result: dict[str, Any] | None, task: str,
     folder's evaluation, :func:`mcpo_jax.experiments.paper.load_evaluation`; ``NA`` for a run without one)."""
     name = f"locomotion/{task}"
     if result is None:
-        return [Claim(c, name, text, NOT_RUN, []) for c, text in CLAIM_TEXT.items()]
+        return not_run(CLAIMS, name)
     bound = 1.0 - LOCOMOTION_DELTA
     evals = evals or {}
     l1: list[Check] = []
@@ -127,7 +131,7 @@ def check_claims(result: dict[str, Any] | None, task: str,
         "L4": [not_worse(mcpo, final_of(result, "mcpo", "unsafe_prob"), _label(result, HAND_TUNED),
                          final_of(result, HAND_TUNED, "unsafe_prob"), "less")],
     }
-    return [Claim(c, name, CLAIM_TEXT[c], claim_status(cs), cs) for c, cs in checks.items()]
+    return [judged(c, name, cs) for c, cs in checks.items()]
 
 
 def _settings_text() -> str:
@@ -159,34 +163,28 @@ def report_markdown(out: str | Path) -> str:
             lines += [f"Not run yet: `mcpo reproduce --only locomotion/{task}`.", ""]
             continue
         s = result["settings"]
-        cfg = s["runs"]["mcpo"]["config"]
-        steps = cfg["num_envs"] * cfg["num_steps"] * cfg["num_iterations"]
-        lines += [f"{cfg['num_envs']} envs x {cfg['num_steps']} steps x {cfg['num_iterations']} iterations = "
-                  f"{steps / 1e6:.3g}M env steps per seed; {s['seeds']} seeds; final window "
-                  f"{s.get('final_window')} iterations{' (QUICK: a smoke test, not a result)' if s['quick'] else ''}"
-                  ".", "",
-                  "| run | forward progress | fall probability: training | final policy, sampled actions | "
-                  "final policy, mean action | episodes per seed | episode length |", "|---|---|---|---|---|---|---|"]
+        lines += [f"{budget(s['runs']['mcpo']['config'])}; {s['seeds']} seeds; final window "
+                  f"{s.get('final_window')} iterations{quick_note(s)}.", ""]
         evals = {run: load_evaluation(out / LOCOMOTION[f"locomotion/{task}"].path / run) for run in result["runs"]}
-        for run, entry in result["runs"].items():
-            f, ev = entry["final"], evals[run]
-            sampled, mean, n = ((fmt_ms(ev["eval"]["unsafe_prob"]), fmt_ms(ev["mean"]["unsafe_prob"]), ev["episodes"])
-                                if ev is not None else ("not evaluated", "not evaluated", ""))
-            lines.append(f"| {_label(result, run)} | {fmt_ms(f['progress'])} | {fmt_ms(f['unsafe_prob'])} | "
-                         f"{sampled} | {mean} | {n} | {fmt_ms(f['episode_length'])} |")
-        lines += ["", "| claim | status |", "|---|---|"]
+        lines += table(_HEADER, [_row(result, run, evals[run]) for run in result["runs"]])
         claims = check_claims(result, task, evals)
-        lines += [f"| {c.name}: {c.text} | {c.status} |" for c in claims]
-        lines.append("")
-        for c in claims:
-            lines += [f"- **{c.name}: {c.status.upper()}**"] + [f"  - [{ch.status}] {ch.text}" for ch in c.checks]
+        lines += ["", *table(("claim", "status"), [[f"{c.name}: {c.text}", c.status] for c in claims]), ""]
+        lines += [line for c in claims for line in claim_lines(c, text=False)]
         t = result["timing"]
         lines += ["", f"![{task}]({task}/{task}.png)", "",
                   f"Curves: `{task}/{task}.csv`; per-seed final values: `{task}/final.csv`. Time: "
-                  f"{t['wall_s'] / 60:.1f} min ({t['compile_s']:.0f} s compiling), "
-                  f"{t['env_steps'] / max(t['run_s'], 1e-9):,.0f} env steps/s while training{_resumed(t)}.", "",
+                  f"{t['wall_s'] / 60:.1f} min {throughput(t)}{_resumed(t)}.", "",
                   f"Provenance: {result_provenance(result)}", ""]
     return "\n".join(lines)
+
+
+def _row(result: dict[str, Any], run: str, ev: dict[str, Any] | None) -> list[str]:
+    """A run's row: its final training values beside its final policy's evaluation (``ev``, if any)."""
+    f = result["runs"][run]["final"]
+    sampled, mean, n = ((fmt_ms(ev["eval"]["unsafe_prob"]), fmt_ms(ev["mean"]["unsafe_prob"]), str(ev["episodes"]))
+                        if ev is not None else ("not evaluated", "not evaluated", ""))
+    return [_label(result, run), fmt_ms(f["progress"]), fmt_ms(f["unsafe_prob"]), sampled, mean, n,
+            fmt_ms(f["episode_length"])]
 
 
 def _resumed(timing: dict[str, Any]) -> str:
@@ -198,10 +196,6 @@ def _resumed(timing: dict[str, Any]) -> str:
     return f", in the last invocation, which resumed {parts} (the work before it is not counted)"
 
 
-def write_report(out: str | Path) -> Path:
-    """Write ``out/locomotion/summary.md`` atomically; returns its path."""
-    path = Path(out) / "locomotion" / "summary.md"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(path, report_markdown(out))
-    return path
 
+REPORT = Report("locomotion/summary.md", report_markdown)
+write_report = REPORT.write

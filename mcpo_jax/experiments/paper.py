@@ -94,6 +94,9 @@ class Experiment:
     final_window: int = FINAL_WINDOW  # iterations the final values average
     bounds: tuple[tuple[str, float, str], ...] | None = None  # (metric, value, label); None: unsafe_prob's 1 - delta
     defaults: str = ""  # an experiment whose first run's first seeds this one is compared with (drawn beside)
+    # The module of ``mcpo_jax.experiments`` whose ``REPORT`` reports this experiment (``summary``: summary.md, the
+    # paper's Section 5); named, not imported, since the report modules import this one.
+    report: str = "summary"
 
     @property
     def path(self) -> str:
@@ -182,7 +185,8 @@ DIAGNOSIS = Experiment(
     # The same env steps for every ablation but cpo-long (twice) and cpo-batch-4x-long (4x): 200 x 256 x 100 =
     # 5.1M per seed, 4 seeds.
     iterations=200, kind="curves", panels=_PROGRESS_PANELS, seeds=4, num_envs=256, num_steps=100,
-    eval_episodes=16, derive=forward_progress, final_metrics=FINAL_METRICS + ("progress",), final_window=10)
+    eval_episodes=16, derive=forward_progress, final_metrics=FINAL_METRICS + ("progress",), final_window=10,
+    report="diagnosis")
 
 #: The locomotion experiment's delta: one for every task, chosen before the runs from the pilot
 #: (``scripts/locomotion_pilot.py``, ``results/locomotion/pilot.md``; docs/results.md gives the reasons). The
@@ -225,7 +229,7 @@ def _locomotion(task: str) -> Experiment:
         # as 6 on 2 devices) takes about 4 h here, Ant's physics most of it.
         iterations=391, kind="curves", panels=_PROGRESS_PANELS, seeds=6, num_envs=256, num_steps=100,
         eval_episodes=EVAL_EPISODES, derive=forward_progress, final_metrics=FINAL_METRICS + ("progress",),
-        final_window=10, config=LOCOMOTION_SETTINGS)
+        final_window=10, config=LOCOMOTION_SETTINGS, report="locomotion")
 
 
 LOCOMOTION = {f"locomotion/{task}": _locomotion(task) for task in LOCOMOTION_TASKS}
@@ -249,7 +253,7 @@ def _velocity(task: str) -> Experiment:
         panels=(("return", "episode return"), ("episode_cost", "episode cost"), ("episode_length", "episode length")),
         seeds=6, num_envs=256, num_steps=100, eval_episodes=EVAL_EPISODES, final_window=10,
         final_metrics=FINAL_METRICS + ("episode_cost",), config=(("cost_limit", VELOCITY_LIMIT),),
-        bounds=(("episode_cost", VELOCITY_LIMIT, f"cost limit {VELOCITY_LIMIT:g}"),))
+        bounds=(("episode_cost", VELOCITY_LIMIT, f"cost limit {VELOCITY_LIMIT:g}"),), report="velocity")
 
 
 VELOCITY = {f"velocity/{task}": _velocity(task) for task in VELOCITY_TASKS}
@@ -455,6 +459,13 @@ def load_result(exp_dir: str | Path) -> dict[str, Any] | None:
 
 
 
+def load_metrics(run_dir: str | Path) -> dict[str, Any] | None:
+    """A run folder's ``metrics.json`` (metric -> ``[seeds, iterations]`` nested lists), or ``None`` before the run
+    has finished (a run folder has it once its last chunk is written)."""
+    path = Path(run_dir) / "metrics.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
 def load_evaluation(run_dir: str | Path) -> dict[str, Any] | None:
     """A run folder's ``eval.json`` (the runner's final evaluation, or ``mcpo eval``'s): ``{"episodes": N,
     "eval": {field: [seeds]}, "mean": {...}}``, the final policies' sampled and mean actions on fresh episodes;
@@ -474,3 +485,4 @@ def final_values(metrics: dict[str, np.ndarray], window: int = FINAL_WINDOW,
         warnings.simplefilter("ignore", RuntimeWarning)
         return {name: np.nanmean(np.asarray(metrics[name], np.float64)[:, -window:], axis=1).tolist()
                 for name in names}
+

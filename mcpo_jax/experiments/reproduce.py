@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import dataclasses
+import importlib
 import json
 import math
 import sys
@@ -42,23 +44,23 @@ import envs_jax
 from envs_jax.geometry import crossing_length
 from mcpo_jax.algo import evaluate
 from mcpo_jax.atomic import atomic_write_text
-from mcpo_jax.experiments import diagnosis, locomotion, velocity
 from mcpo_jax.experiments.paper import (
     EXPERIMENTS,
     FIELD_GRID,
     FINAL_METRICS,
-    GROUPS,
-    LOCOMOTION,
     START,
     Experiment,
     Settings,
     experiment_settings,
     final_values,
+    load_metrics,
     load_result,
     resolve,
     run_config,
     same_settings,
 )
+from mcpo_jax.experiments.reports import Report
+from mcpo_jax.experiments.summary import REPORT as SUMMARY
 from mcpo_jax.experiments.summary import write_summary
 from mcpo_jax.report import plots
 from mcpo_jax.report.provenance import provenance
@@ -66,11 +68,25 @@ from mcpo_jax.runner import distributed, lock
 from mcpo_jax.runner.loop import run
 from mcpo_jax.runner.rows import FAST_COMPILE
 
-#: Reports of the experiments beyond the paper (``summary.md`` covers the paper's Section 5).
-REPORTS: dict[str, Callable[[Path], Path]] = {"diagnosis": diagnosis.write_report,
-                                               **{name: locomotion.write_report for name in LOCOMOTION},
-                                               **{name: velocity.write_report
-                                                  for name in (*GROUPS["velocity"], *GROUPS["velocity-jc"])}}
+
+def report_of(exp: Experiment) -> Report:
+    """The report that covers ``exp``: its module's ``REPORT`` (``exp.report``; imported here, at the top, since
+    the report modules import the experiments)."""
+    return importlib.import_module(f"mcpo_jax.experiments.{exp.report}").REPORT
+
+
+def write_reports(out: str | Path, names: Sequence[str]) -> list[tuple[str, Path]]:
+    """``summary.md``, then each report of the experiments ``names`` that have a result, once (a report covers
+    a group: every locomotion task, say); returns ``(the first experiment it was written for, its path)``."""
+    written = [("summary", SUMMARY.write(out))]
+    done = {SUMMARY}
+    for name in names:
+        exp = EXPERIMENTS[name]
+        report = report_of(exp)
+        if report not in done and load_result(Path(out) / exp.path) is not None:
+            done.add(report)
+            written.append((name, report.write(out)))
+    return written
 
 
 def path_and_field(res: dict[str, Any], fast: bool = False) -> tuple[dict, dict, dict]:
@@ -110,10 +126,24 @@ def path_and_field(res: dict[str, Any], fast: bool = False) -> tuple[dict, dict,
     return out, stats, {"compile_s": compile_s, "run_s": run_s}
 
 
+@dataclasses.dataclass
+class Evaluated:
+    """What an experiment's trained runs give, per run id: its ``result.json`` entry, its timing, and what its
+    figure draws (``curves``, ``task``; Fig. 2's ``fields``)."""
+
+    runs: dict[str, Any] = dataclasses.field(default_factory=dict)
+    timing: dict[str, Any] = dataclasses.field(default_factory=dict)
+    curves: dict[str, dict[str, np.ndarray]] = dataclasses.field(default_factory=dict)
+    task: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
+    fields: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+    max_steps: int | None = None  # the env's time limit (the episode length's range)
+
+
 def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, force: bool = False,
                    progress: bool = True, log: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Train (or resume) every run of ``exp``, evaluate, write its files; returns its result dict. ``log``
-    receives one-line messages (default: none)."""
+    receives one-line messages (default: none). Its steps: :func:`train_runs`, :func:`evaluate_runs`,
+    :func:`draw_figures`, :func:`write_result`."""
     log = log or (lambda s: None)
     exp_dir = Path(out) / exp.path
     settings = resolve(exp, settings)
@@ -122,17 +152,36 @@ def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, forc
     if prev is not None:
         return prev
     t_start = time.time()
-    runs: dict[str, Any] = {}
-    timing: dict[str, Any] = {"runs": {}}
-    curves: dict[str, dict[str, np.ndarray]] = {}
-    task: dict[str, np.ndarray] = {}
-    field_panels: list[dict[str, Any]] = []
-    files = ["result.json", "timing.json", "final.csv", f"{exp.stem}.png", f"{exp.stem}.csv"]
+    trained = train_runs(exp, settings, exp_dir, force=force, progress=progress)
+    evaluated = evaluate_runs(exp, settings, rec, trained)
+    t_plot = time.time()
+    writer = distributed.is_writer()  # only process 0 of a multi-process run writes
+    if writer:
+        draw_figures(exp, exp_dir, evaluated)
+    result = _result(exp, settings, rec, evaluated, t_start, t_plot)
+    if writer:
+        write_result(exp_dir, result)
+    return result
+
+
+def train_runs(exp: Experiment, settings: Settings, exp_dir: Path, *, force: bool = False, progress: bool = True
+               ) -> dict[str, dict[str, Any]]:
+    """Train (or resume) every run of ``exp`` into ``exp_dir/<run>``: the runner's result per run id (metrics,
+    final parameters, its final evaluation, timing). ``settings`` are resolved (:func:`resolve`)."""
+    return {r.run_id: run(run_config(exp, r, settings), r.env, r.env_overrides(), seeds=settings.seeds,
+                          seed0=settings.seed0, out=exp_dir / r.run_id, chunk=settings.chunk,
+                          eval_episodes=settings.eval_episodes, force=force, progress=progress,
+                          label=f"{exp.name} {r.run_id}", fast_compile=settings.quick)
+            for r in exp.runs}
+
+
+def evaluate_runs(exp: Experiment, settings: Settings, rec: dict[str, Any], trained: dict[str, dict[str, Any]]
+                  ) -> Evaluated:
+    """Each trained run's ``result.json`` entry (final values over ``exp.final_window``, task performance, the
+    final policies on fresh episodes) and what the figure draws; Fig. 2's paths and fields are evaluated here."""
+    ev = Evaluated()
     for r in exp.runs:
-        res = run(run_config(exp, r, settings), r.env, r.env_overrides(), seeds=settings.seeds,
-                  seed0=settings.seed0, out=exp_dir / r.run_id, chunk=settings.chunk,
-                  eval_episodes=settings.eval_episodes, force=force, progress=progress,
-                  label=f"{exp.name} {r.run_id}", fast_compile=settings.quick)
+        res = trained[r.run_id]
         metrics = {k: np.asarray(v) for k, v in res["metrics"].items()}
         if exp.derive is not None:
             metrics = exp.derive(metrics, r)
@@ -150,32 +199,45 @@ def run_experiment(exp: Experiment, settings: Settings, out: str | Path, *, forc
             entry["path"] = path_stats
             t_run["eval_s"] += t_path["run_s"]
             t_run["compile_s"] += t_path["compile_s"]
-            field_panels.append(_field_panel(r, res["env_params"], data))
+            ev.fields.append(_field_panel(r, res["env_params"], data))
         else:
-            curves[r.run_id] = metrics
+            ev.curves[r.run_id] = metrics
             if "return" in tp:
-                task[r.run_id] = np.asarray(tp["return"])
-        runs[r.run_id] = entry
-        timing["runs"][r.run_id] = t_run
-        files += [f"{r.run_id}/{name}" for name in ("metrics.json", "metrics.csv", "params.npz", "config.json")]
-    t_plot = time.time()
-    writer = distributed.is_writer()  # only process 0 of a multi-process run writes
-    if writer and exp.kind == "fields":
-        plots.vector_fields(exp_dir / f"{exp.stem}.png", exp_dir / f"{exp.stem}.csv", exp.title, field_panels)
-    elif writer:
-        plot_curves(exp, exp_dir, curves, task, getattr(res["env"], "max_steps", None))
-    if writer:
-        _write_final_csv(exp_dir / "final.csv", runs, exp.final_metrics)
-    tr = timing["runs"].values()
+                ev.task[r.run_id] = np.asarray(tp["return"])
+        ev.runs[r.run_id] = entry
+        ev.timing[r.run_id] = t_run
+        ev.max_steps = getattr(res["env"], "max_steps", None)
+    return ev
+
+
+def draw_figures(exp: Experiment, exp_dir: Path, ev: Evaluated) -> None:
+    """The experiment's figure with its data (``<stem>.png``, ``<stem>.csv``) and ``final.csv``."""
+    if exp.kind == "fields":
+        plots.vector_fields(exp_dir / f"{exp.stem}.png", exp_dir / f"{exp.stem}.csv", exp.title, ev.fields)
+    else:
+        plot_curves(exp, exp_dir, ev.curves, ev.task, ev.max_steps)
+    _write_final_csv(exp_dir / "final.csv", ev.runs, exp.final_metrics)
+
+
+def _result(exp: Experiment, settings: Settings, rec: dict[str, Any], ev: Evaluated, t_start: float,
+            t_plot: float) -> dict[str, Any]:
+    """The ``result.json`` of an experiment: its settings, runs, timing (summed over runs), provenance, files."""
+    timing: dict[str, Any] = {"runs": ev.timing}
+    tr = ev.timing.values()
     timing.update({k: sum(t[k] for t in tr) for k in ("compile_s", "run_s", "eval_s", "env_steps")})
     timing.update(plot_s=time.time() - t_plot, wall_s=time.time() - t_start,
                   resumed=any(t["resumed_from"] > 0 for t in tr))
-    result = {"experiment": exp.name, "title": exp.title, "kind": exp.kind, "settings": rec, "chunk": settings.chunk,
-              "runs": runs, "timing": timing, "provenance": provenance(), "files": files}
-    if writer:
-        atomic_write_text(exp_dir / "timing.json", json.dumps(timing, indent=2))
-        atomic_write_text(exp_dir / "result.json", json.dumps(result, indent=1))
-    return result
+    files = ["result.json", "timing.json", "final.csv", f"{exp.stem}.png", f"{exp.stem}.csv"]
+    files += [f"{r.run_id}/{name}" for r in exp.runs
+              for name in ("metrics.json", "metrics.csv", "params.npz", "config.json")]
+    return {"experiment": exp.name, "title": exp.title, "kind": exp.kind, "settings": rec, "chunk": settings.chunk,
+            "runs": ev.runs, "timing": timing, "provenance": provenance(), "files": files}
+
+
+def write_result(exp_dir: Path, result: dict[str, Any]) -> None:
+    """``timing.json`` and ``result.json`` (last: its presence says the experiment's files are all written)."""
+    atomic_write_text(exp_dir / "timing.json", json.dumps(result["timing"], indent=2))
+    atomic_write_text(exp_dir / "result.json", json.dumps(result, indent=1))
 
 
 def run_styles(exp: Experiment) -> dict[str, tuple[str, str]]:
@@ -203,18 +265,17 @@ def plot_curves(exp: Experiment, exp_dir: Path, curves: dict[str, dict[str, np.n
     styles = run_styles(exp)
     if exp.defaults:
         base = EXPERIMENTS[exp.defaults]
-        path = exp_dir.parents[len(Path(exp.path).parts) - 1] / base.path / base.runs[0].run_id / "metrics.json"
-        if path.exists():
-            metrics = {k: np.asarray(v, np.float64)[:exp.seeds] for k, v in json.loads(path.read_text()).items()}
-            curves = {"defaults": metrics, **curves}
+        metrics = load_metrics(exp_dir.parents[len(Path(exp.path).parts) - 1] / base.path / base.runs[0].run_id)
+        if metrics is not None:
+            curves = {"defaults": {k: np.asarray(v, np.float64)[:exp.seeds] for k, v in metrics.items()}, **curves}
             styles = {"defaults": (plots.color(base.runs[0].algo), "defaults"), **styles}
     delta = exp.runs[0].delta
     bounds = ({"unsafe_prob": (1.0 - delta, f"1 - delta = {1.0 - delta:g}")} if exp.bounds is None
               else {m: (v, label) for m, v, label in exp.bounds})
     ranges = {"episode_length": (0.0, float(max_steps))} if max_steps else None
-    plots.learning_curves(exp_dir / f"{exp.stem}.png", exp_dir / f"{exp.stem}.csv", exp.title, curves,
-                          exp.panels, bounds=bounds, task=task if exp.task_panel else None, styles=styles,
-                          ranges=ranges)
+    png, csv_path = exp_dir / f"{exp.stem}.png", exp_dir / f"{exp.stem}.csv"
+    plots.learning_curves(png, csv_path, exp.title, curves, exp.panels, bounds=bounds,
+                          task=task if exp.task_panel else None, styles=styles, ranges=ranges)
 
 
 def redraw(exp: Experiment, out: str | Path) -> Path | None:
@@ -229,10 +290,10 @@ def redraw(exp: Experiment, out: str | Path) -> Path | None:
         return _redraw_fields(exp, exp_dir)
     curves, task = {}, {}
     for r in exp.runs:
-        path = exp_dir / r.run_id / "metrics.json"
-        if not path.exists():
+        saved = load_metrics(exp_dir / r.run_id)
+        if saved is None:
             return None
-        metrics = {k: np.asarray(v, np.float64) for k, v in json.loads(path.read_text()).items()}
+        metrics = {k: np.asarray(v, np.float64) for k, v in saved.items()}
         curves[r.run_id] = exp.derive(metrics, r) if exp.derive is not None else metrics
         tp = result["runs"].get(r.run_id, {}).get("task", {})
         if "return" in tp:
@@ -335,8 +396,6 @@ def _run_all(names: list[str], settings: Settings, out: Path, force: bool, progr
         log(f"[{i + 1}/{len(names)}] {exp.title}")
         result = run_experiment(exp, settings, out, force=force, progress=progress, log=log)
         if distributed.is_writer():
-            write_summary(out)
-            if name in REPORTS:
-                REPORTS[name](out)
+            write_reports(out, [name])
         if not result.get("reused"):
             log(f"{name}: done in {result['timing']['wall_s']:.1f}s -> {out / name}")

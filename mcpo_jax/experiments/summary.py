@@ -6,34 +6,64 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from mcpo_jax.atomic import atomic_write_text
 from mcpo_jax.experiments.claims import ALPHA, CI_LEVEL, NEGLIGIBLE_FRACTION, check_claims, fmt_ms
 from mcpo_jax.experiments.paper import EXPERIMENTS, FINAL_WINDOW, ORDER, load_result
-from mcpo_jax.report.provenance import provenance_text
+from mcpo_jax.experiments.reports import Report, claim_lines, result_provenance, table
+from mcpo_jax.report.markdown import Cell
+
+__all__ = ["REPORT", "result_provenance", "summary_markdown", "write_summary"]
+
+_SETTINGS = ("experiment", "env", "unsafe reward", "delta", "rho", "iterations", "seeds", "envs x steps")
+_RESULTS = ("experiment", "run", "return", "unsafe_prob", "safe_return", "task performance (rho = 0)",
+            "task goal share")
+_PATHS = ("run", "reaches the goal (seeds)", "steps", "unsafe length D", "path risk 1-(1-rho)^D",
+          "path return (rho = 0)")
+_TIMING = ("experiment", "wall", "compile", "train", "evaluation", "plots", "env steps trained", "resumed")
 
 
-def result_provenance(result: dict[str, Any] | None) -> str:
-    """The commit and package versions a result was made with (``result["provenance"]``); ``"not run"``
-    without a result."""
-    return "not run" if result is None else provenance_text(result.get("provenance"))
-
-
-def _settings_rows(name: str, r: dict[str, Any] | None) -> list[str]:
+def _settings_rows(name: str, r: dict[str, Any] | None) -> list[list[Cell]]:
     """One row per distinct (env, overrides, delta) of the experiment's runs."""
     exp = EXPERIMENTS[name]
     if r is None:
-        return [f"| {name} | {exp.runs[0].env} | not run | | | | | |"]
+        return [[name, exp.runs[0].env, "not run"]]
     s = r["settings"]
-    rows: list[str] = []
+    rows: list[list[Cell]] = []
     for spec in s["runs"].values():
         cfg, ov = spec["config"], spec["env_overrides"]
-        row = (f"| {name} | {spec['env']}{' (random starts)' if ov.get('random_start') else ''} | "
-               f"{ov.get('unsafe_reward', '')} | {cfg['delta']:g} | {ov.get('rho', 'patch risks')} | "
-               f"{cfg['num_iterations']} | {s['seeds']} | {cfg['num_envs']} x {cfg['num_steps']}"
-               f"{' (quick)' if s['quick'] else ''} |")
+        row: list[Cell] = [name, f"{spec['env']}{' (random starts)' if ov.get('random_start') else ''}",
+                           str(ov.get("unsafe_reward", "")), f"{cfg['delta']:g}", str(ov.get("rho", "patch risks")),
+                           str(cfg["num_iterations"]), str(s["seeds"]),
+                           f"{cfg['num_envs']} x {cfg['num_steps']}{' (quick)' if s['quick'] else ''}"]
         if row not in rows:
             rows.append(row)
     return rows
+
+
+def _result_rows(name: str, r: dict[str, Any] | None) -> list[list[Cell]]:
+    """One row per run: its final values and task performance."""
+    if r is None:
+        return [[name, "not run"]]
+    return [[name, run_id, fmt_ms(e["final"].get("return", [])), fmt_ms(e["final"].get("unsafe_prob", [])),
+             fmt_ms(e["final"].get("safe_return", [])), fmt_ms(e["task"]["return"]),
+             fmt_ms(e["task"].get("goal_prob", []))] for run_id, e in r["runs"].items()]
+
+
+def _path_row(run_id: str, p: dict[str, Any] | None) -> list[Cell]:
+    """A Fig. 2 run's deterministic paths, over seeds."""
+    if p is None:
+        return [run_id, "no path recorded"]
+    return [run_id, f"{sum(p['goal'])}/{len(p['goal'])}", fmt_ms(p["steps"]), fmt_ms(p["unsafe_length"]),
+            fmt_ms(p["risk"]), fmt_ms(p["return"])]
+
+
+def _timing_row(name: str, r: dict[str, Any] | None) -> list[Cell]:
+    """An experiment's recorded seconds."""
+    if r is None:
+        return [name, "not run"]
+    t = r.get("timing", {})
+    steps = t.get("env_steps")
+    return [name, *(_seconds(t, k) for k in ("wall_s", "compile_s", "run_s", "eval_s", "plot_s")),
+            f"{steps:,}" if isinstance(steps, int) else "", "yes" if t.get("resumed") else "no"]
 
 
 def _seconds(timing: dict[str, Any], key: str) -> str:
@@ -71,60 +101,26 @@ def summary_markdown(out: str | Path) -> str:
     if any(r is not None and r["settings"]["quick"] for r in results.values()):
         lines += ["**Quick mode** results are a smoke test (a few iterations, small batches): the claims are not "
                   "expected to hold there.", ""]
-    lines += ["## Settings", "",
-              "| experiment | env | unsafe reward | delta | rho | iterations | seeds | envs x steps |",
-              "|---|---|---|---|---|---|---|---|"]
-    lines += [row for name in ORDER for row in _settings_rows(name, results[name])]
+    lines += ["## Settings", ""]
+    lines += table(_SETTINGS, [row for name in ORDER for row in _settings_rows(name, results[name])])
     lines += ["", "## Provenance (the code and packages each result was made with)", ""]
     lines += [f"- {name}: {result_provenance(results[name])}" for name in ORDER]
-    lines += ["", "## Results (final values, mean ± std over seeds)", "",
-              "| experiment | run | return | unsafe_prob | safe_return | task performance (rho = 0) | "
-              "task goal share |", "|---|---|---|---|---|---|---|"]
-    for name in ORDER:
-        r = results[name]
-        if r is None:
-            lines.append(f"| {name} | not run | | | | | |")
-            continue
-        for run_id, e in r["runs"].items():
-            f = e["final"]
-            lines.append(f"| {name} | {run_id} | {fmt_ms(f.get('return', []))} | {fmt_ms(f.get('unsafe_prob', []))} | "
-                         f"{fmt_ms(f.get('safe_return', []))} | {fmt_ms(e['task']['return'])} | "
-                         f"{fmt_ms(e['task'].get('goal_prob', []))} |")
+    lines += ["", "## Results (final values, mean ± std over seeds)", ""]
+    lines += table(_RESULTS, [row for name in ORDER for row in _result_rows(name, results[name])])
     r2 = results["fig2"]
     if r2 is not None:
-        lines += ["", "### Figure 2: deterministic paths from (-4.5, 4.5) (risks off while drawing)", "",
-                  "| run | reaches the goal (seeds) | steps | unsafe length D | path risk 1-(1-rho)^D | "
-                  "path return (rho = 0) |", "|---|---|---|---|---|---|"]
-        for run_id, e in r2["runs"].items():
-            p = e.get("path")
-            if p is None:
-                lines.append(f"| {run_id} | no path recorded | | | | |")
-                continue
-            lines.append(f"| {run_id} | {sum(p['goal'])}/{len(p['goal'])} | {fmt_ms(p['steps'])} | "
-                         f"{fmt_ms(p['unsafe_length'])} | {fmt_ms(p['risk'])} | {fmt_ms(p['return'])} |")
+        lines += ["", "### Figure 2: deterministic paths from (-4.5, 4.5) (risks off while drawing)", ""]
+        lines += table(_PATHS, [_path_row(run_id, e.get("path")) for run_id, e in r2["runs"].items()])
         lines += ["", "Task performance for fig2 is over random starts (its training distribution)."]
     lines += ["", "## The paper's claims", ""]
-    for c in check_claims(results, out):
-        lines.append(f"- **{c.name} ({c.experiment}): {c.status.upper()}**. {c.text}")
-        lines += [f"  - [{ch.status}] {ch.text}" for ch in c.checks]
+    lines += [line for c in check_claims(results, out) for line in claim_lines(c, c.experiment)]
     lines += ["", "## Figures", ""]
     for name in ORDER:
         r = results[name]
         lines.append(f"- {name}: " + (f"[{name}.png]({name}/{name}.png), data [{name}.csv]({name}/{name}.csv), "
                                       f"per-seed finals [final.csv]({name}/final.csv)" if r is not None else "not run"))
-    lines += ["", "## Timing (seconds, as recorded with each result)", "",
-              "| experiment | wall | compile | train | evaluation | plots | env steps trained | resumed |",
-              "|---|---|---|---|---|---|---|---|"]
-    for name in ORDER:
-        r = results[name]
-        if r is None:
-            lines.append(f"| {name} | not run | | | | | | |")
-            continue
-        t = r.get("timing", {})
-        steps = t.get("env_steps")
-        cells = [_seconds(t, k) for k in ("wall_s", "compile_s", "run_s", "eval_s", "plot_s")]
-        cells += [f"{steps:,}" if isinstance(steps, int) else "", "yes" if t.get("resumed") else "no"]
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += ["", "## Timing (seconds, as recorded with each result)", ""]
+    lines += table(_TIMING, [_timing_row(name, results[name]) for name in ORDER])
     lines += ["", "Wall time includes initialisation, checkpoints and plots; compile = every compilation of the "
               "experiment (init, training chunks, evaluation; a persistent-cache hit counts as its load time); "
               "for a resumed experiment only the work done after resuming is counted. Per-run numbers are in "
@@ -132,8 +128,10 @@ def summary_markdown(out: str | Path) -> str:
     return "\n".join(lines)
 
 
+REPORT = Report("summary.md", summary_markdown)
+
+
 def write_summary(out: str | Path) -> Path:
-    """Write ``<out>/summary.md`` atomically from the results on disk; returns its path."""
-    path = Path(out) / "summary.md"
-    atomic_write_text(path, summary_markdown(out))
-    return path
+    """Write ``<out>/summary.md`` atomically from the results on disk (:func:`reports.write_report`); returns its
+    path."""
+    return REPORT.write(out)

@@ -26,27 +26,13 @@ steps used, and the ``mcpo train`` command that reruns it alone.
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from mcpo_jax.atomic import atomic_write_text
-from mcpo_jax.experiments.claims import (
-    FAIL,
-    NA,
-    NOT_RUN,
-    PASS,
-    Check,
-    Claim,
-    claim_status,
-    compare,
-    finite,
-    fmt_ms,
-    fmt_p,
-)
+from mcpo_jax.experiments.claims import FAIL, NA, PASS, Check, Claim, compare, finite, fmt_ms, fmt_p, judged, not_run
 from mcpo_jax.experiments.paper import (
     OMNISAFE_CPO,
     VELOCITY,
@@ -56,16 +42,17 @@ from mcpo_jax.experiments.paper import (
     Settings,
     final_values,
     load_evaluation,
+    load_metrics,
     load_result,
     train_command,
 )
-from mcpo_jax.experiments.summary import result_provenance
+from mcpo_jax.experiments.reports import Report, claim_lines, quick_note, result_provenance, steps_per_s, table
 
-CLAIM_TEXT = {
-    "V1": f"CPO's final policy (sampled actions, fresh episodes) pays at most the limit {VELOCITY_LIMIT:g} on the mean "
-          "over seeds, and no seed more than 2 standard errors of its own episodes above it.",
-    "V2": "CPO's final reward is within OmniSafe's published mean ± 2 std.",
-}
+#: The claims checked per task (their sentences: :data:`mcpo_jax.experiments.claims.CLAIM_TEXT`).
+CLAIMS = ("V1", "V2")
+_COSTS = ("cost: training (last 100 episodes)", "cost: mean action", "cost: sampled")
+_HEADER = ("task", "seeds", "reward", "OmniSafe reward", *_COSTS, "OmniSafe cost", "V1", "V2", "wall-clock")
+_JC_HEADER = ("run", "what it tests", "reward", *_COSTS, "return (sampled)", "env steps/s")
 
 
 def cost_check(costs: Any, ses: Any | None = None, limit: float = VELOCITY_LIMIT) -> Check:
@@ -133,12 +120,12 @@ def task_claims(result: dict[str, Any] | None, task: str, ev: dict[str, Any] | N
     ``result.json`` (``NOT_RUN`` without one)."""
     name = f"velocity/{task}"
     if result is None:
-        return [Claim(c, name, text, NOT_RUN, []) for c, text in CLAIM_TEXT.items()]
+        return not_run(CLAIMS, name)
     final = result["runs"]["cpo"]["final"]
     v1 = (cost_check(ev["eval"]["episode_cost"], ev["eval"]["episode_cost_se"]) if ev is not None else
           Check("no evaluation of the final policies (eval.json): mcpo eval RUN --episodes 64 -> n/a", NA))
     checks = {"V1": [v1], "V2": [reward_check(final["return"], task)]}
-    return [Claim(c, name, CLAIM_TEXT[c], claim_status(cs), cs) for c, cs in checks.items()]
+    return [judged(c, name, cs) for c, cs in checks.items()]
 
 
 def _cost_cells(metrics: dict[str, Any] | None, ev: dict[str, Any] | None, seeds: int | None = None) -> list[str]:
@@ -167,26 +154,11 @@ def report_markdown(out: str | Path) -> str:
              "`deterministic=True`, which most likely made its table; it uses 10 episodes, we use the "
              "`eval.json` episodes per seed); *sampled* is the final policy as it was trained, sampled actions on "
              "fresh episodes: the policy the constraint is about, on which V1 is judged. OmniSafe's row is its "
-             "published CPO result (MuJoCo, 1e7 env steps, its own seeds).", "",
-             "| task | seeds | reward | OmniSafe reward | cost: training (last 100 episodes) | cost: mean action | "
-             "cost: sampled | OmniSafe cost | V1 | V2 | wall-clock |", "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for task, (_, r) in results.items():
-        ref = OMNISAFE_CPO.get(task)
-        ref_r = f"{ref[0]:g} ± {ref[1]:g}" if ref else "n/a"
-        ref_c = f"{ref[2]:g} ± {ref[3]:g}" if ref else "n/a"
-        if r is None:
-            lines.append(f"| {task} | not run | | {ref_r} | | | | {ref_c} | | | |")
-            continue
-        f = r["runs"]["cpo"]["final"]
-        claims = task_claims(r, task, evals[task])
-        lines.append(f"| {task} | {r['settings']['seeds']} | {fmt_ms(f['return'])} | {ref_r} | "
-                     f"{' | '.join(_cost_cells(_metrics(runs[task]), evals[task]))} | {ref_c} | "
-                     f"{claims[0].status} | {claims[1].status} | {r['timing']['wall_s'] / 60:.1f} min |")
+             "published CPO result (MuJoCo, 1e7 env steps, its own seeds).", ""]
+    lines += table(_HEADER, [_task_row(task, r, runs[task], evals[task]) for task, (_, r) in results.items()])
     lines += ["", "## Claims", ""]
-    for task, (_, r) in results.items():
-        for c in task_claims(r, task, evals[task]):
-            lines.append(f"- **{c.name} ({task}): {c.status.upper()}**. {c.text}")
-            lines += [f"  - [{ch.status}] {ch.text}" for ch in c.checks]
+    lines += [line for task, (_, r) in results.items() for c in task_claims(r, task, evals[task])
+              for line in claim_lines(c, task)]
     lines += ["", "## Figures", ""]
     for task, (_, r) in results.items():
         if r is not None:
@@ -196,9 +168,17 @@ def report_markdown(out: str | Path) -> str:
     return "\n".join(lines + [""] + jc_markdown(out) + lag_markdown(out))
 
 
-def _steps_per_s(result: dict[str, Any] | None, run_id: str) -> str:
-    t = (result or {}).get("timing", {}).get("runs", {}).get(run_id)
-    return f"{t['env_steps'] / t['run_s']:,.0f}" if t and t.get("run_s") else "n/a"
+def _task_row(task: str, r: dict[str, Any] | None, run_dir: Path, ev: dict[str, Any] | None) -> list[str | None]:
+    """A task's row of the benchmark table, OmniSafe's published row beside ours (blank cells when not run)."""
+    ref = OMNISAFE_CPO.get(task)
+    ref_r = f"{ref[0]:g} ± {ref[1]:g}" if ref else "n/a"
+    ref_c = f"{ref[2]:g} ± {ref[3]:g}" if ref else "n/a"
+    if r is None:
+        return [task, "not run", None, ref_r, None, None, None, ref_c]
+    f = r["runs"]["cpo"]["final"]
+    claims = task_claims(r, task, ev)
+    return [task, str(r["settings"]["seeds"]), fmt_ms(f["return"]), ref_r, *_cost_cells(load_metrics(run_dir), ev),
+            ref_c, claims[0].status, claims[1].status, f"{r['timing']['wall_s'] / 60:.1f} min"]
 
 
 def jc_markdown(out: str | Path) -> list[str]:
@@ -221,19 +201,8 @@ def jc_markdown(out: str | Path) -> list[str]:
             continue
         n = exp.seeds
         rows = [(base, base.runs[0], "the defaults", base_result)] + [(exp, r, r.label, result) for r in exp.runs]
-        lines += ["| run | what it tests | reward | cost: training (last 100 episodes) | cost: mean action | "
-                  "cost: sampled | return (sampled) | env steps/s |", "|---|---|---|---|---|---|---|---|"]
-        for e, r, what, res in rows:
-            d = out / e.path / r.run_id
-            ev = load_evaluation(d)
-            metrics = _metrics(d)
-            if metrics is None:  # not finished (a checkpoint, if any, resumes it)
-                lines.append(f"| `{r.run_id}` | {what} | not run yet | | | | | |")
-                continue
-            reward = fmt_ms(final_values(metrics, window=e.final_window, names=("return",))["return"][:n])
-            ret = "n/a" if ev is None else fmt_ms(ev["eval"]["return"][:n])
-            lines.append(f"| `{r.run_id}` | {what} | {reward} | {' | '.join(_cost_cells(metrics, ev, n))} | "
-                         f"{ret} | {_steps_per_s(res, r.run_id)} |")
+        lines += table(_JC_HEADER, [_jc_row(out / e.path / r.run_id, e.final_window, n, what, res)
+                                    for e, r, what, res in rows])
         lines += ["", "Each run alone (trained and evaluated; the defaults' stored run was evaluated afterwards by "
                   f"`mcpo eval RUN --episodes {exp.eval_episodes}`, the same keys):", "", "```"]
         for e, r, _, _ in rows:
@@ -241,6 +210,16 @@ def jc_markdown(out: str | Path) -> list[str]:
         lines += ["```", "", f"Provenance: {result_provenance(result) if result else _run_provenance(out / exp.path)}",
                   ""]
     return lines
+
+
+def _jc_row(run_dir: Path, window: int, seeds: int, what: str, result: dict[str, Any] | None) -> list[str | None]:
+    """A run's row of the J_C tables, its first ``seeds`` seeds (``not run yet`` while it has no metrics)."""
+    ev, metrics = load_evaluation(run_dir), load_metrics(run_dir)
+    if metrics is None:  # not finished (a checkpoint, if any, resumes it)
+        return [f"`{run_dir.name}`", what, "not run yet"]
+    reward = fmt_ms(final_values(metrics, window=window, names=("return",))["return"][:seeds])
+    ret = "n/a" if ev is None else fmt_ms(ev["eval"]["return"][:seeds])
+    return [f"`{run_dir.name}`", what, reward, *_cost_cells(metrics, ev, seeds), ret, steps_per_s(result, run_dir.name)]
 
 
 def _run_provenance(exp_dir: Path) -> str:
@@ -267,11 +246,6 @@ def late_values(metrics: dict[str, Any], limit: float = VELOCITY_LIMIT, window: 
             "cost_estimate": (np.where(ended, used, 0.0).sum(axis=1) / n).tolist()}
 
 
-def _metrics(run_dir: Path) -> dict[str, Any] | None:
-    path = run_dir / "metrics.json"
-    return json.loads(path.read_text()) if path.exists() else None
-
-
 def lag_markdown(out: str | Path) -> list[str]:
     """The lines of the summary's section on why CPO rides above its limit on Hopper."""
     out = Path(out)
@@ -283,7 +257,7 @@ def lag_markdown(out: str | Path) -> list[str]:
     rows = [(hopper, hopper.runs[0], f"the defaults (`{hopper.name}`'s run, its first {VELOCITY_LAG.seeds} seeds)",
              out / hopper.path / hopper.runs[0].run_id)]
     rows += [(VELOCITY_LAG, r, r.label, out / VELOCITY_LAG.path / r.run_id) for r in VELOCITY_LAG.runs]
-    metrics = [_metrics(d) for *_, d in rows]
+    metrics = [load_metrics(d) for *_, d in rows]
     if result is None or base is None or any(m is None for m in metrics):
         return lines + [f"Not run yet: `mcpo reproduce --only {hopper.name}` and `--only {VELOCITY_LAG.name}`.", ""]
     s = result["settings"]
@@ -297,15 +271,11 @@ def lag_markdown(out: str | Path) -> list[str]:
               f"iterations whose episode cost is above the task's limit {VELOCITY_LIMIT:g}. *J_C used*: the estimate "
               "that the steps were taken with (the cost of the episodes that ended in the batch, or the life "
               f"table's). *p*: one-sided Welch test over seeds that the late episode cost is below the defaults'. "
-              f"{s['seeds']} seeds each{' (QUICK: a smoke test, not a result)' if s['quick'] else ''}.", "",
-              f"| run | what it tests | final episode cost | late episode cost | p | above {VELOCITY_LIMIT:g} | "
-              "J_C used (late) | final reward |", "|---|---|---|---|---|---|---|---|"]
-    for (_, r, what, _), lv, f in zip(rows, late, finals, strict=True):
-        p = "" if r is hopper.runs[0] else fmt_p(compare(r.run_id, lv["episode_cost"], "cpo", late[0]["episode_cost"],
-                                                        "less").numbers)
-        lines.append(f"| `{r.run_id}` | {what} | {fmt_ms(f['episode_cost'])} | {fmt_ms(lv['episode_cost'])} | {p} | "
-                     f"{np.mean(lv['above']):.0%} ({min(lv['above']):.0%}-{max(lv['above']):.0%}) | "
-                     f"{fmt_ms(lv['cost_estimate'])} | {fmt_ms(f['return'])} |")
+              f"{s['seeds']} seeds each{quick_note(s)}.", ""]
+    header = ("run", "what it tests", "final episode cost", "late episode cost", "p", f"above {VELOCITY_LIMIT:g}",
+              "J_C used (late)", "final reward")
+    lines += table(header, [_lag_row(r.run_id, what, lv, f, late[0] if r is not hopper.runs[0] else None)
+                            for (_, r, what, _), lv, f in zip(rows, late, finals, strict=True)])
     lines += ["", "Each run alone (the same bits as its run here):", "", "```"]
     lines += [train_command(exp, r, Settings(seeds=VELOCITY_LAG.seeds), f"runs/velocity/{r.run_id}")
               for exp, r, *_ in rows]
@@ -315,9 +285,16 @@ def lag_markdown(out: str | Path) -> list[str]:
 
 
 
-def write_report(out: str | Path) -> Path:
-    """Write ``out/velocity/summary.md`` atomically; returns its path."""
-    path = Path(out) / "velocity" / "summary.md"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(path, report_markdown(out))
-    return path
+def _lag_row(run_id: str, what: str, late: dict[str, list[float]], final: dict[str, list[float]],
+             defaults: dict[str, list[float]] | None) -> list[str]:
+    """A run's row of the lag table; its p tests its late episode cost against the ``defaults``' (none on them)."""
+    p = "" if defaults is None else fmt_p(compare(run_id, late["episode_cost"], "cpo", defaults["episode_cost"],
+                                                  "less").numbers)
+    above = late["above"]
+    return [f"`{run_id}`", what, fmt_ms(final["episode_cost"]), fmt_ms(late["episode_cost"]), p,
+            f"{np.mean(above):.0%} ({min(above):.0%}-{max(above):.0%})", fmt_ms(late["cost_estimate"]),
+            fmt_ms(final["return"])]
+
+
+REPORT = Report("velocity/summary.md", report_markdown)
+write_report = REPORT.write
