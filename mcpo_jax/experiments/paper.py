@@ -97,6 +97,7 @@ class Experiment:
     # The module of ``mcpo_jax.experiments`` whose ``REPORT`` reports this experiment (``summary``: summary.md, the
     # paper's Section 5); named, not imported, since the report modules import this one.
     report: str = "summary"
+    by_algorithm: bool = False  # its figure: one row per algorithm (ablations beside defaults), x in env steps
 
     @property
     def path(self) -> str:
@@ -186,7 +187,7 @@ DIAGNOSIS = Experiment(
     # 5.1M per seed, 4 seeds.
     iterations=200, kind="curves", panels=_PROGRESS_PANELS, seeds=4, num_envs=256, num_steps=100,
     eval_episodes=16, derive=forward_progress, final_metrics=FINAL_METRICS + ("progress",), final_window=10,
-    report="diagnosis")
+    report="diagnosis", by_algorithm=True)
 
 #: The locomotion experiment's delta: one for every task, chosen before the runs from the pilot
 #: (``scripts/locomotion_pilot.py``, ``results/locomotion/pilot.md``; docs/results.md gives the reasons). The

@@ -256,12 +256,27 @@ def run_styles(exp: Experiment) -> dict[str, tuple[str, str]]:
     return styles
 
 
+def algorithm_rows(exp: Experiment) -> list[tuple[str, tuple[str, ...]]]:
+    """The rows of a figure split by algorithm: ``(row title, its run ids)``, in the order of ``exp.runs``."""
+    algos = list(dict.fromkeys(r.algo for r in exp.runs))
+    return [(f"{plots.label(a)}: the shipped defaults and its ablations", tuple(r.run_id for r in exp.runs
+                                                                              if r.algo == a)) for a in algos]
+
+
+def iteration_steps(run_dir: Path) -> int:
+    """A run's env steps per iteration and seed (its envs x steps), from its folder's ``config.json``."""
+    cfg = json.loads((run_dir / "config.json").read_text())["config"]
+    return int(cfg["num_envs"]) * int(cfg["num_steps"])
+
+
 def plot_curves(exp: Experiment, exp_dir: Path, curves: dict[str, dict[str, np.ndarray]],
                 task: dict[str, np.ndarray], max_steps: int | None) -> None:
     """``<exp>.png`` and ``<exp>.csv`` of a curves experiment from its runs' metrics (``[seeds, iterations]``,
     derived metrics included) and task performances; the episode length is bounded by the time limit. An
     experiment compared with another's defaults (``exp.defaults``) draws that run's first seeds beside its own,
-    as ``defaults``, when its folder is there."""
+    as ``defaults``, when its folder is there. One split by algorithm (``exp.by_algorithm``) draws a row per
+    algorithm against env steps (:func:`mcpo_jax.report.plots.curve_rows`; each run's envs x steps from its
+    folder), the palette started again in each row."""
     styles = run_styles(exp)
     if exp.defaults:
         base = EXPERIMENTS[exp.defaults]
@@ -274,6 +289,14 @@ def plot_curves(exp: Experiment, exp_dir: Path, curves: dict[str, dict[str, np.n
               else {m: (v, label) for m, v, label in exp.bounds})
     ranges = {"episode_length": (0.0, float(max_steps))} if max_steps else None
     png, csv_path = exp_dir / f"{exp.stem}.png", exp_dir / f"{exp.stem}.csv"
+    if exp.by_algorithm:
+        rows = algorithm_rows(exp)
+        styles = {k: v for _, ids in rows for k, v in run_styles(dataclasses.replace(
+            exp, runs=tuple(r for r in exp.runs if r.run_id in ids))).items()}
+        steps = {r.run_id: iteration_steps(exp_dir / r.run_id) for r in exp.runs}
+        plots.curve_rows(png, csv_path, exp.title, rows, curves, exp.panels, steps, bounds=bounds, styles=styles,
+                         ranges=ranges)
+        return
     plots.learning_curves(png, csv_path, exp.title, curves, exp.panels, bounds=bounds,
                           task=task if exp.task_panel else None, styles=styles, ranges=ranges)
 

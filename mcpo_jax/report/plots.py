@@ -12,6 +12,9 @@ line joins the finite iterations only (an iteration where no episode ended is Na
 points are isolated, so a series with gaps stays visible; the x axis starts at the first finite iteration; one
 figure-level legend sits below the panels, outside every axes, with short labels (a run's long text belongs to
 the report); the figure's subtitle says which convention it draws.
+- :func:`curve_rows`: the same panels, one row per group of runs (each algorithm's ablations beside its
+  defaults), each row with its own legend, against env steps per seed: runs of other batch sizes and lengths
+  align at the same budget.
 - :func:`vector_fields`: Figure 2: the mean-action field of a policy on a grid, its deterministic
   trajectories and the unsafe regions, one panel per (environment, algorithm).
 
@@ -30,7 +33,7 @@ from typing import Any
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
+from matplotlib.figure import Figure, SubFigure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Rectangle
 from matplotlib.ticker import MaxNLocator
@@ -108,6 +111,28 @@ def write_csv(path: str | Path, header: Sequence[str], rows: Sequence[Sequence[A
     atomic_write_text(path, buf.getvalue())
 
 
+def _styler(styles: Mapping[str, tuple[str, str]] | None) -> Callable[[str], tuple[str, str]]:
+    """A curve key's (colour, legend label): ``styles``' or its algorithm's; a label longer than
+    :data:`MAX_LABEL` gives way to the key (the run's long text belongs to the report)."""
+    own = dict(styles or {})
+
+    def style(key: str) -> tuple[str, str]:
+        c, name = own.get(key, (color(key), label(key)))
+        return c, (name if len(name) <= MAX_LABEL else key)
+
+    return style
+
+
+def _seed_columns(seeds: int) -> Callable[[np.ndarray], list[float]]:
+    """A CSV row's per-seed cells, NaN-padded to ``seeds`` columns."""
+
+    def seed_cols(values: np.ndarray) -> list[float]:
+        vals = [float(v) for v in values]
+        return vals + [float("nan")] * (seeds - len(vals))
+
+    return seed_cols
+
+
 def _check_curves(curves: Mapping[str, Mapping[str, np.ndarray]], metrics: Sequence[str]) -> int:
     if not curves:
         raise ValueError("curves must hold at least one algorithm")
@@ -143,12 +168,7 @@ def learning_curves(png: str | Path, csv_path: str | Path, title: str,
     ``styles[key] = (colour, label)`` draws a curve key other than an algorithm's (default: :func:`color` and
     :func:`label` of the key).
     """
-    styles = dict(styles or {})
-
-    def style(key: str) -> tuple[str, str]:
-        c, name = styles.get(key, (color(key), label(key)))
-        return c, (name if len(name) <= MAX_LABEL else key)
-
+    style = _styler(styles)
     bounds = dict(bounds or {})
     metrics = [m for m, _ in panels]
     seeds = _check_curves(curves, metrics)
@@ -164,26 +184,86 @@ def learning_curves(png: str | Path, csv_path: str | Path, title: str,
     legend: dict[str, Any] = {}
     curve_seeds = max(np.asarray(per[m]).shape[0] for per in curves.values() for m in metrics)
     lines = curve_seeds <= SEED_LINES
-
-    def seed_cols(values: np.ndarray) -> list[float]:
-        vals = [float(v) for v in values]
-        return vals + [float("nan")] * (seeds - len(vals))
-
+    seed_cols = _seed_columns(seeds)
     for p, (metric, ylabel) in enumerate(panels):
         series = {key: np.asarray(per[metric], dtype=np.float64) for key, per in curves.items()}
         drawn = curve_panel(axes[p], f"({letters[p]}) {ylabel}", ylabel, series, style, metric_range(metric, ranges),
                             lines, bounds.get(metric))
         legend.update({k: v for k, v in drawn.items() if k not in legend})
-        for key, y in series.items():
-            mean, lo, hi, n = mean_ci(y, axis=0)
-            for i in range(y.shape[1]):
-                rows.append([letters[p], metric, key, i + 1, mean[i], lo[i], hi[i], int(n[i]), *seed_cols(y[:, i])])
+        rows += _series_rows(letters[p], metric, series, seed_cols)
         if metric in bounds:
             rows.append([letters[p], metric, "bound", "", float(bounds[metric][0]), "", "", "", *([""] * seeds)])
     if task is not None:
         rows += _task_panel(axes[len(panels)], letters[len(panels)], task, task_label, style, seed_cols)
     fig.suptitle(f"{title}\n{convention(curve_seeds)}", fontsize=11)
     figure_legend(fig, legend)
+    write_csv(csv_path, header, rows)
+    save_png(fig, png)
+    return fig
+
+
+def _series_rows(letter: str, metric: str, series: Mapping[str, np.ndarray],
+                 seed_cols: Callable[[np.ndarray], list[float]],
+                 steps: Mapping[str, np.ndarray] | None = None) -> list[list[Any]]:
+    """A panel's CSV rows: per key and iteration the mean, its 95% interval, the seeds with a value and each
+    seed's value (with ``steps``, the iteration's env steps after the iteration)."""
+    rows = []
+    for key, y in series.items():
+        mean, lo, hi, n = mean_ci(y, axis=0)
+        for i in range(y.shape[1]):
+            at = [] if steps is None else [int(steps[key][i])]
+            rows.append([letter, metric, key, i + 1, *at, mean[i], lo[i], hi[i], int(n[i]), *seed_cols(y[:, i])])
+    return rows
+
+
+def curve_rows(png: str | Path, csv_path: str | Path, title: str,
+               groups: Sequence[tuple[str, Sequence[str]]], curves: Mapping[str, Mapping[str, np.ndarray]],
+               panels: Sequence[tuple[str, str]], steps: Mapping[str, float], *,
+               bounds: Mapping[str, tuple[float, str]] | None = None,
+               styles: Mapping[str, tuple[str, str]] | None = None,
+               ranges: Mapping[str, tuple[float, float]] | None = None) -> Figure:
+    """:func:`learning_curves`' panels, one row per group (``groups``: ``(row title, curve keys)``), each row
+    with its own legend below it, against env steps per seed: ``steps[key]`` is a run's env steps per iteration
+    (its envs x steps), so iteration i is at ``i * steps[key]`` and runs of other batch sizes or lengths align at
+    the same budget, which an iteration axis hides. A group's first key is its reference (the defaults): drawn
+    last, on top of the others, and first in its legend. Each row spans its own runs' budgets. Returns the drawn
+    figure.
+
+    The CSV is :func:`learning_curves`' with an ``env_steps`` column after ``iteration``; bound lines are rows
+    with ``algo = bound`` in each row's panels.
+    """
+    style = _styler(styles)
+    bounds = dict(bounds or {})
+    metrics = [m for m, _ in panels]
+    seeds = _check_curves(curves, metrics)
+    missing = [k for _, keys in groups for k in keys if k not in curves or k not in steps]
+    if missing or not groups:
+        raise ValueError(f"every group's keys need curves and steps; missing: {', '.join(missing) or 'every group'}")
+    lines = seeds <= SEED_LINES
+    fig = Figure(figsize=(4.6 * len(panels), 4.2 * len(groups)), layout="constrained")
+    subfigs = fig.subfigures(len(groups), 1, squeeze=False)[:, 0]
+    header = ["panel", "metric", "algo", "iteration", "env_steps", "mean", "ci_low", "ci_high", "n",
+              *(f"seed_{s}" for s in range(seeds))]
+    rows: list[list[Any]] = []
+    letters = "abcdefghijklmnopqrstuvwxyz"
+    seed_cols = _seed_columns(seeds)
+    for g, ((row_title, keys), sub) in enumerate(zip(groups, subfigs, strict=True)):
+        row_axes = sub.subplots(1, len(panels), squeeze=False)[0]
+        legend: dict[str, Any] = {style(k)[1]: None for k in keys}  # the group's order, whatever the drawing's
+        for p, (metric, ylabel) in enumerate(panels):
+            letter = letters[g * len(panels) + p]
+            series = {k: np.asarray(curves[k][metric], dtype=np.float64) for k in (*keys[1:], keys[0])}
+            at = {k: steps[k] * np.arange(1, series[k].shape[1] + 1) for k in keys}
+            drawn = curve_panel(row_axes[p], f"({letter}) {ylabel}", ylabel, series, style,
+                                metric_range(metric, ranges), lines, bounds.get(metric),
+                                x={k: v / 1e6 for k, v in at.items()}, xlabel="env steps per seed (millions)")
+            legend.update({k: v for k, v in drawn.items() if legend.get(k) is None})
+            rows += _series_rows(letter, metric, {k: series[k] for k in keys}, seed_cols, at)
+            if metric in bounds:
+                rows.append([letter, metric, "bound", "", "", float(bounds[metric][0]), "", "", "", *([""] * seeds)])
+        sub.suptitle(row_title, fontsize=10)
+        figure_legend(sub, legend)
+    fig.suptitle(f"{title}\n{convention(seeds)}", fontsize=11)
     write_csv(csv_path, header, rows)
     save_png(fig, png)
     return fig
@@ -197,16 +277,18 @@ def convention(seeds: int) -> str:
 
 def curve_panel(ax: Any, title: str, ylabel: str, series: Mapping[str, np.ndarray],
                 style: Callable[[str], tuple[str, str]], value_range: tuple[float, float], lines: bool,
-                bound: tuple[float, str] | None = None) -> dict[str, Any]:
+                bound: tuple[float, str] | None = None, x: Mapping[str, np.ndarray] | None = None,
+                xlabel: str = "iteration") -> dict[str, Any]:
     """One panel of curves in the module's style: ``series[key]`` is ``[seeds, iterations]`` (iteration 1
     first), each seed's line (``lines``) or the mean and its band clipped to ``value_range``; a dashed ``bound``
-    ``(value, label)``. Returns the legend's handles by label."""
+    ``(value, label)``; ``x[key]``, the x of each iteration (default: the iteration, on an integer axis).
+    Returns the legend's handles by label."""
     low, high = value_range
     first, last = np.inf, -np.inf
     handles: dict[str, Any] = {}
     for key, y in series.items():
         mean, lo, hi, n = mean_ci(y, axis=0)
-        it = np.arange(1, y.shape[1] + 1)
+        it = np.arange(1, y.shape[1] + 1) if x is None else np.asarray(x[key], np.float64)
         c, name = style(key)
         if lines:
             for s in range(y.shape[0]):
@@ -225,19 +307,21 @@ def curve_panel(ax: Any, title: str, ylabel: str, series: Mapping[str, np.ndarra
         ax.set_ylim(-0.03, 1.03)
     if np.isfinite(first):
         ax.set_xlim(first, max(last, first + 1))
-    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-    ax.set_xlabel("iteration")
+    if x is None:
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(alpha=0.3)
     return handles
 
 
-def figure_legend(fig: Figure, handles: Mapping[str, Any]) -> None:
-    """One legend for the figure, below its panels (outside every axes), as many columns as fit its width."""
+def figure_legend(fig: Figure | SubFigure, handles: Mapping[str, Any]) -> None:
+    """One legend for the figure (or a full-width row of it), below its panels (outside every axes), as many
+    columns as fit its width."""
     labels = list(handles)
     width = max(len(t) for t in labels) * 4.8 + 36.0  # points per entry at fontsize 8
-    ncols = int(max(1, min(len(labels), fig.get_figwidth() * 72 // width)))
+    ncols = int(max(1, min(len(labels), fig.figure.get_figwidth() * 72 // width)))
     fig.legend([handles[k] for k in labels], labels, loc="outside lower center", ncols=ncols, fontsize=8)
 
 

@@ -114,3 +114,39 @@ def test_the_x_axis_starts_where_the_data_start(tmp_path: Path) -> None:
             for k, d in data.items()}  # the first finite iteration is 21
     fig = plots.learning_curves(tmp_path / "g.png", tmp_path / "g.csv", "t", data, PANELS)
     assert all(ax.get_xlim()[0] == 21 for ax in fig.axes)
+
+
+def test_rows_by_group_align_runs_on_env_steps_and_keep_their_own_legends(tmp_path: Path) -> None:
+    """``plots.curve_rows`` (the diagnosis figure): a row per algorithm, x in env steps, so a run of 4x the envs
+    for a quarter of the iterations ends where the defaults end; each row's legend lists only its runs and covers
+    no axes; the reference (a group's first key) is drawn on top; the CSV says each iteration's env steps."""
+    import csv
+
+    rng = np.random.default_rng(2)
+    panels = PANELS[:2]
+    curves = {key: {m: rng.uniform(size=(4, its)) for m, _ in panels}
+              for key, its in (("cpo", 40), ("cpo-batch-4x", 10), ("cpo-long", 80), ("mcpo", 40), ("mcpo-x", 40))}
+    steps = {"cpo": 100.0, "cpo-batch-4x": 400.0, "cpo-long": 100.0, "mcpo": 100.0, "mcpo-x": 100.0}
+    groups = [("CPO", ("cpo", "cpo-batch-4x", "cpo-long")), ("MCPO", ("mcpo", "mcpo-x"))]
+    fig = plots.curve_rows(tmp_path / "r.png", tmp_path / "r.csv", "t", groups, curves, panels, steps)
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    assert len(fig.subfigs) == 2 and not fig.legends
+    for sub, (_, keys) in zip(fig.subfigs, groups, strict=True):
+        (legend,) = sub.legends
+        assert [t.get_text() for t in legend.get_texts()] == [plots.label(keys[0]), *keys[1:]]
+        box = legend.get_window_extent(renderer)
+        for ax in sub.axes:
+            assert not box.overlaps(ax.get_window_extent(renderer)), ax.get_title()
+            assert ax.get_xlabel().startswith("env steps")
+            drawn = [ln for ln in ax.get_lines() if ln.get_linestyle() != "--"]
+            assert drawn[-1].get_color() == plots.color(keys[0])  # the reference on top
+            ends = {ln.get_color(): float(np.max(ln.get_xdata())) for ln in drawn}
+            assert ends[plots.color(keys[0])] == pytest.approx(40 * 100 / 1e6)
+    cpo_ends = sorted(float(np.max(ln.get_xdata())) for ln in fig.subfigs[0].axes[0].get_lines())
+    assert cpo_ends == pytest.approx([4e-3, 4e-3, 8e-3])  # the 4x batch ends with the defaults, the long run later
+    with open(tmp_path / "r.csv") as f:
+        rows = list(csv.DictReader(f))
+    last = [r for r in rows if r["algo"] == "cpo-batch-4x" and r["panel"] == "a"][-1]
+    assert (last["iteration"], last["env_steps"]) == ("10", "4000")
+    assert {r["panel"] for r in rows} == {"a", "b", "c", "d"}
