@@ -78,8 +78,11 @@ SECTIONS: tuple[tuple[str, tuple[str, ...], str], ...] = (
     ("mcpo_jax.report.run_plots", ("plot_runs",), "Figures of run folders"),
     ("mcpo_jax.report.provenance", ("provenance", "provenance_text"), "Provenance"),
     ("mcpo_jax.report.significance", ("welch_t_test", "welch_diff_ci", "mean_ci"), "Statistics"),
-    ("mcpo_jax.experiments.reproduce", ("run_experiment", "reproduce"), "The paper's experiments"),
+    ("mcpo_jax.experiments.reproduce", ("run_experiment", "train_runs", "evaluate_runs", "draw_figures",
+                                        "write_result", "write_reports", "reproduce"), "The paper's experiments"),
     ("mcpo_jax.experiments.claims", ("check_claims",), "Claims"),
+    ("mcpo_jax.experiments.reports", ("Report", "write_report"), "Reports"),
+    ("mcpo_jax.report.markdown", ("table",), "Markdown tables"),
     ("mcpo_jax.experiments.summary", ("write_summary",), "summary.md"),
     ("mcpo_jax.experiments.table1_report", ("write_table1",), "Table 1"),
 )
