@@ -186,7 +186,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--only", action="append", metavar="NAME[,NAME]",
                    help="experiments among fig3, fig4, fig5, fig7, fig2 (default: these five, the paper's "
                         "Section 5); beyond the paper, run only when named: diagnosis, locomotion (or "
-                        "locomotion/hopper, /walker2d, /ant), velocity (or velocity/hopper, /halfcheetah, /ant)")
+                        "locomotion/hopper, /walker2d, /ant), velocity (or velocity/hopper, /halfcheetah, /ant), "
+                        "velocity-steps, velocity-jc")
     p.add_argument("--out", default="results", help="results folder (default results)")
     p.add_argument("--eval-episodes", type=int, default=None,
                    help="task episodes per seed (default: the experiment's, 1000 for Section 5)")

@@ -18,8 +18,10 @@ Beyond the paper (``EXTRA``, run only when named, e.g. ``mcpo reproduce --only l
   CPO without one, and CPO with Brax's hand-tuned healthy reward 1, falling unsafe, one delta for all
   (``locomotion/summary.md``, ``mcpo_jax.experiments.locomotion``).
 - ``velocity/<task>`` for hopper, halfcheetah and ant (the group ``velocity``): CPO with ``cost_limit`` 25 on
-  Safety-Gymnasium's velocity tasks, beside OmniSafe's table (``velocity/summary.md``,
-  ``mcpo_jax.experiments.velocity``).
+  Safety-Gymnasium's velocity tasks at the setting chosen for their 1,000-step episodes
+  (``VELOCITY_SETTINGS``), beside OmniSafe's table (``velocity/summary.md``, ``mcpo_jax.experiments.velocity``);
+  ``velocity-steps/<task>`` (the group ``velocity-steps``, with ``velocity-lag``) the same at the library's
+  defaults, and ``velocity-jc/<task>`` the ablation that chose the setting.
 
 Each experiment carries its own sizes (seeds, envs x steps, iterations, evaluation episodes); a ``Settings``
 field left ``None`` takes the experiment's (:func:`resolve`), so ``PAPER`` is each experiment at its own size.
@@ -244,37 +246,55 @@ VELOCITY_LIMIT = 25.0
 VELOCITY_TASKS = ("hopper", "halfcheetah", "ant")
 
 
+#: The setting chosen for the velocity tasks' 1,000-step episodes (``velocity-jc``; docs/design.md, "Whose
+#: episodes J_C measures"): episode-aligned batches (every iteration 32 fresh episodes, played whole by the current
+#: policy, as OmniSafe, Safety-Starter-Agents and the original CPO collect them), so that J_C is the cost of the
+#: policy being stepped, and the step aiming J_C two standard errors of the batch's episodes up at the limit.
+VELOCITY_SETTINGS: tuple[tuple[str, Any], ...] = (
+    ("cost_limit", VELOCITY_LIMIT), ("reset_each_iteration", True), ("cost_confidence", 2.0))
+
+
 def _velocity(task: str) -> Experiment:
     return Experiment(
         f"velocity/{task}", f"Safety-Gymnasium's {task} velocity task on Brax: CPO, cost limit {VELOCITY_LIMIT:g}",
         (Run("cpo", "cpo", f"brax/{task}-velocity", (), 0.5, f"CPO, cost limit {VELOCITY_LIMIT:g}", "#d62728"),),
-        # 391 iterations x 256 envs x 100 steps = 10.0M env steps per seed, as OmniSafe's 1e7; 6 seeds (an even
+        # 312 iterations x 32 envs x 1,000 steps = 10.0M env steps per seed, as OmniSafe's 1e7; 6 seeds (an even
         # count splits over 2 host devices without padding).
-        iterations=391, kind="curves",
+        iterations=312, kind="curves",
         panels=(("return", "episode return"), ("episode_cost", "episode cost"), ("episode_length", "episode length")),
-        seeds=6, num_envs=256, num_steps=100, eval_episodes=EVAL_EPISODES, final_window=10,
-        final_metrics=FINAL_METRICS + ("episode_cost",), config=(("cost_limit", VELOCITY_LIMIT),),
+        seeds=6, num_envs=32, num_steps=1000, eval_episodes=EVAL_EPISODES, final_window=10,
+        final_metrics=FINAL_METRICS + ("episode_cost",), config=VELOCITY_SETTINGS,
         bounds=(("episode_cost", VELOCITY_LIMIT, f"cost limit {VELOCITY_LIMIT:g}"),), report="velocity")
 
 
 VELOCITY = {f"velocity/{task}": _velocity(task) for task in VELOCITY_TASKS}
+#: The velocity tasks at the library's defaults (256 envs x 100 steps, J_C from the episodes that ended in the
+#: batch): the setting before ``VELOCITY_SETTINGS``, whose runs the J_C ablations are compared with.
+VELOCITY_STEPS = {
+    f"velocity-steps/{task}": dataclasses.replace(
+        VELOCITY[f"velocity/{task}"], name=f"velocity-steps/{task}", iterations=391, num_envs=256, num_steps=100,
+        config=(("cost_limit", VELOCITY_LIMIT),),
+        title=f"Safety-Gymnasium's {task} velocity task on Brax: CPO, cost limit {VELOCITY_LIMIT:g}, 256 envs x "
+              "100 steps (the defaults)")
+    for task in VELOCITY_TASKS}
 #: Why CPO rides above its limit on Hopper: (run id, what it tests, its Config fields), each beside
-#: ``velocity/hopper``'s own run (the defaults) at the same sizes and seeds. An episode lasts about 10 iterations,
-#: so the J_C of an iteration (the cost of the episodes that ended in it) is mostly the cost of older policies.
+#: ``velocity-steps/hopper``'s own run (the defaults) at the same sizes and seeds. An episode lasts about 10
+#: iterations, so the J_C of an iteration (the cost of the episodes that ended in it) is mostly the cost of older
+#: policies.
 VELOCITY_LAG_RUNS: tuple[tuple[str, str, tuple[tuple[str, Any], ...]], ...] = (
     ("cpo-life-table", "J_C from a life table of the batch's steps (the current policy's), not from the episodes "
      "that ended in the batch", (("cost_estimator", "life_table"),)),
     ("cpo-limit-20", f"a margin: cost_limit 20 instead of {VELOCITY_LIMIT:g}", (("cost_limit", 20.0),)),
 )
 # 2 seeds (a seed's bits do not depend on the seeds beside it, so they are compared with seeds 0-1 of
-# velocity/hopper's run): about 5 min per run here.
+# velocity-steps/hopper's run): about 5 min per run here.
 VELOCITY_LAG = dataclasses.replace(
-    VELOCITY["velocity/hopper"], name="velocity-lag", folder="velocity/hopper-lag", seeds=2, defaults="velocity/hopper",
-    title="Why CPO rides above its limit on Hopper's velocity task",
+    VELOCITY_STEPS["velocity-steps/hopper"], name="velocity-lag", folder="velocity-steps/hopper-lag", seeds=2,
+    defaults="velocity-steps/hopper", title="Why CPO rides above its limit on Hopper's velocity task",
     runs=tuple(Run(run_id, "cpo", "brax/hopper-velocity", (), 0.5, label, config=config)
                for run_id, label, config in VELOCITY_LAG_RUNS))
 #: Which J_C keeps the evaluated cost of the final policy within the limit: (run id, what it tests, its Config
-#: fields), each task's runs beside ``velocity/<task>``'s own (the defaults, its first 2 seeds).
+#: fields), each task's runs beside ``velocity-steps/<task>``'s own (the defaults, its first 2 seeds).
 VELOCITY_JC_RUNS: tuple[tuple[str, str, tuple[tuple[str, Any], ...]], ...] = (
     # 32 x 1,000 x 312 = 10.0M env steps, as the others; each batch is whole episodes of the current policy
     ("cpo-episodes", "(b) episode-aligned batches: 32 envs x 1,000 steps, fresh episodes every iteration",
@@ -294,8 +314,8 @@ VELOCITY_JC_RUNS: tuple[tuple[str, str, tuple[tuple[str, Any], ...]], ...] = (
 
 def _velocity_jc(task: str) -> Experiment:
     return dataclasses.replace(
-        VELOCITY[f"velocity/{task}"], name=f"velocity-jc/{task}", folder=f"velocity-jc/{task}", seeds=2,
-        defaults=f"velocity/{task}",
+        VELOCITY_STEPS[f"velocity-steps/{task}"], name=f"velocity-jc/{task}", folder=f"velocity-jc/{task}", seeds=2,
+        defaults=f"velocity-steps/{task}",
         title=f"J_C of the current policy: CPO on {task}'s velocity task",
         runs=tuple(Run(run_id, "cpo", f"brax/{task}-velocity", (), 0.5, label, config=config)
                    for run_id, label, config in VELOCITY_JC_RUNS))
@@ -303,8 +323,8 @@ def _velocity_jc(task: str) -> Experiment:
 
 VELOCITY_JC = {f"velocity-jc/{task}": _velocity_jc(task) for task in VELOCITY_TASKS}
 #: Names that ``--only`` expands to several experiments (one per task; each resumes on its own).
-GROUPS = {"locomotion": tuple(LOCOMOTION), "velocity": (*VELOCITY, VELOCITY_LAG.name),
-          "velocity-jc": tuple(VELOCITY_JC)}
+GROUPS = {"locomotion": tuple(LOCOMOTION), "velocity": tuple(VELOCITY),
+          "velocity-steps": (*VELOCITY_STEPS, VELOCITY_LAG.name), "velocity-jc": tuple(VELOCITY_JC)}
 
 EXPERIMENTS: dict[str, Experiment] = {
     "fig3": Experiment("fig3", "Figure 3: LakeWorld, unsafe reward -500 (delta 0.2, rho 0.25)",
@@ -326,12 +346,13 @@ EXPERIMENTS: dict[str, Experiment] = {
     "diagnosis": DIAGNOSIS,
     **LOCOMOTION,
     **VELOCITY,
+    **VELOCITY_STEPS,
     VELOCITY_LAG.name: VELOCITY_LAG,
     **VELOCITY_JC,
 }
 ORDER = ("fig3", "fig4", "fig5", "fig7", "fig2")  # the paper's Section 5: the default set and summary.md
 # Beyond the paper: run when named (or by their group's name).
-EXTRA = ("diagnosis", *LOCOMOTION, *VELOCITY, VELOCITY_LAG.name, *VELOCITY_JC)
+EXTRA = ("diagnosis", *LOCOMOTION, *VELOCITY, *VELOCITY_STEPS, VELOCITY_LAG.name, *VELOCITY_JC)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -64,7 +64,7 @@ def _eval(sampled: list[float], se: list[float], mean: list[float], ret: list[fl
 
 
 def test_report_puts_each_task_beside_omnisafe(tmp_path: Path) -> None:
-    exp = paper.VELOCITY["velocity/hopper"]
+    exp = paper.VELOCITY_STEPS["velocity-steps/hopper"]
     final = {m: [1.0, 2.0] for m in exp.final_metrics}
     ref = paper.OMNISAFE_CPO["hopper"]
     final.update({"return": [ref[0] - 5.0, ref[0] + 5.0], "episode_cost": [20.0, 22.0]})
@@ -86,7 +86,7 @@ def test_report_puts_each_task_beside_omnisafe(tmp_path: Path) -> None:
 
 
 def test_jc_table_puts_each_run_beside_the_defaults(tmp_path: Path) -> None:
-    base, exp = paper.VELOCITY["velocity/ant"], paper.VELOCITY_JC["velocity-jc/ant"]
+    base, exp = paper.VELOCITY_STEPS["velocity-steps/ant"], paper.VELOCITY_JC["velocity-jc/ant"]
     assert "Not run yet: `mcpo reproduce --only velocity-jc/ant`" in "\n".join(velocity.jc_markdown(tmp_path))
 
     def result(e: paper.Experiment, seeds: int) -> None:
@@ -121,7 +121,7 @@ def test_jc_table_puts_each_run_beside_the_defaults(tmp_path: Path) -> None:
     assert "not run yet" in "\n".join(velocity.jc_markdown(tmp_path))
 
 
-LAG_CASES = [(paper.VELOCITY["velocity/hopper"], paper.VELOCITY["velocity/hopper"].runs[0])] + [
+LAG_CASES = [(paper.VELOCITY_STEPS["velocity-steps/hopper"], paper.VELOCITY_STEPS["velocity-steps/hopper"].runs[0])] + [
     (paper.VELOCITY_LAG, r) for r in paper.VELOCITY_LAG.runs] + [
     (e, r) for e in paper.VELOCITY_JC.values() for r in e.runs]
 
@@ -142,7 +142,7 @@ def test_each_lag_command_trains_the_experiments_run(exp: paper.Experiment, run:
 
 
 def test_lag_runs_differ_from_the_defaults_only_in_their_own_fields() -> None:
-    base = paper.VELOCITY["velocity/hopper"]
+    base = paper.VELOCITY_STEPS["velocity-steps/hopper"]
     s = paper.resolve(paper.VELOCITY_LAG, paper.Settings())
     assert s == paper.resolve(base, paper.Settings(seeds=paper.VELOCITY_LAG.seeds))  # the same sizes, fewer seeds
     ref = paper.run_config(base, base.runs[0], s)
@@ -163,7 +163,7 @@ def test_late_values_against_a_hand_count() -> None:
 
 
 def test_lag_table_puts_each_run_beside_the_defaults(tmp_path: Path) -> None:
-    base = paper.VELOCITY["velocity/hopper"]
+    base = paper.VELOCITY_STEPS["velocity-steps/hopper"]
     its = 120
     seeds = 3
 
