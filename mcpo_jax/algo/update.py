@@ -149,7 +149,7 @@ def make_static(config: Config, env: Any, env_params: Any) -> Static:
     obs_box, act_space = check_env(base, env_params)  # names what a user's env lacks, before any compile
     check_episode_starts(config.num_steps, config.stagger_starts, config.reset_each_iteration, base, env_params)
     env = env if isinstance(env, EpisodeStats) else EpisodeStats(base)
-    reward = reward_model(config)
+    reward, cost = reward_model(config), cost_model(config, getattr(base, "max_steps", None))
     discrete = hasattr(act_space, "n")
     act_dim = act_space.n if discrete else act_space.shape[0]
     return Static(
@@ -164,7 +164,7 @@ def make_static(config: Config, env: Any, env_params: Any) -> Static:
         obs_dim=obs_box.shape[0],
         act_dim=act_dim,
         reward=reward,
-        cost=cost_model(config, getattr(base, "max_steps", None)),
+        cost=cost,
         fvp_stride=max(1, round(1.0 / config.fvp_fraction)),
         capacity=truncation_capacity(config.num_envs, config.num_steps, getattr(base, "max_steps", None)),
         opt=optax.scale_by_adam(),
@@ -476,10 +476,12 @@ def run_updates(static: Static, hp: HyperParams, env_params: Any, state: TrainSt
     return jax.lax.scan(lambda s, _: update(static, hp, env_params, s), state, None, length=int(num_iterations))
 
 
-def make_train(config: Config, env: Any, env_params: Any) -> Callable[..., tuple[TrainState, dict[str, Array]]]:
+def make_train(config: Config, env: Any, env_params: Any, static: Static | None = None
+               ) -> Callable[..., tuple[TrainState, dict[str, Array]]]:
     """``train(key, hparams=None, env_params=None) -> (state, metrics)`` with metrics ``[num_iterations]``;
-    jit it, vmap it over seeds (or over a traceable hyperparameter or env param, like a seed)."""
-    static = make_static(config, env, env_params)
+    jit it, vmap it over seeds (or over a traceable hyperparameter or env param, like a seed). ``static``:
+    ``make_static(config, env, env_params)`` where the caller holds it already (a run's plan does)."""
+    static = make_static(config, env, env_params) if static is None else static
     default_ep = env_params
 
     def train(key: Array, hp: HyperParams | None = None, env_params: Any = None

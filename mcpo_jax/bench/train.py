@@ -57,14 +57,13 @@ from typing import Any
 import jax
 import numpy as np
 
-import envs_jax
 from mcpo_jax.algo import trust_region
 from mcpo_jax.algo import update as upd
 from mcpo_jax.bench import flops, machine
 from mcpo_jax.bench.machine import device_description, peak_device_mib, peak_rss_mib, steady
 from mcpo_jax.config import Config
 from mcpo_jax.runner import devices as devices_lib
-from mcpo_jax.runner.grid import seed_keys
+from mcpo_jax.runner.spec import run_env, seed_keys
 
 #: Updates per compiled chunk in the train section.
 TRAIN_ITERATIONS = 2
@@ -173,9 +172,8 @@ def bench_train(algo: str, env_name: str, seeds: int, *, num_envs: int = 500, nu
                 peak_gflops: float | None = None) -> dict[str, Any]:
     """Training throughput of ``seeds`` seeds split over ``devices`` of ``jax.devices()`` (module docstring);
     with ``phases`` and one device, the phases' times and FLOPs too (``peak_gflops``: the matmul peak)."""
-    env, env_params = envs_jax.make(env_name)
     config = Config(algo=algo, num_envs=num_envs, num_steps=num_steps)
-    static = upd.make_static(config, env, env_params)
+    _, env_params, static = run_env(config, env_name, {})
     hp = config.hyperparams()
     devs = devices_lib.select_devices(devices, seeds)
     lay = devices_lib.layout(devs, seeds)

@@ -35,6 +35,9 @@ import numpy as np
 
 from mcpo_jax.config import check_int
 
+#: XLA compiler options of ``fast_compile`` (:func:`compile_rows`' ``options``): backend (LLVM) optimisation off.
+FAST_COMPILE = {"xla_backend_optimization_level": 0}
+
 
 def host_device_flags(xla_flags: str, n: int) -> str:
     """``xla_flags`` (an ``XLA_FLAGS`` value) with its host device count, if any, replaced by ``n``."""

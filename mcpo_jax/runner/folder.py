@@ -31,14 +31,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import envs_jax
 from mcpo_jax.algo.evaluate import EVAL_FIELDS, EVAL_PARTS, eval_row
-from mcpo_jax.algo.update import METRICS, init, make_static, policy
+from mcpo_jax.algo.update import METRICS, init, policy
 from mcpo_jax.atomic import atomic_write_text
 from mcpo_jax.config import TRACEABLE, Config, check_int
 from mcpo_jax.runner import checkpoint, devices
-from mcpo_jax.runner.grid import row_inputs, seed_keys
-from mcpo_jax.runner.spec import FORMAT, Plan
+from mcpo_jax.runner.spec import FORMAT, Plan, row_inputs, run_env, seed_keys
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,7 +60,7 @@ class Run:
     metrics: dict[str, np.ndarray]
     params: Any
     eval: dict[str, Any] | None
-    static: Any = dataclasses.field(repr=False, compare=False)  # the static bundle (update.make_static), built once
+    static: Any = dataclasses.field(repr=False, compare=False)  # the static bundle (spec.run_env), built once
 
     @property
     def complete(self) -> bool:
@@ -141,13 +139,12 @@ def load_run(path: str | Path) -> Run:
         version = spec.get("format", 1) if isinstance(spec, dict) else None
         raise ValueError(f"{path} holds a run of format {version}; this mcpo-jax reads format {FORMAT}")
     config = Config.from_dict(spec["config"])
-    env, env_params = envs_jax.make(spec["env"], **spec["env_overrides"])
+    env, env_params, static = run_env(config, spec["env"], spec["env_overrides"])
     axes = _axes(path, spec, meta)
     grid = {a: list(spec["grid"][a]) for a in axes}
     shape = tuple(len(grid[a]) for a in axes)
     seeds, seed0 = int(spec["seeds"]), int(spec["seed0"])
     rows = int(np.prod(shape, dtype=np.int64)) * seeds
-    static = make_static(config, env, env_params)
     one = jax.eval_shape(partial(init, static), jax.random.PRNGKey(0), config.hyperparams(), env_params).params
     template = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(shape + (seeds,) + a.shape, a.dtype), one)
 
@@ -244,10 +241,10 @@ def write_outputs(out: Path, result: dict[str, Any]) -> None:
     """``config.json``, ``metrics.json``, ``metrics.csv``, ``params.npz`` and (evaluated) ``eval.json``."""
     out.mkdir(parents=True, exist_ok=True)
     metrics = result["metrics"]
+    write_metrics_csv(out, result, metrics, result["spec"]["seed0"])
     atomic_write_text(out / "config.json", json.dumps(result["spec"], indent=2, sort_keys=True))
     payload = {k: np.asarray(v).tolist() for k, v in metrics.items()}
     atomic_write_text(out / "metrics.json", json.dumps(payload, allow_nan=True))
-    write_metrics_csv(out, result, metrics, result["spec"]["seed0"])
     checkpoint.save(out / "params.npz", result["params"], {"spec": result["spec"], "what": "params",
                                                            "axes": result["axes"]})
     if "eval" in result:

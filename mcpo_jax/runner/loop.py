@@ -2,18 +2,19 @@
 
 ``run(config, env_name, env_overrides, grid=..., seeds=...)`` trains every point of the Cartesian product of
 ``grid`` (e.g. ``{"unsafe_reward": [0, -500, -5000], "delta": [0.1, 0.2]}``) for ``seeds`` seeds; a plain
-seed run is a run with an empty grid (:mod:`mcpo_jax.runner.grid`). The rows are split over devices in
-blocks, each device mapping the one-row program over its rows (:mod:`mcpo_jax.runner.devices`), so a row's
-bits depend only on its config, env and seed: the same alone, beside other seeds, as the point of a grid, on
-any number of devices or processes.
+seed run is a run with an empty grid (:mod:`mcpo_jax.runner.spec`). The rows are split over devices in
+blocks, each device mapping the one-row program over its rows (:class:`Rows`, :mod:`mcpo_jax.runner.devices`),
+so a row's bits depend only on its config, env and seed: the same alone, beside other seeds, as the point of a
+grid, on any number of devices or processes.
 
 ``run`` reads as the steps of a run:
 
-1. :func:`mcpo_jax.runner.spec.plan_run`: every argument validated and the run's spec, before anything
-   compiles;
+1. :func:`mcpo_jax.runner.spec.plan_run`: every argument validated, the env and the static bundle built once,
+   and the run's spec, before anything compiles;
 2. the folder's lock (one writer per folder) and :func:`mcpo_jax.runner.spec.check_out`: resume a checkpoint
    of this run, refuse one of another run (unless ``force``);
-3. :func:`start`: the rows on their devices, the state from the checkpoint or fresh;
+3. :func:`start`: the rows on their devices (:class:`Rows`: their inputs and compiled programs), the state from
+   the checkpoint or fresh;
 4. :func:`train_chunks`: chunks of ``chunk`` updates, each saved (:func:`mcpo_jax.runner.folder.save_chunk`)
    and handed to the callbacks (the progress display is one); a chunk of K updates is the same scan as K steps
    of one scan, so a resumed run equals an uninterrupted one bit for bit;
@@ -38,13 +39,12 @@ from typing import Any
 import jax
 import numpy as np
 
-from mcpo_jax.algo.evaluate import EVAL_FIELDS
-from mcpo_jax.algo.update import METRICS, policy
+from mcpo_jax.algo.evaluate import EVAL_FIELDS, eval_row
+from mcpo_jax.algo.update import METRICS, init, policy, run_updates
 from mcpo_jax.config import Config
 from mcpo_jax.runner import checkpoint, distributed, folder, lock, stopping
 from mcpo_jax.runner import devices as devices_lib
 from mcpo_jax.runner.progress import Chunk, Progress
-from mcpo_jax.runner.rows import Rows
 from mcpo_jax.runner.spec import Plan, check_out, plan_run
 from mcpo_jax.runner.stopping import Interrupted
 
@@ -64,13 +64,14 @@ def run(config: Config, env_name: str, env_overrides: Mapping[str, Any] | None =
     (final parameters, leaves ``[*shape, seeds, ...]``), with evaluation ``task`` and ``eval`` (name ->
     ``[*shape, seeds]``), ``timing`` (``compile_s``, ``run_s``, ``eval_s``, ``wall_s``, ``env_steps`` of the
     iterations run now, ``resumed_from``), ``spec``, ``config``, ``env``, ``env_params``, ``policy``
-    (``policy(policy_params, obs) -> (mean, log_std)``), ``num_devices`` and ``rows``.
+    (``policy(policy_params, obs)``: the distribution's parameters, ``(mean, log_std)`` for Box actions or
+    ``(logits,)`` for Discrete ones), ``num_devices`` and ``rows``.
 
     ``devices``: ``None`` splits the rows over as many of ``jax.devices()`` as divide them, an integer over the
     first that many (rows padded to a multiple), or a list of devices. The layout does not change the results.
     ``vmap_rows`` (a speed option for accelerators): each device vmaps blocks of that many rows instead of
     running them one by one; the results then depend on it, so it is part of the run's identity.
-    ``fast_compile`` compiles with XLA's backend optimisation off (:data:`mcpo_jax.runner.rows.FAST_COMPILE`):
+    ``fast_compile`` compiles with XLA's backend optimisation off (:data:`mcpo_jax.runner.devices.FAST_COMPILE`):
     about half the compile time and several times the run time, for smoke runs; its results differ in the last
     bits, so it is part of the run's identity.
 
@@ -83,7 +84,7 @@ def run(config: Config, env_name: str, env_overrides: Mapping[str, Any] | None =
     """
     plan = plan_run(config, env_name, env_overrides, grid, seeds=seeds, seed0=seed0, chunk=chunk,
                     eval_episodes=eval_episodes, vmap_rows=vmap_rows, fast_compile=fast_compile)
-    lay = devices_lib.layout(devices_lib.select_devices(devices, plan.rows), plan.rows, plan.vmap_rows)
+    devs = devices_lib.select_devices(devices, plan.rows)  # checked before the folder is locked or read
     out = Path(out) if out is not None else None
     if out is not None and out.exists() and not out.is_dir():
         raise ValueError(f"out must be a directory, but {out} is a file")
@@ -91,9 +92,9 @@ def run(config: Config, env_name: str, env_overrides: Mapping[str, Any] | None =
     with contextlib.ExitStack() as stack:
         if out is not None and writer:
             stack.enter_context(lock.hold(out))  # one writer per folder, before its checkpoint is read
-        resume = check_out(out, plan.spec, force)
+        resume = check_out(out, plan, force)
         t_start = time.perf_counter()
-        rows, state, metrics, done = start(plan, lay, out if resume else None)
+        rows, state, metrics, done = start(plan, devs, out if resume else None)
         bar = Progress(plan.config.num_iterations, label or f"{plan.config.algo} {env_name} ({plan.rows} runs)",
                        progress and done < plan.config.num_iterations, initial=done)
         callbacks = [bar] if callback is None else [bar, callback]
@@ -112,12 +113,12 @@ def run(config: Config, env_name: str, env_overrides: Mapping[str, Any] | None =
         return result
 
 
-def start(plan: Plan, lay: devices_lib.Layout, resume_from: Path | None
+def start(plan: Plan, devices: Sequence[jax.Device], resume_from: Path | None
           ) -> tuple[Rows, list[Any], dict[str, np.ndarray], int]:
-    """The rows on their devices and where training starts: the state, the metrics so far (host, ``[rows,
+    """The rows on ``devices`` and where training starts: the state, the metrics so far (host, ``[rows,
     done]``) and ``done``, from ``resume_from``'s checkpoint (its shapes from a trace of init: nothing is
     computed to be thrown away) or fresh. Every process checks that the others start from the same point."""
-    rows = Rows(plan, lay)
+    rows = Rows(plan, devices)
     if resume_from is None:
         state, metrics, done = rows.init(), {k: np.zeros((plan.rows, 0), np.float32) for k in METRICS}, 0
     else:
@@ -125,7 +126,7 @@ def start(plan: Plan, lay: devices_lib.Layout, resume_from: Path | None
         template = {"state": rows.state_shapes(),
                     "metrics": {k: np.zeros((plan.rows, int(meta["done"])), np.float32) for k in METRICS}}
         restored, meta = checkpoint.load(resume_from / "checkpoint.npz", template)
-        state, done = rows.put(restored["state"]), int(meta["done"])
+        state, done = devices_lib.put(rows.lay, restored["state"]), int(meta["done"])
         metrics = {k: np.asarray(v) for k, v in restored["metrics"].items()}
     distributed.agree_on_start(plan.spec, done)  # several processes: the same run, from the same iteration
     return rows, state, metrics, done
@@ -150,7 +151,8 @@ def train_chunks(rows: Rows, state: list[Any], metrics: dict[str, np.ndarray], d
                     metrics = {name: np.concatenate([metrics[name], m[name]], axis=1) for name in METRICS}
                     done += k
                     if save is not None:
-                        save(rows.host(state), metrics, done)
+                        host = devices_lib.to_host(rows.lay, state)  # a collective: every process takes part
+                        save(host, metrics, done)
                 info = Chunk(start=done - k, done=done, total=total,
                              metrics={n: plan.grid_shape(m[n]) for n in METRICS}, axes=[a.name for a in plan.axes],
                              grid={a.name: a.values.tolist() for a in plan.axes}, seeds=plan.seeds,
@@ -172,19 +174,80 @@ def finish(rows: Rows, state: list[Any], metrics: dict[str, np.ndarray], *, run_
            t_start: float) -> dict[str, Any]:
     """The final evaluation (when asked) and the result dict of :func:`run`."""
     plan = rows.plan
+    ev, eval_s = rows.evaluate(state) if plan.eval_episodes else ({}, 0.0)
+    params = devices_lib.to_host(rows.lay, [s.params for s in state])
     result: dict[str, Any] = {"axes": [a.name for a in plan.axes], "shape": plan.shape, "seeds": plan.seeds,
                               "grid": {a.name: a.values.tolist() for a in plan.axes}}
-    eval_s = 0.0
-    if plan.eval_episodes:
-        ev, eval_s = rows.evaluate(state)
-        result.update({part: {f: plan.grid_shape(ev[part][f]) for f in EVAL_FIELDS} for part in ev})
+    result.update({part: {f: plan.grid_shape(ev[part][f]) for f in EVAL_FIELDS} for part in ev})
     result.update(
         metrics={k: plan.grid_shape(v) for k, v in metrics.items()},
-        params=jax.tree_util.tree_map(plan.grid_shape, rows.host([s.params for s in state])),
+        params=jax.tree_util.tree_map(plan.grid_shape, params),
         timing={"compile_s": rows.compile_s, "run_s": run_s, "eval_s": eval_s,
                 "wall_s": time.perf_counter() - t_start,
                 "env_steps": plan.rows * plan.config.batch_size * (plan.config.num_iterations - resumed_from),
                 "resumed_from": resumed_from},
-        spec=plan.spec, config=plan.config, env=rows.static.env, env_params=rows.env_params,
-        policy=partial(policy, rows.static), num_devices=len(rows.lay.devices), rows=plan.rows)
+        spec=plan.spec, config=plan.config, env=plan.static.env, env_params=plan.env_params,
+        policy=partial(policy, plan.static), num_devices=len(rows.lay.devices), rows=plan.rows)
     return result
+
+
+class Rows:
+    """The rows of ``plan`` laid out over ``devices`` (from :func:`mcpo_jax.runner.devices.select_devices`): every
+    row's inputs placed on its device and the compiled per-row programs (init, a chunk of updates, the final
+    evaluation), with their compile time.
+
+    Each program is compiled once per device and chunk length (:func:`mcpo_jax.runner.devices.compile_rows`:
+    every device maps the one-row program over its own rows), so a row's bits depend only on its config, env and
+    seed. States live on the devices as one pytree per local device; ``devices.to_host(rows.lay, ...)`` brings
+    any such value back as host arrays ``[rows, ...]`` (every process's rows in a multi-process run)."""
+
+    def __init__(self, plan: Plan, devices: Sequence[jax.Device]):
+        self.plan = plan
+        self.keys_host, self.hp_host, self.ep_host = plan.inputs()
+        self.lay = devices_lib.layout(devices, plan.rows, plan.vmap_rows)
+        self.keys, self.hps, self.eps = (devices_lib.put(self.lay, x) for x in (self.keys_host, self.hp_host,
+                                                                                  self.ep_host))
+        self.options = devices_lib.FAST_COMPILE if plan.fast_compile else None
+        self.compile_s = 0.0
+        self._chunks: dict[int, Any] = {}
+
+    def _compile(self, fn: Any, *parts: Any) -> Any:
+        t = time.perf_counter()
+        exe = devices_lib.compile_rows(self.lay, fn, *parts, options=self.options)
+        self.compile_s += time.perf_counter() - t
+        return exe
+
+    def state_shapes(self) -> Any:
+        """The shapes of the host training state ``[rows, ...]``, from a trace of ``init`` (nothing runs)."""
+        first = lambda tree: jax.tree_util.tree_map(lambda x: x[0], tree)
+        one = jax.eval_shape(partial(init, self.plan.static), self.keys_host[0], first(self.hp_host),
+                             first(self.ep_host))
+        return jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct((self.plan.rows,) + a.shape, a.dtype), one)
+
+    def init(self) -> list[Any]:
+        """Fresh training states of every row."""
+        exe = self._compile(partial(init, self.plan.static), self.keys, self.hps, self.eps)
+        return exe(self.keys, self.hps, self.eps)
+
+    def train(self, state: list[Any], k: int) -> tuple[list[Any], dict[str, np.ndarray], float]:
+        """``k`` updates of every row: the new states (on the devices), the metrics (host, ``[rows, k]``) and
+        the seconds they took (the first chunk of a length compiles first, counted apart)."""
+        if k not in self._chunks:
+            def chunk(s: Any, hp: Any, ep: Any) -> Any:
+                return run_updates(self.plan.static, hp, ep, s, k)
+
+            self._chunks[k] = self._compile(chunk, state, self.hps, self.eps)
+        t = time.perf_counter()
+        state, metrics = zip(*self._chunks[k](state, self.hps, self.eps), strict=True)
+        metrics = devices_lib.to_host(self.lay, metrics)
+        return list(state), metrics, time.perf_counter() - t
+
+    def evaluate(self, state: list[Any]) -> tuple[dict[str, dict[str, np.ndarray]], float]:
+        """The final evaluation of every row (:func:`mcpo_jax.algo.evaluate.eval_row`), host arrays ``[rows]``,
+        and its seconds (compilation apart)."""
+        policies = [s.params["policy"] for s in state]
+        exe = self._compile(partial(eval_row, self.plan.static, episodes=self.plan.eval_episodes), policies,
+                            self.keys, self.eps)
+        t = time.perf_counter()
+        ev = devices_lib.to_host(self.lay, exe(policies, self.keys, self.eps))
+        return ev, time.perf_counter() - t

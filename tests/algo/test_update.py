@@ -36,7 +36,7 @@ from mcpo_jax.algo.networks import OutputNorm, cost_value, refresh_output_norm, 
 from mcpo_jax.algo.reward_heads import head_discounts, head_targets
 from mcpo_jax.algo.rollout import episode_metrics
 from mcpo_jax.config import Config
-from mcpo_jax.runner.grid import seed_keys
+from mcpo_jax.runner.spec import seed_keys
 
 # 16 x 32 = 512 samples: eval_block 100 pads the last block; 3 minibatches of 170 leave 2 samples out.
 TINY = dict(num_envs=16, num_steps=32, num_iterations=3, n_heads=4, value_epochs=2, value_minibatches=3,

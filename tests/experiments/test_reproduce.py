@@ -37,7 +37,7 @@ from mcpo_jax.algo.evaluate import EVAL_FIELDS
 from mcpo_jax.experiments import paper, reproduce
 from mcpo_jax.report import plots
 from mcpo_jax.runner import checkpoint
-from mcpo_jax.runner.rows import FAST_COMPILE
+from mcpo_jax.runner.devices import FAST_COMPILE
 
 TINY = ["--quick", "--only", "fig3", "--iterations", "2", "--chunk", "1", "--num-envs", "16", "--num-steps", "20",
         "--eval-episodes", "8", "--seeds", "2", "--set", "n_heads=4", "--set", "value_epochs=1",

@@ -23,7 +23,7 @@ from mcpo_jax.bench import sweep as bench_sweep
 from mcpo_jax.bench import train as bench_train
 from mcpo_jax.config import Config
 from mcpo_jax.runner import devices
-from mcpo_jax.runner.grid import seed_keys
+from mcpo_jax.runner.spec import seed_keys
 
 TINY_TRAIN = dict(algos=("mcpo",), seeds=(2,), train_envs=8, train_steps=10, repeats=1)
 

@@ -34,10 +34,18 @@ from mcpo_jax.algo.evaluate import EVAL_FIELDS
 from mcpo_jax.algo.update import METRICS
 from mcpo_jax.config import Config
 from mcpo_jax.report import sweep_report
-from mcpo_jax.runner import checkpoint, grid, progress
+from mcpo_jax.runner import checkpoint, progress
 from mcpo_jax.runner import devices as devices_lib
 from mcpo_jax.runner.loop import run
-from mcpo_jax.runner.spec import FORMAT, check_out, plan_run, same_run, spec_differences
+from mcpo_jax.runner.spec import (
+    FORMAT,
+    check_out,
+    plan_run,
+    same_run,
+    seed_keys,
+    spec_differences,
+    validate_grid,
+)
 
 TINY = dict(num_envs=32, num_steps=32, num_iterations=3, n_heads=4, value_epochs=2, value_minibatches=2,
             cg_iters=5, line_search_steps=5)
@@ -208,7 +216,7 @@ def test_a_seed_run_equals_the_grid_runs_row_of_the_same_point_bit_for_bit(mcpo,
 
     assert _results_equal(row(seed_run, (0,)), row(mcpo, (i, j, 0)))
     assert not _leaves_equal(row(seed_run, (1,))["params"], row(mcpo, (i, j, 0))["params"])  # another seed
-    assert np.array_equal(grid.seed_keys(3, seed0=5)[0], jax.random.PRNGKey(5))
+    assert np.array_equal(seed_keys(3, seed0=5)[0], jax.random.PRNGKey(5))
 
 
 @pytest.mark.slow  # kept out of the fast suite's 5 minutes; run with -m slow
@@ -317,8 +325,11 @@ def test_an_old_format_folder_is_refused_naming_the_format(mcpo, tmp_path, monke
     monkeypatch.setattr(jax, "jit", _no_compile)
     with pytest.raises(ValueError, match=rf"run format 1 by an older mcpo-jax; this version reads format {FORMAT}"):
         run(MCPO, ENV, OVERRIDES, grid=GRID, out=out, **RUN_KW)
-    assert check_out(out, mcpo["spec"], force=True) is False  # force: start over
-    assert check_out(out / "missing", mcpo["spec"], force=False) is False
+    plan = plan_run(MCPO, ENV, OVERRIDES, GRID, seeds=SEEDS, seed0=0, chunk=CHUNK, eval_episodes=EVAL, vmap_rows=1,
+                    fast_compile=True)
+    assert plan.spec == mcpo["spec"]
+    assert check_out(out, plan, force=True) is False  # force: start over
+    assert check_out(out / "missing", plan, force=False) is False
 
 
 @pytest.mark.parametrize(("folder", "change", "fields"), [
@@ -435,9 +446,9 @@ def test_bad_counts_devices_and_command_errors(tmp_path, monkeypatch, capsys):
         run(config.to_dict(), ENV, OVERRIDES)
     with pytest.raises(ValueError, match="unknown env name"):
         run(config, "LakeWrld", {})
-    assert grid.validate_grid(config, "Foraging", {}, {"num_to_collect": [5, 6]})[0].dtype is np.int32
+    assert validate_grid(config, "Foraging", {}, {"num_to_collect": [5, 6]})[0].dtype is np.int32
     with pytest.raises(ValueError, match="num_to_collect"):
-        grid.validate_grid(config, "Foraging", {}, {"num_to_collect": [5.5]})
+        validate_grid(config, "Foraging", {}, {"num_to_collect": [5.5]})
     assert cli.main(["sweep", "--grid", "num_steps=16,32", "--quick", "--jax-cache", "none"]) == 2
     assert "num_steps" in capsys.readouterr().err
     assert cli.main(["sweep", "--env", "LakeWorld", "--jax-cache", "none"]) == 2
