@@ -20,13 +20,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from mcpo_jax.atomic import atomic_write_text
-
-# The parser and its value parsing (re-exported: ``cli.build_parser``, ``cli.SIZES`` ...)
-from mcpo_jax.cli_parser import (  # noqa: F401
+from mcpo_jax.atomic import atomic_write_bytes, atomic_write_text
+from mcpo_jax.cli_parser import (
     COMMANDS,
-    ENV_HELP,
-    ENV_NAMES,
     PAPER_UNSAFE_REWARDS,
     QUICK_SWEEP,
     SIZES,
@@ -36,7 +32,6 @@ from mcpo_jax.cli_parser import (  # noqa: F401
     _ints,
     _names,
     _pick,
-    _value,
     _wants_distributed,
     build_parser,
 )
@@ -179,9 +174,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if args.redraw:
         if not args.out:
             raise ValueError("--redraw needs --out, the finished sweep's folder")
-        from mcpo_jax.runner.sweep import redraw
-
-        print("wrote " + ", ".join(str(p) for p in redraw(Path(args.out))))
+        print("wrote " + ", ".join(str(p) for p in _redraw_sweep(Path(args.out))))
         return 0
     file = _config_of(args, allow_grid=True)
     algos = _names(args.algo)
@@ -192,7 +185,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         raise ValueError(f"--algo needs at least one of {', '.join(ALGOS)}")
     configs = {a: config.replace(algo=a, advantage=config.advantage if a == "mcpo" else "gae") for a in algos}
     grid = _sweep_grid(args, file)
-    from mcpo_jax.runner.grid import validate_grid
+    from mcpo_jax.runner.spec import validate_grid
 
     for c in configs.values():  # everything validated before the first compilation
         validate_grid(c, env_name, overrides, grid)
@@ -203,7 +196,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from mcpo_jax.runner.sweep import sweep
 
     results, written = sweep(configs, env_name, grid, overrides, out, log_names=log_names,
-                             say=lambda line: print(line, flush=True), **kwargs)
+                             say=lambda line: print(line, flush=True), report=sweep_report.write_outputs, **kwargs)
     if dist.is_writer():
         for row in sweep_report.point_summary(results):
             vals = "  ".join(f"{n}={row[n]:g}" for n in grid)
@@ -211,6 +204,35 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                   f"unsafe prob {row['eval_unsafe_prob']:.3f}")
         print("wrote " + ", ".join(str(p) for p in written))
     return 0
+
+
+def _redraw_sweep(out: Path) -> list[Path]:
+    """``mcpo sweep --redraw``: the figures of a finished sweep folder redrawn from its run folders
+    (``<out>/<algo>/``: metrics, the final parameters' ``eval.json``, spec), no training and no other file
+    rewritten; returns the PNGs."""
+    import numpy as np
+
+    from mcpo_jax.report import sweep_report
+    from mcpo_jax.runner.folder import load_run
+
+    meta = json.loads((out / "sweep.json").read_text())
+    results = {}
+    for algo in meta["algos"]:
+        run = load_run(out / algo)
+        if run.eval is None or not run.complete:
+            raise ValueError(f"{out / algo} is not a finished, evaluated run: rerun the sweep instead")
+        res = {"axes": run.axes, "grid": run.grid, "shape": run.shape, "seeds": run.seeds, "spec": run.spec,
+               "config": run.config, "metrics": run.metrics, "params": run.params}
+        res.update({part: {f: np.asarray(v, np.float64) for f, v in run.eval[part].items()}
+                    for part in ("task", "eval") if part in run.eval})
+        results[algo] = res
+    written = []
+    first = results[meta["algos"][0]]
+    for axis in [n for n in first["axes"] if len(first["grid"][n]) > 1]:
+        path = out / f"{axis}.png"
+        atomic_write_bytes(path, sweep_report.plot_axis(results, axis, meta["env"]))
+        written.append(path)
+    return written
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:

@@ -1,31 +1,31 @@
 """A sweep: one run per algorithm over the same grid (``out/<algo>``, each one compiled program), then the
-sweep's tables and figures (:mod:`mcpo_jax.report.sweep_report`) with the provenance of the code. This is
-``mcpo sweep``; the runs resume like any run, and the sweep folder is locked while it runs."""
+sweep's report, which the caller hands in (``mcpo sweep``: :func:`mcpo_jax.report.sweep_report.write_outputs`,
+the tables and figures with the provenance of the code): the report reads the runs' results, and training
+code does not import it. The runs resume like any run, and the sweep folder is locked while it runs."""
 
 from __future__ import annotations
 
 import contextlib
-import json
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from mcpo_jax.atomic import atomic_write_bytes
 from mcpo_jax.config import Config
-from mcpo_jax.report import sweep_report
 from mcpo_jax.runner import distributed, lock, loggers, loop
-from mcpo_jax.runner.folder import load_run
+
+#: ``report(out, results, env_name) -> files written``: a sweep's report from its results per algorithm.
+Report = Callable[[Path, dict[str, dict[str, Any]], str], list[Path]]
 
 
 def sweep(configs: Mapping[str, Config], env_name: str, grid: Mapping[str, Sequence[float]],
           env_overrides: Mapping[str, Any] | None, out: Path, *, log_names: Sequence[str] = (),
-          say: Callable[[str], None] = print, **run_kwargs: Any) -> tuple[dict[str, dict[str, Any]], list[Path]]:
+          say: Callable[[str], None] = print, report: Report | None = None,
+          **run_kwargs: Any) -> tuple[dict[str, dict[str, Any]], list[Path]]:
     """``loop.run(config, env_name, env_overrides, grid=grid, out=out / algo, **run_kwargs)`` for every
     ``algo -> config`` of ``configs`` (``log_names``: the ``--log`` writers, one set per algorithm under
-    ``out/<algo>``), a line per run through ``say``, then ``sweep.csv``, ``sweep.json`` and the figures.
-    Returns the results per algorithm and the files written (only process 0 writes)."""
+    ``out/<algo>``), a line per run through ``say``, then ``report(out, results, env_name)`` (``mcpo sweep``
+    passes :func:`mcpo_jax.report.sweep_report.write_outputs`: ``sweep.csv``, ``sweep.json`` and the figures).
+    Returns the results per algorithm and the files the report wrote (only process 0 writes)."""
     writer = distributed.is_writer()
     held = lock.hold(out, "sweep folder") if writer else contextlib.nullcontext()
     results: dict[str, dict[str, Any]] = {}
@@ -43,28 +43,5 @@ def sweep(configs: Mapping[str, Config], env_name: str, grid: Mapping[str, Seque
             say(f"{algo}: {res['rows']} runs on {res['num_devices']} device(s): compile {t['compile_s']:.1f}s, "
                 f"train {t['run_s']:.1f}s ({rate}), eval {t['eval_s']:.1f}s")
             results[algo] = res
-        written = sweep_report.write_outputs(out, results, env_name) if writer else []
+        written = report(out, results, env_name) if writer and report is not None else []
     return results, written
-
-
-def redraw(out: Path) -> list[Path]:
-    """Redraw the figures of a finished sweep folder from its run folders (``<out>/<algo>/``: metrics, final
-    parameters' evaluation ``eval.json``, spec), no training and no other file rewritten; returns the PNGs."""
-    out = Path(out)
-    meta = json.loads((out / "sweep.json").read_text())
-    results = {}
-    for algo in meta["algos"]:
-        run = load_run(out / algo)
-        if run.eval is None or not run.complete:
-            raise ValueError(f"{out / algo} is not a finished, evaluated run: rerun the sweep instead")
-        res = {"axes": run.axes, "grid": run.grid, "shape": run.shape, "seeds": run.seeds, "spec": run.spec,
-               "config": run.config, "metrics": run.metrics, "params": run.params}
-        res.update({part: {f: np.asarray(v, np.float64) for f, v in run.eval[part].items()}
-                    for part in ("task", "eval") if part in run.eval})
-        results[algo] = res
-    written = []
-    for axis in [n for n in results[meta["algos"][0]]["axes"] if len(results[meta["algos"][0]]["grid"][n]) > 1]:
-        path = out / f"{axis}.png"
-        atomic_write_bytes(path, sweep_report.plot_axis(results, axis, meta["env"]))
-        written.append(path)
-    return written

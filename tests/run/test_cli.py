@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mcpo_jax import cli
+from mcpo_jax import cli, cli_parser
 from mcpo_jax.runner import checkpoint
 from mcpo_jax.runner.spec import FORMAT
 
@@ -243,7 +243,7 @@ def test_unknown_command_suggests_the_nearest(capsys: pytest.CaptureFixture[str]
     assert err.strip().count("\n") == 0 and "did you mean 'train'" in err
     assert cli.main([]) == 2  # no command: the help
     out = capsys.readouterr().out
-    assert all(name in out for name in cli.COMMANDS), out
+    assert all(name in out for name in cli_parser.COMMANDS), out
 
 
 def test_host_devices_take_effect_before_jax_starts(sub_env: dict[str, str], tmp_path: Path) -> None:
@@ -257,7 +257,7 @@ def test_host_devices_take_effect_before_jax_starts(sub_env: dict[str, str], tmp
 
 
 def test_set_parses_json_and_lists_become_tuples() -> None:
-    parsed = cli._assignments(["hidden=[16,8]", "gamma=0.9", "algo=cpo", "n_heads=4"], "--set")
+    parsed = cli_parser._assignments(["hidden=[16,8]", "gamma=0.9", "algo=cpo", "n_heads=4"], "--set")
     assert parsed == {"hidden": (16, 8), "gamma": 0.9, "algo": "cpo", "n_heads": 4}
     from mcpo_jax.config import Config
 

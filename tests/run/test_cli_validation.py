@@ -19,7 +19,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mcpo_jax import cli
+from mcpo_jax import cli, cli_parser
 from mcpo_jax.config import Config
 
 TINY = ["train", "--iterations", "2", "--num-envs", "8", "--num-steps", "16", "--seeds", "2", "--set", "n_heads=2",
@@ -66,7 +66,7 @@ SWITCHES = {"--fast-compile", "--force", "--quiet", "--distributed"}
 
 
 def _train_parser() -> argparse.ArgumentParser:
-    sub = next(a for a in cli.build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    sub = next(a for a in cli_parser.build_parser()._actions if isinstance(a, argparse._SubParsersAction))
     return sub.choices["train"]
 
 

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mcpo_jax import cli
+from mcpo_jax import cli, cli_parser
 from mcpo_jax.algo.evaluate import EVAL_FIELDS
 from mcpo_jax.algo.update import METRICS
 
@@ -214,11 +214,11 @@ def _subparsers(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentP
 
 
 def test_help_lists_every_command_and_every_flag_has_help_text() -> None:
-    parser = cli.build_parser()
+    parser = cli_parser.build_parser()
     subs = _subparsers(parser)
-    assert list(subs) == list(cli.COMMANDS) == ["train", "sweep", "reproduce", "table1", "bench", "eval", "plot"]
+    assert list(subs) == list(cli_parser.COMMANDS) == ["train", "sweep", "reproduce", "table1", "bench", "eval", "plot"]
     top = parser.format_help()
-    for name in cli.COMMANDS:
+    for name in cli_parser.COMMANDS:
         assert f"    {name}" in top, name
     for name, sub in subs.items():
         for action in sub._actions:
@@ -228,7 +228,7 @@ def test_help_lists_every_command_and_every_flag_has_help_text() -> None:
     env_help = next(a.help for a in subs["train"]._actions if a.dest == "env")
     import envs_jax
 
-    assert list(cli.ENV_NAMES) == envs_jax.registered()
+    assert list(cli_parser.ENV_NAMES) == envs_jax.registered()
     assert all(n in env_help for n in envs_jax.registered())
 
 
