@@ -12,7 +12,7 @@ Episodes run for a fixed ``max_steps`` under the env's ``step`` with an "alive" 
 of an episode is ignored), so everything is a fixed-cost scan and any env of the contract
 (``envs_jax.contract``) can be evaluated. The task performance needs the env's risk-free variant
 (:func:`envs_jax.contract.risk_free`, re-exported here); the mean-action path of Fig. 2 the env's
-``trajectory`` method (the navigation tasks': :meth:`envs_jax.navigation.NavigationEnv.trajectory`).
+``trajectory`` method (an env with a position defines it: docs/envs.md).
 """
 
 from __future__ import annotations
@@ -114,7 +114,7 @@ def deterministic_trajectory(env: Any, env_params: Any, policy: PolicyFn, policy
     _check_env_params(env, env_params)
     if not callable(getattr(env, "trajectory", None)):
         raise ValueError(f"{env_name(env)} has no trajectory(act, params, start): paths are drawn for envs with "
-                         f"a position (the navigation tasks)")
+                         f"a position (docs/envs.md)")
     ep = risk_free(env_params, env) if zero_risk else env_params
     return env.trajectory(lambda obs: policy(policy_params, obs)[0], ep, start)
 
@@ -122,7 +122,7 @@ def deterministic_trajectory(env: Any, env_params: Any, policy: PolicyFn, policy
 def vector_field(policy: PolicyFn, policy_params: Any, *, bound: float = 5.0, n: int = 21,
                  extra_obs: Array | None = None) -> tuple[Array, Array, Array, Array]:
     """``X, Y, U, V`` on an ``n x n`` grid: the mean action (clipped to [-1, 1]) at each position.
-    ``extra_obs`` is appended to each position (e.g. the foraging patch mask)."""
+    ``extra_obs`` is appended to each position (an env's observation beyond the position)."""
     check_int("n", n)
     if isinstance(bound, bool) or not isinstance(bound, numbers.Real) or not 0 < bound < math.inf:
         raise ValueError(f"bound must be a finite number > 0, got {bound!r}")
