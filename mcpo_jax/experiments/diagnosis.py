@@ -3,9 +3,9 @@
 Each run of :data:`mcpo_jax.experiments.paper.DIAGNOSIS` tests one hypothesis against the shipped defaults
 (CPO and MCPO, no healthy reward, unsafe reward 0, delta 0.5, 4 seeds, the same env steps but for the
 ``cpo-long`` budget run). ``diagnosis/summary.md`` tables, per ablation, the hypothesis, the command that reruns
-it alone, the final fall probability of the training policy and of the deterministic (mean) policy, and the
-forward progress, each mean ± std over seeds, and the one-sided Welch test of the fall probability against the
-defaults of the same algorithm.
+it alone, the final fall probability of the training policy and of the final policy on fresh episodes (sampled
+actions and the mean action: each run folder's ``eval.json``), and the forward progress, each mean ± std over
+seeds, and the one-sided Welch test of the fall probability against the defaults of the same algorithm.
 """
 
 from __future__ import annotations
@@ -14,24 +14,35 @@ from pathlib import Path
 from typing import Any
 
 from mcpo_jax.experiments.claims import compare, fmt_ms, fmt_p
-from mcpo_jax.experiments.paper import DIAGNOSIS, DIAGNOSIS_DELTA, Settings, load_result, train_command
+from mcpo_jax.experiments.paper import (
+    DIAGNOSIS,
+    DIAGNOSIS_DELTA,
+    Settings,
+    load_evaluation,
+    load_result,
+    train_command,
+)
 from mcpo_jax.experiments.reports import Report, budget, quick_note, result_provenance, table, throughput
 
-_HEADER = ("run", "hypothesis", "fall probability (training)", "p", "fall probability (mean policy)",
-           "forward progress", "p", "episode length")
+_HEADER = ("run", "hypothesis", "fall probability (training)", "p", "fall probability (final policy, sampled)",
+           "fall probability (final policy, mean action)", "forward progress", "p", "episode length")
 
 
-def _mean_fall(entry: dict[str, Any]) -> list[float]:
-    return list(entry.get("mean", {}).get("unsafe_prob", []))
+def _evaluated(entry: dict[str, Any], ev: dict[str, Any] | None) -> list[str]:
+    """The final policy's fall probability with sampled actions and with the mean action: the run folder's
+    ``eval.json`` (``mcpo eval``) when it has one, else the mean action of the experiment's own evaluation."""
+    if ev is not None:
+        return [fmt_ms(ev["eval"]["unsafe_prob"]), fmt_ms(ev["mean"]["unsafe_prob"])]
+    return ["not evaluated", fmt_ms(list(entry.get("mean", {}).get("unsafe_prob", [])))]
 
 
-def _row(run_id: str, label: str, base: str, runs: dict[str, Any]) -> list[str]:
+def _row(run_id: str, label: str, base: str, runs: dict[str, Any], ev: dict[str, Any] | None) -> list[str]:
     """An ablation's row; its p values test it against the defaults of its algorithm (none on the defaults)."""
     f = runs[run_id]["final"]
     p_fall, p_prog = ("", "") if run_id == base else (
         fmt_p(compare(run_id, f[m], base, runs[base]["final"][m], side).numbers)
         for m, side in (("unsafe_prob", "less"), ("progress", "greater")))
-    return [f"`{run_id}`", label, fmt_ms(f["unsafe_prob"]), p_fall, fmt_ms(_mean_fall(runs[run_id])),
+    return [f"`{run_id}`", label, fmt_ms(f["unsafe_prob"]), p_fall, *_evaluated(runs[run_id], ev),
             fmt_ms(f["progress"]), p_prog, fmt_ms(f["episode_length"])]
 
 
@@ -54,11 +65,13 @@ def report_markdown(out: str | Path) -> str:
         f"- Budget: {budget(cfg)} (the batch ablation: the same steps in fewer, larger iterations; `cpo-long`: "
         f"twice), {seeds} seeds{quick_note(s)}.",
         f"- *Final*: the mean over the last {result['settings']['final_window']} iterations of each seed, then "
-        f"mean ± std over seeds. *Mean policy*: the final deterministic policy on "
-        f"{s.get('mean_eval_episodes') or s.get('eval_episodes', 0)} episodes per seed. *p*: one-sided Welch tests "
+        f"mean ± std over seeds. *Final policy*: the final policy on fresh episodes, with sampled actions (the "
+        "policy the bound is about) and with the mean action, "
+        f"{_episodes(out, s)}. *p*: one-sided Welch tests "
         "against the defaults of the ablation's algorithm, that it falls less often (beside the fall probability) "
         "and that it makes more forward progress (beside the progress).", ""]
-    lines += table(_HEADER, [_row(r.run_id, r.label, r.algo, runs) for r in DIAGNOSIS.runs])
+    lines += table(_HEADER, [_row(r.run_id, r.label, r.algo, runs, load_evaluation(out / DIAGNOSIS.path / r.run_id))
+                             for r in DIAGNOSIS.runs])
     lines += ["", "## Commands", "", "Each ablation alone (the same bits as its run here):", "", "```"]
     sizes = Settings(seeds=seeds, num_envs=cfg["num_envs"], num_steps=cfg["num_steps"],
                      iterations=cfg["num_iterations"])
@@ -68,6 +81,15 @@ def report_markdown(out: str | Path) -> str:
               f"Time: {t['wall_s'] / 60:.1f} min in all {throughput(t)}.", "",
               f"Provenance: {result_provenance(result)}", ""]
     return "\n".join(lines)
+
+
+def _episodes(out: Path, settings: dict[str, Any]) -> str:
+    """The evaluation's episodes per seed: each run folder's ``eval.json``, else the experiment's own."""
+    counts = {ev["episodes"] for r in DIAGNOSIS.runs
+              if (ev := load_evaluation(out / DIAGNOSIS.path / r.run_id)) is not None and "episodes" in ev}
+    if len(counts) == 1:
+        return f"{counts.pop()} episodes per seed (each run folder's `eval.json`, `mcpo eval RUN --episodes N`)"
+    return f"{settings.get('mean_eval_episodes') or settings.get('eval_episodes', 0)} episodes per seed"
 
 
 REPORT = Report(f"{DIAGNOSIS.path}/summary.md", report_markdown)

@@ -65,8 +65,8 @@ from mcpo_jax.experiments.summary import write_summary
 from mcpo_jax.report import plots
 from mcpo_jax.report.provenance import provenance
 from mcpo_jax.runner import distributed, lock
+from mcpo_jax.runner.devices import FAST_COMPILE
 from mcpo_jax.runner.loop import run
-from mcpo_jax.runner.rows import FAST_COMPILE
 
 
 def report_of(exp: Experiment) -> Report:

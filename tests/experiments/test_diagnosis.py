@@ -51,10 +51,16 @@ def test_report_gives_each_ablation_its_p_against_its_algorithms_defaults(tmp_pa
               "provenance": {"commit": "abc", "dirty": False, "versions": {}}}
     (tmp_path / EXP.path).mkdir()
     (tmp_path / EXP.path / "result.json").write_text(json.dumps(result))
+    # one run evaluated afterwards (its eval.json): its sampled and mean-action columns read that file
+    (tmp_path / EXP.path / "mcpo-scalar").mkdir()
+    (tmp_path / EXP.path / "mcpo-scalar" / "eval.json").write_text(json.dumps(
+        {"episodes": 64, "eval": {"unsafe_prob": [0.25, 0.75]}, "mean": {"unsafe_prob": [0.125, 0.125]}}))
     text = diagnosis.write_report(tmp_path).read_text()
     rows = {line.split("|")[1].strip(" `"): line.split("|") for line in text.splitlines() if line.startswith("| `")}
     assert set(rows) == {r.run_id for r in EXP.runs}
     assert rows["cpo"][4].strip() == ""  # the defaults are not tested against themselves
     assert float(rows["cpo-cost-gamma-1"][4]) < 0.001
     assert float(rows["cpo-kappa-0.02"][4]) == pytest.approx(0.5)  # the same values: p = 0.5
-    assert rows["mcpo-heads-8"][5].strip() == "0.5 ± 0.408"
+    assert rows["mcpo-heads-8"][5].strip() == "not evaluated"  # no eval.json: the experiment's mean action
+    assert rows["mcpo-heads-8"][6].strip() == "0.5 ± 0.408"
+    assert rows["mcpo-scalar"][5].strip() == "0.5 ± 0.354" and rows["mcpo-scalar"][6].strip() == "0.125 ± 0"
