@@ -27,6 +27,7 @@ ALGOS = ("cpo", "mcpo")
 FLOAT32_MAX = 3.4028234663852886e38
 ADVANTAGES = ("gae", "masked_mc", "unmasked_gae")
 VALUE_MODELS = ("heads", "scalar")
+HEAD_BOOTSTRAPS = ("value", "lambda_return")
 COST_VALUE_OUTPUTS = ("sigmoid", "linear")
 CONSTRAINT_UNITS = ("per_sample", "per_episode")
 COST_ESTIMATORS = ("episodes", "life_table")
@@ -70,6 +71,11 @@ class Config(metaclass=_ValidatedFields):
     plain GAE (Eq. 13), an ablation that charges the unsafe transition the lost future reward.
     ``value_model``: ``None`` is the algorithm's own (CPO one output, MCPO ``n_heads`` reward heads and a
     bootstrap head); ``"scalar"`` gives MCPO one output fitted to its masked lambda-returns (an ablation).
+    ``head_bootstrap`` (MCPO's heads): the target of the bootstrap head R_n(s_t), which stands for V(s_{t+n})
+    (Eq. 17): ``"value"`` is the paper's, the previous model's value V_old(s_{t+n}); ``"lambda_return"`` is the
+    masked lambda-return at t+n, V_old(s_{t+n}) + A(s_{t+n}) from the batch's own (masked) advantages, the same
+    quantity with the batch's rewards in it. ``value_hidden``: the reward value model's hidden sizes (``None``:
+    ``hidden``, the policy's), e.g. a wider trunk for MCPO's n + 1 outputs.
 
     The cost side's options (docs/design.md, "The cost side's options"); the defaults are the paper's:
     ``cost_gamma`` (``None``: the cost advantages and cost value use ``gamma``; a number in (0, 1]: their own
@@ -139,6 +145,8 @@ class Config(metaclass=_ValidatedFields):
     cost_truncation: str = "bootstrap"
     cost_confidence: float = 0.0
     value_model: str | None = None
+    head_bootstrap: str = "value"
+    value_hidden: tuple[int, ...] | None = None
     stagger_starts: bool = False
     reset_each_iteration: bool = False
 
@@ -154,6 +162,11 @@ class Config(metaclass=_ValidatedFields):
         if (not isinstance(self.hidden, tuple) or len(self.hidden) == 0
                 or any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in self.hidden)):
             raise ValueError(f"hidden must be a non-empty tuple of integers >= 1, got {self.hidden!r}")
+        if self.value_hidden is not None and (
+                not isinstance(self.value_hidden, tuple) or len(self.value_hidden) == 0
+                or any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in self.value_hidden)):
+            raise ValueError(f"value_hidden must be None (hidden) or a non-empty tuple of integers >= 1, "
+                             f"got {self.value_hidden!r}")
         if self.value_minibatches > self.num_envs * self.num_steps:
             raise ValueError(f"value_minibatches must be <= num_envs * num_steps "
                              f"({self.num_envs * self.num_steps}), got {self.value_minibatches}")
@@ -206,6 +219,10 @@ class Config(metaclass=_ValidatedFields):
             if self.algo == "cpo" and self.value_model != "scalar":
                 raise ValueError("value_model='heads' (n reward heads, Eq. 17) is MCPO's; CPO's value model is "
                                  "scalar (value_model=None or 'scalar')")
+        _check_choice("head_bootstrap", self.head_bootstrap, HEAD_BOOTSTRAPS)
+        if self.head_bootstrap != "value" and (self.algo != "mcpo" or self.value_model == "scalar"):
+            raise ValueError("head_bootstrap is the target of MCPO's bootstrap head: it needs algo='mcpo' with "
+                             "its heads (value_model None or 'heads')")
         for name in ("stagger_starts", "reset_each_iteration"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
@@ -241,13 +258,16 @@ class Config(metaclass=_ValidatedFields):
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["hidden"] = list(self.hidden)
+        if self.value_hidden is not None:
+            d["value_hidden"] = list(self.value_hidden)
         return d
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> Config:
         d = dict(d)
-        if "hidden" in d:
-            d["hidden"] = tuple(d["hidden"])
+        for name in ("hidden", "value_hidden"):
+            if d.get(name) is not None:
+                d[name] = tuple(d[name])
         return Config().replace(**d)
 
 

@@ -64,7 +64,8 @@ def reward_model(config: Config) -> RewardModel:
     if config.value_model == "scalar":
         return RewardModel(1, _one_output, estimator, _td_lambda_targets)
     return RewardModel(config.n_heads + 1, partial(reward_heads.head_discounts, n=config.n_heads), estimator,
-                       partial(_head_targets, n=config.n_heads))
+                       partial(_head_targets, n=config.n_heads,
+                               lambda_bootstrap=config.head_bootstrap == "lambda_return"))
 
 
 def cost_model(config: Config, max_steps: int | None = None) -> CostModel:
@@ -116,5 +117,9 @@ def _td_lambda_targets(batch: Batch, v: Array, adv: Array) -> tuple[Array, Array
     return (adv + v)[..., None], jnp.ones_like(batch.reward)[..., None]
 
 
-def _head_targets(batch: Batch, v: Array, adv: Any, n: int) -> tuple[Array, Array]:
-    return reward_heads.head_targets(batch.reward, batch.terminated, batch.truncated, batch.unsafe, v, n)
+def _head_targets(batch: Batch, v: Array, adv: Any, n: int, lambda_bootstrap: bool = False) -> tuple[Array, Array]:
+    """Eqs. 15-17's targets; the bootstrap head's is V_old at t + n or, with ``lambda_bootstrap``
+    (``Config.head_bootstrap="lambda_return"``), the masked lambda-return V_old + A there: both free of the
+    unsafe reward, since the masked advantages are."""
+    old = v + adv if lambda_bootstrap else v
+    return reward_heads.head_targets(batch.reward, batch.terminated, batch.truncated, batch.unsafe, old, n)

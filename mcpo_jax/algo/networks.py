@@ -92,15 +92,16 @@ class Networks(NamedTuple):
 
 
 def make_networks(hidden: Sequence[int], action_dim: int, value_outputs: int,
-                  init_log_std: float | Array = 0.0, discrete: bool = False) -> Networks:
+                  init_log_std: float | Array = 0.0, discrete: bool = False,
+                  value_hidden: Sequence[int] | None = None) -> Networks:
     """Factory. ``value_outputs`` is 1 for CPO and ``n_heads + 1`` for MCPO. ``discrete``: a categorical
     policy over ``action_dim`` actions (``init_log_std`` unused), else a Gaussian over ``action_dim``
-    dimensions."""
+    dimensions. ``value_hidden``: the reward value model's hidden sizes (``None``: ``hidden``)."""
     policy = (CategoricalPolicy(tuple(hidden), action_dim) if discrete
               else GaussianPolicy(tuple(hidden), action_dim, init_log_std))
     return Networks(
         policy=policy,
-        value=MLP(tuple(hidden), value_outputs),
+        value=MLP(tuple(hidden if value_hidden is None else value_hidden), value_outputs),
         cost_value=MLP(tuple(hidden), 1),
         value_outputs=value_outputs,
     )

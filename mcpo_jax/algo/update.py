@@ -155,7 +155,7 @@ def make_static(config: Config, env: Any, env_params: Any) -> Static:
     return Static(
         config=config,
         env=env,
-        nets=make_networks(config.hidden, act_dim, reward.outputs, config.init_log_std, discrete=discrete),
+        nets=make_networks(config.hidden, act_dim, reward.outputs, config.init_log_std, discrete, config.value_hidden),
         dist=distributions.for_space(act_space),
         obs_norm=obs_norm.normaliser(obs_norm.empty_stats(obs_box.shape[0]), obs_box.low, obs_box.high),
         running_obs=not bool(jnp.all(jnp.isfinite(obs_box.low) & jnp.isfinite(obs_box.high))),
@@ -181,7 +181,7 @@ def init(static: Static, key: Array, hp: HyperParams, env_params: Any) -> TrainS
     strongly typed, so a fresh state and one loaded from a checkpoint run the same compiled program."""
     k_net, k_env, k_run = jax.random.split(key, 3)
     nets = make_networks(static.config.hidden, static.act_dim, static.reward.outputs, hp.init_log_std,
-                         discrete=static.dist is distributions.CATEGORICAL)
+                         static.dist is distributions.CATEGORICAL, static.config.value_hidden)
     params = init_params(nets, k_net, static.obs_dim)
     stats = None
     if static.running_obs:  # the normaliser travels with the policy parameters (mcpo_jax.algo.obs_norm)

@@ -22,6 +22,8 @@ Beyond the paper (``EXTRA``, run only when named, e.g. ``mcpo reproduce --only l
   (``VELOCITY_SETTINGS``), beside OmniSafe's table (``velocity/summary.md``, ``mcpo_jax.experiments.velocity``);
   ``velocity-steps/<task>`` (the group ``velocity-steps``, with ``velocity-lag``) the same at the library's
   defaults, and ``velocity-jc/<task>`` the ablation that chose the setting.
+- ``heads``: MCPO's value model on Hopper at the locomotion budget, each option beside ``locomotion/hopper``'s
+  MCPO (its section of ``locomotion/summary.md``).
 
 Each experiment carries its own sizes (seeds, envs x steps, iterations, evaluation episodes); a ``Settings``
 field left ``None`` takes the experiment's (:func:`resolve`), so ``PAPER`` is each experiment at its own size.
@@ -236,6 +238,25 @@ def _locomotion(task: str) -> Experiment:
 
 
 LOCOMOTION = {f"locomotion/{task}": _locomotion(task) for task in LOCOMOTION_TASKS}
+#: Why MCPO's reward heads lose to CPO on Hopper at 10M env steps (docs/results.md, "Why MCPO's heads lose on
+#: Hopper"): (run id, what it tests, its Config fields), each MCPO at the locomotion settings beside
+#: ``locomotion/hopper``'s MCPO (its first 2 seeds: the same bits as a run of 2). The value probe of the stored
+#: runs found the 32 reward heads fitting their rewards (74% explained) and the bootstrap head, which carries
+#: gamma^32 = 0.85 of V, explaining none of the return it stands for.
+HEADS_RUNS: tuple[tuple[str, str, tuple[tuple[str, Any], ...]], ...] = (
+    ("mcpo-lambda-boot", "the bootstrap head fitted to the masked lambda-return at t+n, not V_old(s_{t+n})",
+     (("head_bootstrap", "lambda_return"),)),
+    ("mcpo-wide", "a wider value trunk for the 33 outputs (256 x 256 instead of 64 x 32)",
+     (("value_hidden", (256, 256)),)),
+    ("mcpo-lambda-wide", "both", (("head_bootstrap", "lambda_return"), ("value_hidden", (256, 256)))),
+    ("mcpo-scalar", "MCPO's masking on one scalar value (no heads): the value model's share of the gap",
+     (("value_model", "scalar"),)),
+)
+HEADS = dataclasses.replace(
+    LOCOMOTION["locomotion/hopper"], name="heads", folder="heads/hopper", seeds=2, defaults="locomotion/hopper",
+    title="MCPO's value model on Brax Hopper at 10M env steps (falling unsafe, no healthy reward)",
+    runs=tuple(Run(run_id, "mcpo", "brax/hopper", _NO_HEALTHY, LOCOMOTION_DELTA, label, config=config)
+               for run_id, label, config in HEADS_RUNS))
 
 #: OmniSafe's published CPO results on Safety-Gymnasium's velocity tasks (benchmarks/on-policy/README.md in its
 #: repository; 1e7 env steps): (reward mean, reward std, cost mean, cost std) of the final policies.
@@ -345,6 +366,7 @@ EXPERIMENTS: dict[str, Experiment] = {
         100, "fields"),
     "diagnosis": DIAGNOSIS,
     **LOCOMOTION,
+    HEADS.name: HEADS,
     **VELOCITY,
     **VELOCITY_STEPS,
     VELOCITY_LAG.name: VELOCITY_LAG,
@@ -352,7 +374,7 @@ EXPERIMENTS: dict[str, Experiment] = {
 }
 ORDER = ("fig3", "fig4", "fig5", "fig7", "fig2")  # the paper's Section 5: the default set and summary.md
 # Beyond the paper: run when named (or by their group's name).
-EXTRA = ("diagnosis", *LOCOMOTION, *VELOCITY, *VELOCITY_STEPS, VELOCITY_LAG.name, *VELOCITY_JC)
+EXTRA = ("diagnosis", *LOCOMOTION, HEADS.name, *VELOCITY, *VELOCITY_STEPS, VELOCITY_LAG.name, *VELOCITY_JC)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -403,7 +425,9 @@ _TRAIN_FLAGS = {"advantage": "--advantage"}
 
 
 def _flag_value(value: Any) -> str:
-    """A Config value as ``--set`` reads it back (JSON for booleans: ``true``)."""
+    """A Config value as ``--set`` reads it back (JSON for booleans, ``true``, and for sizes, ``[128,128]``)."""
+    if isinstance(value, (tuple, list)):
+        return json.dumps(list(value), separators=(",", ":"))
     return json.dumps(value) if isinstance(value, bool) else str(value)
 
 

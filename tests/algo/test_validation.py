@@ -85,6 +85,10 @@ CONFIG: dict[str, tuple[st.SearchStrategy, list[Any]]] = {
     "cost_confidence": (_floats(0.0, 3.0), [-0.1, -1e-9, math.nan, math.inf, "1", True, None, [1.0]]),
     # None (the algorithm's own) or "scalar" are valid with both algorithms; "heads" is MCPO's (tested apart).
     "value_model": (st.sampled_from([None, "scalar"]), ["head", "", 1, True]),
+    # "lambda_return" is MCPO's heads' only (it refuses value_model "scalar" and CPO: tests/algo/test_value_options)
+    "head_bootstrap": (st.just("value"), ["lambda", "Value", "", None, 1]),
+    "value_hidden": (st.one_of(st.none(), st.lists(st.integers(1, 64), min_size=1, max_size=3).map(tuple)),
+                     [(), (0,), (16, -1), (2.5,), (True,), [16], "16", 16]),
     # both True is refused (one or the other: tests/algo/test_episode_starts.py), so one is drawn True at most
     "stagger_starts": (st.booleans(), [1, "yes", None, 0.0]),
     "reset_each_iteration": (st.just(False), [1, "no", None, [True]]),

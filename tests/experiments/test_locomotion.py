@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import json
 import math
+import shlex
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from mcpo_jax import cli
+from mcpo_jax import cli, cli_parser
 from mcpo_jax.experiments import locomotion, paper
 from mcpo_jax.experiments.claims import FAIL, INCOMPLETE, NOT_RUN, NOT_SUPPORTED, PASS, SUPPORTED
 
@@ -165,3 +166,48 @@ def test_quick_locomotion_reproduce_writes_every_file(tmp_path: Path) -> None:
         assert (d / name).exists(), name
     assert set(json.loads((d / "result.json").read_text())["runs"]) == {r.run_id for r in EXP.runs}
     assert "QUICK: a smoke test" in (out / "locomotion" / "summary.md").read_text()
+
+
+def _heads_folder(d: Path, ret: list[float], fell: list[float], ev: list[float] | None) -> None:
+    """A run folder: 3 iterations per seed with constant return, fall share, length 500 and value loss 0.5."""
+    d.mkdir(parents=True, exist_ok=True)
+    metrics = {"return": [[r] * 3 for r in ret], "unsafe_prob": [[f] * 3 for f in fell],
+               "episode_length": [[500.0] * 3 for _ in ret], "value_loss": [[0.5] * 3 for _ in ret]}
+    (d / "metrics.json").write_text(json.dumps(metrics))
+    if ev is not None:
+        (d / "eval.json").write_text(json.dumps({"episodes": 64, "eval": {"unsafe_prob": ev},
+                                                 "mean": {"unsafe_prob": ev}}))
+
+
+def test_heads_section_puts_each_run_beside_the_first_seeds_of_the_locomotion_runs(tmp_path: Path) -> None:
+    base = paper.EXPERIMENTS[paper.HEADS.defaults]
+    # the locomotion runs have 6 seeds; only the first 2 enter their rows
+    _heads_folder(tmp_path / base.path / "mcpo", [100.0, 300.0] + [9e9] * 4, [0.4] * 6, [0.25, 0.75] + [1.0] * 4)
+    _heads_folder(tmp_path / base.path / "cpo", [500.0, 700.0] + [0.0] * 4, [0.5] * 6, None)
+    first = paper.HEADS.runs[0]
+    _heads_folder(tmp_path / paper.HEADS.path / first.run_id, [1000.0, 1000.0], [0.25, 0.25], [0.5, 0.5])
+    rows = {line.split("|")[1].strip(" `"): [c.strip() for c in line.split("|")[1:-1]]
+            for line in locomotion.heads_markdown(tmp_path) if line.startswith("| `")}
+    assert set(rows) == {"mcpo", "cpo", *(r.run_id for r in paper.HEADS.runs)}
+    # no healthy reward, unsafe reward 0: the progress is the return
+    assert rows["mcpo"][2:7] == ["200 ± 141", "0.4 ± 0", "0.5 ± 0.354", "500 ± 0", "0.5 ± 0"]
+    assert rows["cpo"][2:5] == ["600 ± 141", "0.5 ± 0", "not evaluated"]
+    assert rows[first.run_id][2:5] == ["1000 ± 0", "0.25 ± 0", "0.5 ± 0"]
+    assert rows[paper.HEADS.runs[1].run_id][2] == "not run yet"
+    text = "\n".join(locomotion.heads_markdown(tmp_path))
+    assert "--seeds 2 " in text and "--set head_bootstrap=lambda_return" in text
+    assert "--set value_hidden=[256,256]" in text
+
+
+def test_heads_section_says_not_run_without_runs(tmp_path: Path) -> None:
+    assert "Not run yet: `mcpo reproduce --only heads`." in locomotion.heads_markdown(tmp_path)
+
+
+@pytest.mark.parametrize("run", paper.HEADS.runs, ids=[r.run_id for r in paper.HEADS.runs])
+def test_each_heads_command_trains_the_experiments_run(run: paper.Run) -> None:
+    s = paper.resolve(paper.HEADS, paper.Settings())
+    argv = shlex.split(paper.train_command(paper.HEADS, run, s, f"runs/heads/{run.run_id}"))
+    args = cli_parser.build_parser().parse_args(argv[1:])
+    env, config, overrides, _ = cli._run_settings(args, cli_parser.SIZES, {})
+    assert env == run.env and overrides == run.env_overrides()
+    assert config.replace(algo=args.algo) == paper.run_config(paper.HEADS, run, s)
