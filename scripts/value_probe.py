@@ -11,7 +11,7 @@ at least H more steps (the value models bootstrap at a time limit, so a return c
 Columns:
 
 * ``EV``: the explained variance 1 - Var(G - V) / Var(G) of the summed value V against the return G;
-* ``bias``: mean(V - G), and ``|V-G|``: its mean absolute error; ``G``: the mean return;
+* ``bias``: mean(V - G), and ``abs(V-G)``: its mean absolute error; ``G``: the mean return;
 * ``surv``: the same on the states that go on for ``--horizon`` steps without an end (MCPO's heads are fitted
   only while the episode runs, Eq. 16, so its value is the return given no unsafe end: on these states its
   target and the return agree);
@@ -32,7 +32,9 @@ from pathlib import Path
 
 import numpy as np
 
-COLUMNS = ("EV", "bias", "|V-G|", "G", "EV surv", "bias surv", "G surv", "EV r", "EV boot", "falls", "states")
+from mcpo_jax.report.markdown import table as markdown_table
+
+COLUMNS = ("EV", "bias", "abs(V-G)", "G", "EV surv", "bias surv", "G surv", "EV r", "EV boot", "falls", "states")
 
 
 def masked_returns(reward: np.ndarray, done: np.ndarray, unsafe: np.ndarray, gamma: float, mask_unsafe: bool
@@ -108,7 +110,7 @@ def probe(path: str, seeds: int, num_envs: int, steps: int, horizon: int | None)
         g = masked_returns(reward, done, unsafe, gamma, mask_unsafe=heads)
         ok, surv = known(done, unsafe, horizon)
         row = {"EV": explained_variance(v[ok], g[ok]), "bias": float(np.mean(v[ok] - g[ok])),
-               "|V-G|": float(np.mean(np.abs(v[ok] - g[ok]))), "G": float(np.mean(g[ok])),
+               "abs(V-G)": float(np.mean(np.abs(v[ok] - g[ok]))), "G": float(np.mean(g[ok])),
                "EV surv": explained_variance(v[surv], g[surv]), "bias surv": float(np.mean(v[surv] - g[surv])),
                "G surv": float(np.mean(g[surv])), "falls": float(np.mean(done & unsafe) / max(np.mean(done), 1e-9)),
                "EV r": float("nan"), "EV boot": float("nan"), "states": float(ok.sum())}
@@ -147,26 +149,35 @@ def _head_fit(outs: np.ndarray, reward: np.ndarray, done: np.ndarray, unsafe: np
 
 def table(path: str, rows: list[dict[str, float]]) -> str:
     """The markdown table of one run folder, with the mean over seeds."""
-    out = [f"### {path}", "", "| seed | " + " | ".join(COLUMNS) + " |", "|---" * (len(COLUMNS) + 1) + "|"]
-    for seed, row in enumerate(rows):
-        out.append(f"| {seed} | " + " | ".join(f"{row[c]:.4g}" for c in COLUMNS) + " |")
-    out.append("| mean | " + " | ".join(f"{np.mean([r[c] for r in rows]):.4g}" for c in COLUMNS) + " |")
-    return "\n".join(out)
+    cells = [[str(seed), *(f"{row[c]:.4g}" for c in COLUMNS)] for seed, row in enumerate(rows)]
+    cells.append(["mean", *(f"{np.mean([r[c] for r in rows]):.4g}" for c in COLUMNS)])
+    return "\n".join([f"### {path}", "", *markdown_table(("seed", *COLUMNS), cells)])
+
+
+def _count(text: str) -> int:
+    """An argparse type: an integer >= 1 (the option's name is in argparse's message)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}")
+    return value
+
+
+#: The counts the probe takes: (flag, default, help).
+OPTIONS = (("--seeds", 6, "the first SEEDS seeds of each run (default 6)"),
+           ("--num-envs", 32, "fresh episodes per seed (default 32)"),
+           ("--steps", 1000, "steps played per env (default 1000)"),
+           ("--horizon", None, "steps that make a return known (default: the H with gamma^H = 0.01)"))
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", help="run folders with checkpoint.npz (its stored output normaliser)")
-    parser.add_argument("--seeds", type=int, default=6, help="the first SEEDS seeds of each run (default 6)")
-    parser.add_argument("--num-envs", type=int, default=32, help="fresh episodes per seed (default 32)")
-    parser.add_argument("--steps", type=int, default=1000, help="steps played per env (default 1000)")
-    parser.add_argument("--horizon", type=int, default=None,
-                        help="steps that make a return known (default: gamma^H = 0.01)")
+    for flag, default, text in OPTIONS:
+        parser.add_argument(flag, type=_count, default=default, help=text)
     args = parser.parse_args(argv)
-    for name, value in (("--seeds", args.seeds), ("--num-envs", args.num_envs), ("--steps", args.steps),
-                        ("--horizon", args.horizon)):
-        if value is not None and value < 1:
-            parser.error(f"{name} must be an integer >= 1, got {value}")
     for path in args.runs:
         if not (Path(path) / "checkpoint.npz").exists():
             parser.error(f"{path} has no checkpoint.npz (the output normaliser of the value model)")

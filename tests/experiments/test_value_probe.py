@@ -56,4 +56,4 @@ def test_head_fit_is_perfect_for_a_model_that_knows_the_rewards() -> None:
 def test_bad_input_is_refused_before_anything_runs(capsys) -> None:
     with pytest.raises(SystemExit):
         value_probe.main(["x", "--seeds", "0"])
-    assert "--seeds must be an integer >= 1" in capsys.readouterr().err
+    assert "--seeds: must be an integer >= 1, got '0'" in capsys.readouterr().err
