@@ -130,7 +130,7 @@ def test_the_layout_in_the_design_page_names_every_module() -> None:
 
 
 #: The rooms of the house, lowest first (docs/design.md): a module imports only from its own room or below.
-LAYERS = ("envs_jax", "mcpo_jax.atomic", "mcpo_jax.config", "mcpo_jax.algo", "mcpo_jax.report", "mcpo_jax.runner",
+LAYERS = ("envs_jax", "mcpo_jax.atomic", "mcpo_jax.config", "mcpo_jax.algo", "mcpo_jax.runner", "mcpo_jax.report",
           "mcpo_jax.experiments", "mcpo_jax.bench", "mcpo_jax.cli_parser", "mcpo_jax.cli")
 
 
