@@ -27,6 +27,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from mcpo_jax.report import markdown
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -242,12 +244,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{m.name}: {'caught' if not passed else 'MISSED'} ({stage}, {time.time() - t0:.0f} s) {line}",
                   flush=True)
 
-    table = ["| mutation | file | planted bug | result | first failing test (stage) | s |",
-             "|---|---|---|---|---|---|"]
-    for m, caught, stage, line, secs in rows:
-        by = f"`{line.split(' - ')[0]}` ({stage})" if caught else "-"
-        table.append(f"| `{m.name}` | `{m.file}` | {m.what} | {'caught' if caught else '**missed**'} | {by} "
-                     f"| {secs:.0f} |")
+    cells = [(f"`{m.name}`", f"`{m.file}`", m.what, "caught" if caught else "**missed**",
+              f"`{line.split(' - ')[0]}` ({stage})" if caught else "-", f"{secs:.0f}")
+             for m, caught, stage, line, secs in rows]
+    table = markdown.table(("mutation", "file", "planted bug", "result", "first failing test (stage)", "s"), cells)
     n_caught = sum(r[1] for r in rows)
     table.append(f"\n{n_caught} of {len(rows)} mutations caught.")
     text = "\n".join(table)

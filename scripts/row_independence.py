@@ -26,6 +26,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
 import envs_jax  # noqa: E402
 from mcpo_jax.algo import update as upd
 from mcpo_jax.config import Config  # noqa: E402
+from mcpo_jax.report import markdown  # noqa: E402
 
 
 def _max_diff(a, b) -> float:
@@ -41,8 +42,8 @@ def _row(tree, i: int):
 def main() -> None:
     mesh = Mesh(np.asarray(jax.devices()[:2]), ("rows",))
     sharding = NamedSharding(mesh, PartitionSpec("rows"))
-    print("| algo | phase | vmap | shard_map (2 devices) | map (the runner) |")
-    print("|---|---|---:|---:|---:|")
+    print("\n".join(markdown.table(("algo", "phase", "vmap", "shard_map (2 devices)", "map (the runner)"), [],
+                                   align=("---", "---", "---:", "---:", "---:"))))
     for algo in ("cpo", "mcpo"):
         config = Config(algo=algo, num_envs=16, num_steps=32)
         env, ep = envs_jax.make("LakeWorld")
@@ -62,8 +63,8 @@ def main() -> None:
                                        in_specs=PartitionSpec("rows"), out_specs=PartitionSpec("rows"),
                                        check_vma=False)
             sharded = jax.device_get(jax.jit(sharded_fn, in_shardings=sharding, out_shardings=sharding)(*args))
-            print(f"| {algo} | {name} | {_max_diff(_row(vmapped, 3), alone):.2g} | "
-                  f"{_max_diff(_row(sharded, 3), alone):.2g} | {_max_diff(_row(mapped, 3), alone):.2g} |")
+            print(markdown.table_row((algo, name, *(f"{_max_diff(_row(r, 3), alone):.2g}"
+                                                    for r in (vmapped, sharded, mapped)))))
             return mapped
 
         def collect(s, k, static=static, ep=ep):

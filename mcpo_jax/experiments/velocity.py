@@ -258,14 +258,13 @@ def late_values(metrics: dict[str, Any], limit: float = VELOCITY_LIMIT, window: 
                 ) -> dict[str, list[float]]:
     """Per seed, over the last ``window`` iterations in which an episode ended (``episode_cost`` finite): the mean
     episode cost, the share of those iterations with an episode cost above ``limit``, and the mean J_C that the
-    steps used (``cost_estimate``)."""
-    cost = np.asarray(metrics["episode_cost"], np.float64)[:, -window:]
-    used = np.asarray(metrics["cost_estimate"], np.float64)[:, -window:]
+    steps used (``cost_estimate``). The final window of every report (:func:`paper.final_values`), on the
+    iterations with an ended episode; a seed with none in its window is NaN."""
+    cost = np.asarray(metrics["episode_cost"], np.float64)
     ended = np.isfinite(cost)
-    n = np.maximum(ended.sum(axis=1), 1)
-    return {"episode_cost": (np.where(ended, cost, 0.0).sum(axis=1) / n).tolist(),
-            "above": ((ended & (np.where(ended, cost, 0.0) > limit)).sum(axis=1) / n).tolist(),
-            "cost_estimate": (np.where(ended, used, 0.0).sum(axis=1) / n).tolist()}
+    late = {"episode_cost": cost, "above": np.where(ended, cost > limit, np.nan),
+            "cost_estimate": np.where(ended, np.asarray(metrics["cost_estimate"], np.float64), np.nan)}
+    return final_values(late, window, names=tuple(late))
 
 
 def lag_markdown(out: str | Path) -> list[str]:
