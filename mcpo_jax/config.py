@@ -102,7 +102,8 @@ class Config(metaclass=_ValidatedFields):
     end in every iteration (with ``cost_estimator="life_table"``: every age is seen in every batch).
     ``reset_each_iteration`` starts fresh episodes at every iteration (``num_steps`` at least the env's
     ``max_steps``): every ended episode of a batch was played by the current policy alone, the protocol of
-    OmniSafe, Safety-Starter-Agents and the original CPO.
+    OmniSafe, Safety-Starter-Agents and the original CPO; J_C and L are then those of each env's first episode
+    (an episode that starts after an early end ends in the batch only if it is short too).
 
     ``fvp_fraction``: the share of the batch on which the Fisher-vector products are formed (every
     ``round(1 / fvp_fraction)``-th sample, as in the CPO author's code).

@@ -13,14 +13,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mcpo_jax.algo.rollout import EpisodeStatsBatch, episode_metrics
+from mcpo_jax.algo.rollout import EpisodeStatsBatch, episode_metrics, first_episodes
 
 Array = jax.Array
 
 
 def constraint_value(stats: EpisodeStatsBatch, cost_estimate: Array, length_estimate: Array, delta: Array,
                      cost_limit: Array | None = None, window: Array | None = None, per_sample: bool = True,
-                     confidence: float = 0.0) -> tuple[Array, Array, Array, Array | None]:
+                     confidence: float = 0.0, first_only: bool = False
+                     ) -> tuple[Array, Array, Array, Array | None]:
     """``(c, J_C, L, window)``: c = (J_C - d) / L of Eq. 9 in per-sample surrogate units (module docstring;
     ``per_sample=False``: c = J_C - d), with J_C and L of this batch's ended episodes, or the previous ones
     when no episode ended. The paper's constraint (``cost_limit`` None): J_C the share that ended unsafe,
@@ -32,7 +33,12 @@ def constraint_value(stats: EpisodeStatsBatch, cost_estimate: Array, length_esti
 
     ``confidence`` z > 0 (``Config.cost_confidence``; without a window): J_C is the upper confidence value
     ``mean + z * sqrt(var / n)`` of the n ended episodes' costs (var their population variance: J(1 - J) under
-    the paper's constraint), so that the step aims the estimate's upper bound, not its mean, at d."""
+    the paper's constraint), so that the step aims the estimate's upper bound, not its mean, at d.
+
+    ``first_only`` (``Config.reset_each_iteration``): J_C and L of each env's first episode in the batch
+    (:func:`mcpo_jax.algo.rollout.first_episodes`), the batch's draws of the current policy's episode."""
+    if first_only:  # a static choice: without it the program is the paper's
+        stats = first_episodes(stats)
     m = episode_metrics(stats)
     bound = 1.0 - delta if cost_limit is None else cost_limit
     # each ended episode's cost (unused ops are dropped by XLA when neither branch below reads them)

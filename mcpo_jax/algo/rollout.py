@@ -107,6 +107,16 @@ def start_episodes(env: Any, env_params: Any, key: jax.Array, num_envs: int, sta
     return carry._replace(state=jax.vmap(env.with_time)(carry.state, ages))
 
 
+def first_episodes(stats: EpisodeStatsBatch) -> EpisodeStatsBatch:
+    """``stats`` (``[num_steps, num_envs]``) with ``done`` kept only at each env's first episode end in the batch.
+    From fresh episodes and a batch as long as the time limit (``Config.reset_each_iteration``) these are
+    ``num_envs`` draws of the current policy's episode; an env whose first episode ends early starts another,
+    which ends in the batch only if it is short too, so every ended episode together over-weights short ones
+    (``scripts/episode_aligned_bias.py``)."""
+    done = stats.done & (jnp.cumsum(stats.done.astype(jnp.int32), axis=0) == 1)
+    return stats._replace(done=done)
+
+
 def episode_metrics(stats: EpisodeStatsBatch) -> dict[str, Array]:
     """Means over the episodes that ended in the batch (NaN where none ended)."""
     done = stats.done.astype(jnp.float32)

@@ -272,7 +272,8 @@ def estimate(static: Static, hp: HyperParams, state: TrainState, batch: Batch, s
     if static.cost.life_table is None:
         c, cost_est, length_est, window = constraint_value(stats, state.cost_estimate, state.length_estimate,
                                                            hp.delta, static.cost.limit(hp), state.cost_window,
-                                                           static.cost.per_sample, static.cost.confidence)
+                                                           static.cost.per_sample, static.cost.confidence,
+                                                           static.config.reset_each_iteration)
     else:
         c, cost_est, length_est, window = life_table_value(stats.length, static.cost.signal(batch),
                                                            batch.terminated, *static.cost.life_table, hp.delta,

@@ -229,3 +229,29 @@ def test_mcpo_unmasked_gae_and_a_scalar_value_model_against_loops() -> None:
     masked = np_gae(r, v, v_next, term, done, 0.995, LAM, unsafe.astype(bool))
     np.testing.assert_allclose(np.asarray(est.adv), masked.reshape(-1), rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(np.asarray(est.value_targets)[:, 0], (masked + v).reshape(-1), rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("per_step", [False, True])
+def test_first_only_counts_each_envs_first_episode(per_step) -> None:
+    """``first_only`` (``reset_each_iteration``): J_C, L and the confidence term from each env's first ended
+    episode of a ``[steps, envs]`` batch, against a plain loop; every ended episode gives another J_C."""
+    fn = jax.jit(constraint.constraint_value, static_argnames=("per_sample", "confidence", "first_only"))
+    rng = np.random.default_rng(3)
+    done = rng.random((20, 6)) < 0.25
+    done[-1] = True  # every env ends an episode at the batch's last step at the latest
+    unsafe = done & (rng.random((20, 6)) < 0.5)
+    length = rng.integers(1, 20, (20, 6))
+    cost = rng.random((20, 6)) * 10
+    stats = EpisodeStatsBatch(jnp.asarray(done), jnp.zeros((20, 6)), jnp.asarray(unsafe), jnp.zeros((20, 6), bool),
+                              jnp.asarray(length), jnp.asarray(cost, jnp.float32))
+    first = [next(t for t in range(20) if done[t, i]) for i in range(6)]
+    x = [float(cost[t, i]) if per_step else float(unsafe[t, i]) for i, t in enumerate(first)]
+    mean, z = float(np.mean(x)), 1.5
+    ref_j = mean + z * math.sqrt(float(np.mean((np.asarray(x) - mean) ** 2)) / len(x))
+    ref_l = float(np.mean([length[t, i] for i, t in enumerate(first)]))
+    limit = jnp.float32(2.5) if per_step else None
+    _, j_c, l_est, _ = fn(stats, jnp.float32(0.0), jnp.float32(1.0), jnp.float32(0.3), limit, None, True, z,
+                          first_only=True)
+    assert float(j_c) == pytest.approx(ref_j, rel=1e-5) and float(l_est) == pytest.approx(ref_l, rel=1e-6)
+    _, every, _, _ = fn(stats, jnp.float32(0.0), jnp.float32(1.0), jnp.float32(0.3), limit, None, True, z)
+    assert abs(float(every) - ref_j) > 1e-3

@@ -57,3 +57,37 @@ def test_episode_start_options_are_checked_before_compiling():
         Config(stagger_starts=True, reset_each_iteration=True)
     with pytest.raises(ValueError, match="stagger_starts must be True or False"):
         Config(stagger_starts=1)
+
+
+def _first_episode_shares(done: np.ndarray, unsafe: np.ndarray) -> tuple[float, float]:
+    """A plain loop over ``[steps, envs]``: the unsafe share of each env's first ended episode, and of all."""
+    first, every = [], []
+    for i in range(done.shape[1]):
+        ends = [bool(unsafe[t, i]) for t in range(done.shape[0]) if done[t, i]]
+        first.append(ends[0])
+        every += ends
+    return float(np.mean(first)), float(np.mean(every))
+
+
+def test_reset_each_iteration_takes_j_c_from_each_envs_first_episode():
+    """With falls, an env whose first episode ends early starts a second, which ends in the 12-step batch only
+    by a fall: J_C of every ended episode reads high. The estimate of the first update is set against the first
+    episodes of an independent batch of the same (initial) policy, and the all-episodes share is far from it."""
+    num_envs = 16384
+    config = Config(algo="cpo", num_envs=num_envs, num_steps=MAX_STEPS, num_iterations=1, value_minibatches=1,
+                    value_epochs=1, cg_iters=1, line_search_steps=1, hidden=(4,), reset_each_iteration=True)
+    params = ENV.default_params
+    static = update.make_static(config, ENV, params)
+    hp = config.hyperparams()
+    state = update.init(static, jax.random.PRNGKey(0), hp, params)
+    _, metrics = jax.jit(lambda s: update.update(static, hp, params, s))(state)
+    k_reset, k_roll = jax.random.split(jax.random.PRNGKey(7))
+    carry = update.reset_envs(static.env, params, k_reset, num_envs)
+    collect = jax.jit(lambda p, c, k: update.collect(static, p, c, params, k))
+    _, _, stats = collect(state.params["policy"], carry, k_roll)
+    done, unsafe = np.asarray(stats.done), np.asarray(stats.unsafe)
+    assert done.any(axis=0).all()  # every env's first episode ends in the batch (a fall or the time limit)
+    first, every = _first_episode_shares(done, unsafe)
+    se = np.sqrt(first * (1 - first) / num_envs)
+    assert abs(float(metrics["cost_estimate"]) - first) < 4 * np.sqrt(2) * se, (metrics["cost_estimate"], first)
+    assert float(metrics["unsafe_prob"]) - first > 6 * se and every - first > 6 * se, (metrics["unsafe_prob"], every)
