@@ -282,6 +282,8 @@ def plot_curves(exp: Experiment, exp_dir: Path, curves: dict[str, dict[str, np.n
         base = EXPERIMENTS[exp.defaults]
         metrics = load_metrics(exp_dir.parents[len(Path(exp.path).parts) - 1] / base.path / base.runs[0].run_id)
         if metrics is not None:
+            if base.derive is not None:  # its panels may draw a derived metric (locomotion's progress)
+                metrics = base.derive(metrics, base.runs[0])
             curves = {"defaults": {k: np.asarray(v, np.float64)[:exp.seeds] for k, v in metrics.items()}, **curves}
             styles = {"defaults": (plots.color(base.runs[0].algo), "defaults"), **styles}
     delta = exp.runs[0].delta

@@ -211,3 +211,25 @@ def test_each_heads_command_trains_the_experiments_run(run: paper.Run) -> None:
     env, config, overrides, _ = cli._run_settings(args, cli_parser.SIZES, {})
     assert env == run.env and overrides == run.env_overrides()
     assert config.replace(algo=args.algo) == paper.run_config(paper.HEADS, run, s)
+
+
+def test_heads_figure_draws_the_defaults_derived_progress(tmp_path: Path) -> None:
+    """The heads figure's panels include forward progress, which a locomotion run's metrics.json does not hold:
+    the defaults run beside the ablations is derived as they are (its progress drawn from its return)."""
+    from mcpo_jax.experiments import reproduce
+
+    base = paper.EXPERIMENTS[paper.HEADS.defaults]
+    _heads_folder(tmp_path / base.path / base.runs[0].run_id, [100.0, 300.0], [0.4, 0.4], None)
+    exp_dir = tmp_path / paper.HEADS.path
+    curves = {}
+    for i, r in enumerate(paper.HEADS.runs):
+        m = {"return": np.full((2, 3), 200.0 + i), "unsafe_prob": np.full((2, 3), 0.3),
+             "episode_length": np.full((2, 3), 500.0), "value_loss": np.full((2, 3), 0.5)}
+        curves[r.run_id] = paper.HEADS.derive(m, r)
+    exp_dir.mkdir(parents=True)
+    reproduce.plot_curves(paper.HEADS, exp_dir, curves, {}, 1000)
+    rows = [line.split(",") for line in (exp_dir / f"{paper.HEADS.stem}.csv").read_text().splitlines()]
+    cols = rows[0]
+    drawn = [r for r in rows[1:] if r[cols.index("metric")] == "progress" and r[cols.index("algo")] == "defaults"]
+    assert (exp_dir / f"{paper.HEADS.stem}.png").stat().st_size > 0
+    assert drawn and all(float(r[cols.index("mean")]) == pytest.approx(200.0) for r in drawn)  # no healthy reward
