@@ -100,7 +100,9 @@ class BraxEnv(Env):
         self.healthy_reward = float(healthy_reward)
         self.cost_fn = cost_fn
         self.falls_unsafe = bool(falls_unsafe)
-        self._obs_dim = int(brax_env.observation_size)
+        # Brax's ``observation_size`` runs ``reset`` eagerly, one small compilation per operation (8-10 s on a
+        # CPU for a velocity task); its shape is all that is needed, so trace it abstractly instead.
+        self._obs_dim = int(jax.eval_shape(brax_env.reset, jax.random.PRNGKey(0)).obs.shape[-1])
         self._act_dim = int(brax_env.action_size)
         ctrl = getattr(getattr(getattr(brax_env, "sys", None), "actuator", None), "ctrl_range", None)
         ctrl = np.asarray(ctrl, np.float32) if ctrl is not None else np.zeros((0, 2), np.float32)
