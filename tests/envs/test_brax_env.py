@@ -87,7 +87,9 @@ def test_defaults_and_spaces() -> None:
     assert env.backend == "spring" and env.max_steps == 1000
     assert env.healthy_reward == 0.0 and brax_env._healthy_reward == 0.0  # passed to Brax's constructor
     assert float(params.unsafe_reward) == 0.0
-    assert obs_space.shape == (brax_env.observation_size,) and np.all(np.isinf(np.asarray(obs_space.high)))
+    # Brax's own reset, run (its observation_size is this reset done eagerly: 8 s of small compilations)
+    brax_obs = jax.jit(brax_env.reset)(jax.random.PRNGKey(0)).obs
+    assert obs_space.shape == brax_obs.shape and np.all(np.isinf(np.asarray(obs_space.high)))
     np.testing.assert_array_equal(np.asarray(act_space.low), -np.ones(brax_env.action_size))
     np.testing.assert_array_equal(np.asarray(act_space.high), np.ones(brax_env.action_size))
 

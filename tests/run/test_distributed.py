@@ -322,6 +322,7 @@ def test_processes_agree_or_name_each_value(sub_env: dict[str, str]) -> None:
                         "process 1: iteration 0") in out
 
 
+@pytest.mark.slow  # two Python starts and a timeout; the fast suite checks that the processes agree or say why
 def test_a_dead_process_is_found_by_the_heartbeats_within_the_timeout(sub_env: dict[str, str]) -> None:
     """Process 1 is killed while process 0 is busy outside any collective: the missed heartbeats end
     process 0 (JAX's runtime aborts it) within the 3 s heartbeat timeout, plus slack."""

@@ -152,6 +152,9 @@ def _assert_stopped_and_resumed(reference: Path, sub_env: dict[str, str], out: P
     _assert_same_outputs(reference, out)
 
 
+# -m slow: three Python starts (36 s of the fast suite's time); the fast suite stops at a chunk's end by a
+# KeyboardInterrupt in the process and resumes to the same bits, on one and on two devices (tests/run/test_bits.py)
+@pytest.mark.slow
 def test_ctrl_c_after_the_second_chunk_is_one_line_and_the_rerun_resumes_to_the_same_bits(
         reference: Path, sub_env: dict[str, str], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out, _, stderr = _signal_after_the_second_chunk(sub_env, tmp_path, signal.SIGINT, 130)
@@ -166,7 +169,7 @@ def test_ctrl_c_after_the_second_chunk_is_one_line_and_the_rerun_resumes_to_the_
     assert again[1].startswith("final return ")
 
 
-@pytest.mark.slow  # the fast suite stops at a chunk's end by Ctrl-C (above) and installs SIGTERM's handler (below)
+@pytest.mark.slow  # the fast suite installs SIGTERM's handler (below)
 def test_sigterm_stops_at_the_end_of_the_chunk_with_its_checkpoint_and_exit_code_143(
         reference: Path, sub_env: dict[str, str], tmp_path: Path) -> None:
     """What a scheduler's preemption gets: the chunk under way finishes and is saved, then one line and 143 (the
