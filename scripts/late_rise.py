@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from mcpo_jax.experiments.claims import mean_std
-from mcpo_jax.experiments.paper import final_values
+from mcpo_jax.experiments.stored import final_values
 from mcpo_jax.report.markdown import table as markdown_table
 
 COLUMNS = ("fall", "case 0", "case 1", "accepted", "kl", "step_frac", "entropy", "cost value loss", "length")
@@ -44,7 +44,7 @@ def blocks(metrics: dict[str, list], size: int = 50) -> list[tuple[int, int, dic
 
 def final(metrics: dict[str, list], window: int = 10) -> dict[str, list[float]]:
     """Each seed's mean over its last ``window`` iterations of the fall probability and the return
-    (``paper.final_values``, the experiments' own final rule)."""
+    (``stored.final_values``, the experiments' own final rule)."""
     return final_values({k: np.asarray(v, np.float64) for k, v in metrics.items()}, window=window,
                         names=("unsafe_prob", "return"))
 

@@ -57,7 +57,8 @@ def unconstrained(task: str, healthy: float) -> dict[str, float]:
 
     from mcpo_jax import Config, run
     from mcpo_jax.experiments.claims import finite_mean
-    from mcpo_jax.experiments.paper import Run, final_values, forward_progress
+    from mcpo_jax.experiments.paper import Run, forward_progress
+    from mcpo_jax.experiments.stored import final_values
 
     overrides = {"healthy_reward": healthy, "unsafe_reward": 0.0}
     config = Config(algo="cpo", num_envs=ENVS, num_steps=STEPS, num_iterations=ITERATIONS, delta=0.001)

@@ -47,10 +47,6 @@ from mcpo_jax.experiments.paper import (
     LOCOMOTION_DELTA,
     LOCOMOTION_SETTINGS,
     Settings,
-    final_values,
-    load_evaluation,
-    load_metrics,
-    load_result,
     train_command,
 )
 from mcpo_jax.experiments.reports import (
@@ -62,6 +58,7 @@ from mcpo_jax.experiments.reports import (
     table,
     throughput,
 )
+from mcpo_jax.experiments.stored import final_values, load_evaluation, load_metrics, load_result
 
 HAND_TUNED = "cpo-healthy"
 #: The claims checked per task (their sentences: :data:`mcpo_jax.experiments.claims.CLAIM_TEXT`).
@@ -110,7 +107,7 @@ def _label(result: dict[str, Any], run: str) -> str:
 def check_claims(result: dict[str, Any] | None, task: str,
                  evals: dict[str, dict[str, Any] | None] | None = None) -> list[Claim]:
     """L1-L4 on one task's ``result.json`` (``NOT_RUN`` claims without one); L1 on ``evals`` (run id -> the run
-    folder's evaluation, :func:`mcpo_jax.experiments.paper.load_evaluation`; ``NA`` for a run without one)."""
+    folder's evaluation, :func:`mcpo_jax.experiments.stored.load_evaluation`; ``NA`` for a run without one)."""
     name = f"locomotion/{task}"
     if result is None:
         return not_run(CLAIMS, name)

@@ -33,24 +33,21 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import warnings
 from collections.abc import Callable, Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from mcpo_jax.config import Config
+from mcpo_jax.experiments.stored import FINAL_METRICS, FINAL_WINDOW
 from mcpo_jax.runner.spec import run_spec, same_run
 
 #: The safety level delta of each env in the paper (the bound is 1 - delta).
 ENV_DELTA = {"LakeWorld": 0.2, "CoastWorld": 0.1, "Foraging": 0.1}
-FINAL_WINDOW = 5
 #: Recorded in each result's settings. The evaluation keys themselves come from the seeds (``runner.EVAL_SALT``).
 EVAL_SEED = 20200
 START = (-4.5, 4.5)
 FIELD_GRID = 21
-FINAL_METRICS = ("return", "unsafe_prob", "safe_return", "episode_length", "goal_prob", "num_episodes")
 Metrics = dict[str, Any]
 
 # ------------------------------------------------------------------------------------------------
@@ -493,42 +490,3 @@ def parse_only(values: Sequence[str] | None) -> list[str]:
     if not names:
         raise ValueError(f"--only names no experiment; valid names: {valid}")
     return [n for n in ORDER + EXTRA if n in names]
-
-
-def load_result(exp_dir: str | Path) -> dict[str, Any] | None:
-    """The ``result.json`` of an experiment folder, or ``None`` when missing or unreadable."""
-    path = Path(exp_dir) / "result.json"
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-
-
-
-def load_metrics(run_dir: str | Path) -> dict[str, Any] | None:
-    """A run folder's ``metrics.json`` (metric -> ``[seeds, iterations]`` nested lists), or ``None`` before the run
-    has finished (a run folder has it once its last chunk is written)."""
-    path = Path(run_dir) / "metrics.json"
-    return json.loads(path.read_text()) if path.exists() else None
-
-
-def load_evaluation(run_dir: str | Path) -> dict[str, Any] | None:
-    """A run folder's ``eval.json`` (the runner's final evaluation, or ``mcpo eval``'s): ``{"episodes": N,
-    "eval": {field: [seeds]}, "mean": {...}}``, the final policies' sampled and mean actions on fresh episodes;
-    ``None`` when the folder has none with both parts."""
-    path = Path(run_dir) / "eval.json"
-    try:
-        ev = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-    return ev if isinstance(ev, dict) and "eval" in ev and "mean" in ev else None
-
-
-def final_values(metrics: dict[str, np.ndarray], window: int = FINAL_WINDOW,
-                 names: Sequence[str] = FINAL_METRICS) -> dict[str, list[float]]:
-    """Per-seed mean of the last ``window`` iterations (NaN iterations skipped) of the metrics ``names``."""
-    with warnings.catch_warnings():  # a seed whose window has no ended episode is NaN, on purpose
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return {name: np.nanmean(np.asarray(metrics[name], np.float64)[:, -window:], axis=1).tolist()
-                for name in names}
-

@@ -47,19 +47,16 @@ from mcpo_jax.atomic import atomic_write_text
 from mcpo_jax.experiments.paper import (
     EXPERIMENTS,
     FIELD_GRID,
-    FINAL_METRICS,
     START,
     Experiment,
     Settings,
     experiment_settings,
-    final_values,
-    load_metrics,
-    load_result,
     resolve,
     run_config,
     same_settings,
 )
 from mcpo_jax.experiments.reports import Report
+from mcpo_jax.experiments.stored import FINAL_METRICS, final_values, load_metrics, load_result
 from mcpo_jax.experiments.summary import REPORT as SUMMARY
 from mcpo_jax.experiments.summary import write_summary
 from mcpo_jax.report import plots

@@ -7,8 +7,9 @@ from pathlib import Path
 from typing import Any
 
 from mcpo_jax.experiments.claims import ALPHA, CI_LEVEL, NEGLIGIBLE_FRACTION, check_claims, fmt_ms
-from mcpo_jax.experiments.paper import EXPERIMENTS, FINAL_WINDOW, ORDER, load_result
+from mcpo_jax.experiments.paper import EXPERIMENTS, ORDER
 from mcpo_jax.experiments.reports import Report, claim_lines, result_provenance, table
+from mcpo_jax.experiments.stored import FINAL_WINDOW, load_result
 from mcpo_jax.report.markdown import Cell
 
 __all__ = ["REPORT", "result_provenance", "summary_markdown", "write_summary"]

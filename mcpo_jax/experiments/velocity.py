@@ -8,7 +8,7 @@ OmniSafe's published CPO row, and the episode cost by OmniSafe's two conventions
 mean of each seed's last 100 ended episodes (OmniSafe's ``EpCost``, to set beside its curves), the final policy's
 mean action on fresh episodes (its ``Evaluator``, to set beside its table) and the final policy's sampled actions
 on fresh episodes (the policy the constraint is about), each from the run folder's ``eval.json``
-(:func:`mcpo_jax.experiments.paper.load_evaluation`); then the claims, the learning curves and the wall-clock:
+(:func:`mcpo_jax.experiments.stored.load_evaluation`); then the claims, the learning curves and the wall-clock:
 
 * V1: the evaluated sampled-action episode cost is at most the limit on the mean over seeds, and no seed is more
   than 2 standard errors of its own episodes above it;
@@ -45,13 +45,10 @@ from mcpo_jax.experiments.paper import (
     VELOCITY_LIMIT,
     VELOCITY_STEPS,
     Settings,
-    final_values,
-    load_evaluation,
-    load_metrics,
-    load_result,
     train_command,
 )
 from mcpo_jax.experiments.reports import Report, claim_lines, quick_note, result_provenance, steps_per_s, table
+from mcpo_jax.experiments.stored import final_values, load_evaluation, load_metrics, load_result
 
 #: The claims checked per task (their sentences: :data:`mcpo_jax.experiments.claims.CLAIM_TEXT`).
 CLAIMS = ("V1", "V2")
@@ -122,7 +119,7 @@ def reward_check(rewards: Any, task: str) -> Check:
 
 def task_claims(result: dict[str, Any] | None, task: str, ev: dict[str, Any] | None = None,
                 group: str = "velocity") -> list[Claim]:
-    """V1 (on the evaluation ``ev``: :func:`mcpo_jax.experiments.paper.load_evaluation`) and V2 of one task's
+    """V1 (on the evaluation ``ev``: :func:`mcpo_jax.experiments.stored.load_evaluation`) and V2 of one task's
     ``result.json`` (``NOT_RUN`` without one) of the experiment ``<group>/<task>``."""
     name = f"{group}/{task}"
     if result is None:
@@ -258,7 +255,7 @@ def late_values(metrics: dict[str, Any], limit: float = VELOCITY_LIMIT, window: 
                 ) -> dict[str, list[float]]:
     """Per seed, over the last ``window`` iterations in which an episode ended (``episode_cost`` finite): the mean
     episode cost, the share of those iterations with an episode cost above ``limit``, and the mean J_C that the
-    steps used (``cost_estimate``). The final window of every report (:func:`paper.final_values`), on the
+    steps used (``cost_estimate``). The final window of every report (:func:`stored.final_values`), on the
     iterations with an ended episode; a seed with none in its window is NaN."""
     cost = np.asarray(metrics["episode_cost"], np.float64)
     ended = np.isfinite(cost)

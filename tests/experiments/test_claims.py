@@ -14,7 +14,8 @@ import pytest
 import scipy.stats
 
 from mcpo_jax.experiments import claims, summary
-from mcpo_jax.experiments.paper import EXPERIMENTS, ORDER, load_result
+from mcpo_jax.experiments.paper import EXPERIMENTS, ORDER
+from mcpo_jax.experiments.stored import load_result
 
 NUM_ENVS, NUM_STEPS = 500, 100
 

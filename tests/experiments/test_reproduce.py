@@ -34,7 +34,7 @@ import envs_jax
 from mcpo_jax import cli
 from mcpo_jax.algo import evaluate
 from mcpo_jax.algo.evaluate import EVAL_FIELDS
-from mcpo_jax.experiments import paper, reproduce
+from mcpo_jax.experiments import paper, reproduce, stored
 from mcpo_jax.report import plots
 from mcpo_jax.runner import checkpoint
 from mcpo_jax.runner.devices import FAST_COMPILE
@@ -101,7 +101,7 @@ def test_tiny_fig3_writes_figure_data_result_timing_and_summary(reference: Path)
     result = json.loads((exp / "result.json").read_text())
     for run in ("cpo", "mcpo"):
         final = result["runs"][run]["final"]
-        assert set(final) == set(paper.FINAL_METRICS)
+        assert set(final) == set(stored.FINAL_METRICS)
         assert all(len(v) == 2 for v in final.values())
         task = result["runs"][run]["task"]
         assert set(task) == set(EVAL_FIELDS)
@@ -256,9 +256,9 @@ def test_summary_of_an_empty_folder_lists_everything_as_not_run(tmp_path: Path) 
 
 
 def test_final_values_average_the_last_five_iterations_skipping_nan() -> None:
-    m = {k: np.array([[1, 2, 3, 4, 5, 6, 7.0], [np.nan] * 7]) for k in paper.FINAL_METRICS}
+    m = {k: np.array([[1, 2, 3, 4, 5, 6, 7.0], [np.nan] * 7]) for k in stored.FINAL_METRICS}
     m["safe_return"] = np.array([[np.nan, np.nan, 1, 1, 1, 1, np.nan], [0, 0, 0, 0, 0, 0, 2.0]])
-    f = paper.final_values(m)
+    f = stored.final_values(m)
     assert f["return"][0] == 5.0 and np.isnan(f["return"][1])
     assert f["safe_return"] == [1.0, 0.4]
 
