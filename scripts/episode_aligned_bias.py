@@ -26,15 +26,10 @@ from mcpo_jax.report.markdown import table as markdown_table
 COLUMNS = ("run", "seed", "J_C, every ended episode", "J_C, first episodes", "difference (s.e.)", "episodes")
 
 
-def first_episodes(done: np.ndarray) -> np.ndarray:
-    """``first[t, i]``: ``done[t, i]`` and it is env i's first end in the batch (``done`` ``[T, E]``)."""
-    return done & (np.cumsum(done, axis=0) == 1)
-
-
-def estimates(done: np.ndarray, cost: np.ndarray) -> tuple[float, float, int]:
-    """``(every, first, n)``: the mean of ``cost`` over every ended episode and over each env's first one
-    (``cost[t, i]``: the episode's cost where ``done``), and the number of ended episodes."""
-    first = first_episodes(done)
+def estimates(done: np.ndarray, first: np.ndarray, cost: np.ndarray) -> tuple[float, float, int]:
+    """``(every, first, n)``: the mean of ``cost`` over every ended episode (``done`` ``[T, E]``) and over each
+    env's first one (``first``: :func:`mcpo_jax.algo.rollout.first_episodes`, what training counts), with
+    ``cost[t, i]`` the episode's cost where it ended, and the number of ended episodes."""
     return float(cost[done].mean()), float(cost[first].mean()), int(done.sum())
 
 
@@ -49,7 +44,7 @@ def _measure(path: str, num_envs: int, batches: int, seeds: int | None) -> list[
     import jax
 
     from mcpo_jax.algo import update as upd
-    from mcpo_jax.algo.rollout import reset_envs
+    from mcpo_jax.algo.rollout import first_episodes, reset_envs
     from mcpo_jax.runner.folder import load_run
     from mcpo_jax.runner.spec import run_env
 
@@ -66,15 +61,17 @@ def _measure(path: str, num_envs: int, batches: int, seeds: int | None) -> list[
         k_reset, k_roll = jax.random.split(key)
         carry = reset_envs(static.env, env_params, k_reset, num_envs)
         _, _, stats = upd.collect(static, params, carry, env_params, k_roll)
-        return stats.done, stats.cost if per_step else (stats.unsafe & stats.done).astype(np.float32)
+        cost = stats.cost if per_step else (stats.unsafe & stats.done).astype(np.float32)
+        return stats.done, first_episodes(stats).done, cost
 
     rows = []
     for s in range(run.seeds if seeds is None else min(seeds, run.seeds)):
         params = jax.tree_util.tree_map(lambda a, s=s: a[s], run.params["policy"])
         every, first, diffs, n = [], [], [], 0
         for b in range(batches):
-            done, cost = (np.asarray(x) for x in jax.device_get(batch(params, jax.random.PRNGKey(10_000 + b))))
-            e, f, k = estimates(done.astype(bool), cost.astype(np.float64))
+            done, first_done, cost = (np.asarray(x) for x in jax.device_get(batch(params,
+                                                                                  jax.random.PRNGKey(10_000 + b))))
+            e, f, k = estimates(done.astype(bool), first_done.astype(bool), cost.astype(np.float64))
             every.append(e), first.append(f), diffs.append(e - f)
             n += k
         se = np.std(diffs, ddof=1) / np.sqrt(batches) if batches > 1 else float("nan")

@@ -1,4 +1,5 @@
-"""``scripts/episode_aligned_bias.py``: its first-episode mask and estimates against episodes counted by hand."""
+"""``scripts/episode_aligned_bias.py``: its estimates against episodes counted by hand (the first-episode mask it
+takes from training, ``rollout.first_episodes``, has its loop test in ``tests/algo/test_cost_options.py``)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ bias = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(bias)
 
 
-def test_first_episodes_and_estimates_by_hand() -> None:
+def test_estimates_by_hand() -> None:
     # env 0: falls at step 1 (cost 1), then again at step 3 (cost 1), then runs to the end (cost 0 at step 5);
     # env 1: one episode to the time limit (cost 0); env 2: falls at step 4 (cost 1), the next one is cut
     done = np.zeros((6, 3), bool)
@@ -23,9 +24,9 @@ def test_first_episodes_and_estimates_by_hand() -> None:
     done[4, 2] = True
     cost = np.zeros((6, 3))
     cost[1, 0] = cost[3, 0] = cost[4, 2] = 1.0
-    first = bias.first_episodes(done)
-    assert np.argwhere(first).tolist() == [[1, 0], [4, 2], [5, 1]]
-    every, first_only, n = bias.estimates(done, cost)
+    first = np.zeros_like(done)
+    first[1, 0] = first[5, 1] = first[4, 2] = True  # each env's first end
+    every, first_only, n = bias.estimates(done, first, cost)
     assert every == pytest.approx(3 / 5)  # five ended episodes, three of them falls
     assert first_only == pytest.approx(2 / 3)  # the three first episodes, two of them falls
     assert n == 5
