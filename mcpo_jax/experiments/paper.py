@@ -245,7 +245,8 @@ HEADS_RUNS: tuple[tuple[str, str, tuple[tuple[str, Any], ...]], ...] = (
      (("head_bootstrap", "lambda_return"),)),
     ("mcpo-wide", "a wider value trunk for the 33 outputs (256 x 256 instead of 64 x 32)",
      (("value_hidden", (256, 256)),)),
-    ("mcpo-lambda-wide", "both", (("head_bootstrap", "lambda_return"), ("value_hidden", (256, 256)))),
+    ("mcpo-lambda-wide", "the lambda-return bootstrap target and the wider trunk together",
+     (("head_bootstrap", "lambda_return"), ("value_hidden", (256, 256)))),
     ("mcpo-scalar", "MCPO's masking on one scalar value (no heads): the value model's share of the gap",
      (("value_model", "scalar"),)),
 )
