@@ -240,6 +240,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     import dataclasses
 
     from mcpo_jax.experiments import paper
+    from mcpo_jax.experiments.settings import DEDICATED, PAPER, QUICK, run_config
 
     names = paper.parse_only(args.only)
     out = Path(args.out)
@@ -261,17 +262,17 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             changes[field] = check_int(option, value, 1)
     sets = _assignments(args.set, "--set")
     for name in sets:
-        if name in paper.DEDICATED:
-            raise ValueError(f"--set {name}: this field is set by {paper.DEDICATED[name]}")
+        if name in DEDICATED:
+            raise ValueError(f"--set {name}: this field is set by {DEDICATED[name]}")
     Config().replace(**sets)  # unknown field -> ValueError naming it
     changes["config_overrides"] = tuple(sorted(sets.items()))
     if args.seed0:
         changes["seed0"] = args.seed0
-    settings = dataclasses.replace(paper.QUICK if args.quick else paper.PAPER, **changes)
+    settings = dataclasses.replace(QUICK if args.quick else PAPER, **changes)
     for name in names:  # validate every configuration before anything compiles
         exp = paper.EXPERIMENTS[name]
         for r in exp.runs:
-            paper.run_config(exp, r, settings)
+            run_config(exp, r, settings)
     from mcpo_jax.experiments import reproduce
 
     return reproduce.reproduce(names, settings, out, force=args.force, progress=not args.quiet)

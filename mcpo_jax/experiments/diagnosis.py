@@ -14,8 +14,9 @@ from pathlib import Path
 from typing import Any
 
 from mcpo_jax.experiments.claims import compare, fmt_ms, fmt_p
-from mcpo_jax.experiments.paper import DIAGNOSIS, DIAGNOSIS_DELTA, Settings, train_command
+from mcpo_jax.experiments.paper import DIAGNOSIS, DIAGNOSIS_DELTA
 from mcpo_jax.experiments.reports import Report, budget, quick_note, result_provenance, table, throughput
+from mcpo_jax.experiments.settings import Settings, train_command
 from mcpo_jax.experiments.stored import load_evaluation, load_result
 
 _HEADER = ("run", "hypothesis", "fall probability (training)", "p", "fall probability (final policy, sampled)",

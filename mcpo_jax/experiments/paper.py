@@ -26,26 +26,22 @@ Beyond the paper (``EXTRA``, run only when named, e.g. ``mcpo reproduce --only l
   MCPO (its section of ``locomotion/summary.md``).
 
 Each experiment carries its own sizes (seeds, envs x steps, iterations, evaluation episodes); a ``Settings``
-field left ``None`` takes the experiment's (:func:`resolve`), so ``PAPER`` is each experiment at its own size.
+field left ``None`` takes the experiment's (:func:`mcpo_jax.experiments.settings.resolve`), so ``PAPER`` is
+each experiment at its own size.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 
-from mcpo_jax.config import Config
 from mcpo_jax.experiments.stored import FINAL_METRICS, FINAL_WINDOW
-from mcpo_jax.runner.spec import run_spec, same_run
 
 #: The safety level delta of each env in the paper (the bound is 1 - delta).
 ENV_DELTA = {"LakeWorld": 0.2, "CoastWorld": 0.1, "Foraging": 0.1}
-#: Recorded in each result's settings. The evaluation keys themselves come from the seeds (``runner.EVAL_SALT``).
-EVAL_SEED = 20200
 START = (-4.5, 4.5)
 FIELD_GRID = 21
 Metrics = dict[str, Any]
@@ -256,6 +252,25 @@ HEADS = dataclasses.replace(
     runs=tuple(Run(run_id, "mcpo", "brax/hopper", _NO_HEALTHY, LOCOMOTION_DELTA, label, config=config)
                for run_id, label, config in HEADS_RUNS))
 
+#: J_C of the current policy on Hopper's falls (docs/results.md, "J_C of the current policy"): the setting the
+#: velocity tasks chose (episode-aligned batches: every iteration 32 fresh episodes played whole, 32 envs x 1,000
+#: steps x 312 iterations = 10.0M env steps), at the locomotion settings otherwise, beside ``locomotion/hopper``'s
+#: first 2 seeds (256 envs x 100 steps: each fall share is that of episodes played by the last ~8 policies); and
+#: MCPO with the wider value trunk of ``heads`` at that setting.
+LOCOMOTION_JC_RUNS: tuple[tuple[str, str, str, tuple[tuple[str, Any], ...]], ...] = (
+    ("cpo-episodes", "cpo", "CPO, episode-aligned batches (32 envs x 1,000 steps, fresh episodes every iteration)",
+     (("reset_each_iteration", True),)),
+    ("mcpo-episodes", "mcpo", "MCPO, episode-aligned batches", (("reset_each_iteration", True),)),
+    ("mcpo-wide-episodes", "mcpo", "MCPO, episode-aligned batches and the wider value trunk (256 x 256)",
+     (("reset_each_iteration", True), ("value_hidden", (256, 256)))),
+)
+LOCOMOTION_JC = dataclasses.replace(
+    LOCOMOTION["locomotion/hopper"], name="locomotion-jc", folder="locomotion-jc/hopper", seeds=2,
+    defaults="locomotion/hopper", num_envs=32, num_steps=1000, iterations=312,
+    title="J_C of the current policy on Brax Hopper's falls: episode-aligned batches",
+    runs=tuple(Run(run_id, algo, "brax/hopper", _NO_HEALTHY, LOCOMOTION_DELTA, label, config=config)
+               for run_id, algo, label, config in LOCOMOTION_JC_RUNS))
+
 #: OmniSafe's published CPO results on Safety-Gymnasium's velocity tasks (benchmarks/on-policy/README.md in its
 #: repository; 1e7 env steps): (reward mean, reward std, cost mean, cost std) of the final policies.
 OMNISAFE_CPO = {"hopper": (1713.71, 18.26, 13.40, 5.82), "halfcheetah": (2786.48, 173.45, 4.70, 6.72),
@@ -365,6 +380,7 @@ EXPERIMENTS: dict[str, Experiment] = {
     "diagnosis": DIAGNOSIS,
     **LOCOMOTION,
     HEADS.name: HEADS,
+    LOCOMOTION_JC.name: LOCOMOTION_JC,
     **VELOCITY,
     **VELOCITY_STEPS,
     VELOCITY_LAG.name: VELOCITY_LAG,
@@ -372,102 +388,8 @@ EXPERIMENTS: dict[str, Experiment] = {
 }
 ORDER = ("fig3", "fig4", "fig5", "fig7", "fig2")  # the paper's Section 5: the default set and summary.md
 # Beyond the paper: run when named (or by their group's name).
-EXTRA = ("diagnosis", *LOCOMOTION, HEADS.name, *VELOCITY, *VELOCITY_STEPS, VELOCITY_LAG.name, *VELOCITY_JC)
-
-
-@dataclasses.dataclass(frozen=True)
-class Settings:
-    """What ``--quick`` / the paper mode and the size options select; a size left ``None`` is the
-    experiment's own (:func:`resolve`)."""
-
-    quick: bool = False
-    seeds: int | None = None
-    seed0: int = 0
-    num_envs: int | None = None
-    num_steps: int | None = None
-    iterations: int | None = None
-    chunk: int = 10
-    eval_episodes: int | None = None
-    config_overrides: tuple[tuple[str, Any], ...] = ()
-
-
-
-PAPER = Settings()
-QUICK = Settings(quick=True, seeds=2, num_envs=32, num_steps=50, iterations=4, chunk=2, eval_episodes=100)
-#: Config fields that ``--set`` may not change, and the option that sets them instead.
-DEDICATED = {"algo": "the experiment", "delta": "the experiment", "num_iterations": "--iterations",
-             "num_envs": "--num-envs", "num_steps": "--num-steps"}
-
-
-_SIZES = ("seeds", "num_envs", "num_steps", "iterations", "eval_episodes")
-
-
-def resolve(exp: Experiment, settings: Settings) -> Settings:
-    """``settings`` with every size left ``None`` set to the experiment's own."""
-    own = {"seeds": exp.seeds, "num_envs": exp.num_envs, "num_steps": exp.num_steps, "iterations": exp.iterations,
-           "eval_episodes": exp.eval_episodes}
-    return dataclasses.replace(settings, **{k: own[k] for k in _SIZES if getattr(settings, k) is None})
-
-
-def run_config(exp: Experiment, run: Run, settings: Settings) -> Config:
-    """The validated ``Config`` of one run under ``settings``."""
-    settings = resolve(exp, settings)
-    config = Config(algo=run.algo, num_envs=settings.num_envs, num_steps=settings.num_steps,
-                    num_iterations=settings.iterations, delta=run.delta)
-    return config.replace(**dict(exp.config)).replace(**dict(settings.config_overrides)).replace(**dict(run.config))
-
-
-
-#: Flags of ``mcpo train`` for Config fields that have one (the others go through ``--set``).
-_TRAIN_FLAGS = {"advantage": "--advantage"}
-
-
-def _flag_value(value: Any) -> str:
-    """A Config value as ``--set`` reads it back (JSON for booleans, ``true``, and for sizes, ``[128,128]``)."""
-    if isinstance(value, (tuple, list)):
-        return json.dumps(list(value), separators=(",", ":"))
-    return json.dumps(value) if isinstance(value, bool) else str(value)
-
-
-def train_command(exp: Experiment, run: Run, settings: Settings, out: str) -> str:
-    """The ``mcpo train`` command that trains ``run`` of ``exp`` alone under ``settings``, into ``out``: the
-    same Config (:func:`run_config`), env overrides and seeds, so the same bits as the experiment's run."""
-    s = resolve(exp, settings)
-    fields = {**dict(exp.config), **dict(s.config_overrides), **dict(run.config)}
-    parts = [f"mcpo train --env {run.env} --algo {run.algo}"]
-    parts += [f"--env-set {k}={v:g}" for k, v in run.overrides]
-    parts += [f"--delta {run.delta:g} --seeds {s.seeds} --num-envs {fields.pop('num_envs', s.num_envs)}",
-              f"--num-steps {fields.pop('num_steps', s.num_steps)} "
-              f"--iterations {fields.pop('num_iterations', s.iterations)}"]
-    if s.seed0:
-        parts.append(f"--seed0 {s.seed0}")
-    if s.eval_episodes:  # part of the run's identity: the same folder as the experiment's run
-        parts.append(f"--eval-episodes {s.eval_episodes}")
-    parts += [f"{_TRAIN_FLAGS[k]} {v}" if k in _TRAIN_FLAGS else f"--set {k}={_flag_value(v)}"
-              for k, v in fields.items()]
-    return " ".join(parts + ["--host-devices 2", f"--out {out}"])
-
-def experiment_settings(exp: Experiment, settings: Settings) -> dict[str, Any]:
-    """What identifies an experiment's result on disk (compared before reusing it)."""
-    settings = resolve(exp, settings)
-    rec = {"experiment": exp.name, "quick": settings.quick, "seeds": settings.seeds, "seed0": settings.seed0,
-           "eval_episodes": settings.eval_episodes, "eval_seed": EVAL_SEED, "final_window": exp.final_window,
-           "runs": {run.run_id: run_spec(run_config(exp, run, settings), run.env, run.env_overrides(),
-                                         settings.seeds, settings.seed0) for run in exp.runs}}
-    return json.loads(json.dumps(rec))
-
-
-
-def same_settings(saved: Any, current: dict[str, Any]) -> bool:
-    """Whether a result on disk was made with ``current``'s settings: equal, with each run's spec compared as
-    the runner compares them (``runner.spec.same_run``: a Config field added later reads as its default)."""
-    if saved == current:
-        return True
-    if not isinstance(saved, dict) or set(saved) != set(current) or not isinstance(saved.get("runs"), dict):
-        return False
-    if any(saved[k] != current[k] for k in current if k != "runs") or set(saved["runs"]) != set(current["runs"]):
-        return False
-    return all(same_run(saved["runs"][r], current["runs"][r]) for r in current["runs"])
+EXTRA = ("diagnosis", *LOCOMOTION, HEADS.name, LOCOMOTION_JC.name, *VELOCITY, *VELOCITY_STEPS, VELOCITY_LAG.name,
+         *VELOCITY_JC)
 
 
 def parse_only(values: Sequence[str] | None) -> list[str]:

@@ -18,7 +18,7 @@ other settings is refused unless ``force``.
 "Final" numbers are the mean over the last ``FINAL_WINDOW`` (5) iterations of each seed (NaN iterations,
 where no episode ended, are skipped).
 
-Quick mode (``paper.QUICK``) is a smoke test: 2 seeds, 4 iterations, 32 envs x 50 steps, compiled with
+Quick mode (``settings.QUICK``) is a smoke test: 2 seeds, 4 iterations, 32 envs x 50 steps, compiled with
 XLA's backend optimisation off (compilation dominates a smoke run). The claims are not expected to hold there.
 """
 
@@ -44,18 +44,9 @@ import envs_jax
 from envs_jax.geometry import crossing_length
 from mcpo_jax.algo import evaluate
 from mcpo_jax.atomic import atomic_write_text
-from mcpo_jax.experiments.paper import (
-    EXPERIMENTS,
-    FIELD_GRID,
-    START,
-    Experiment,
-    Settings,
-    experiment_settings,
-    resolve,
-    run_config,
-    same_settings,
-)
+from mcpo_jax.experiments.paper import EXPERIMENTS, FIELD_GRID, START, Experiment
 from mcpo_jax.experiments.reports import Report
+from mcpo_jax.experiments.settings import Settings, experiment_settings, resolve, run_config, same_settings
 from mcpo_jax.experiments.stored import FINAL_METRICS, final_values, load_metrics, load_result
 from mcpo_jax.experiments.summary import REPORT as SUMMARY
 from mcpo_jax.experiments.summary import write_summary

@@ -44,10 +44,9 @@ from mcpo_jax.experiments.paper import (
     VELOCITY_LAG,
     VELOCITY_LIMIT,
     VELOCITY_STEPS,
-    Settings,
-    train_command,
 )
 from mcpo_jax.experiments.reports import Report, claim_lines, quick_note, result_provenance, steps_per_s, table
+from mcpo_jax.experiments.settings import Settings, train_command
 from mcpo_jax.experiments.stored import final_values, load_evaluation, load_metrics, load_result
 
 #: The claims checked per task (their sentences: :data:`mcpo_jax.experiments.claims.CLAIM_TEXT`).

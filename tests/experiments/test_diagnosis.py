@@ -12,24 +12,25 @@ import pytest
 
 from mcpo_jax import cli
 from mcpo_jax.experiments import diagnosis, paper
+from mcpo_jax.experiments.settings import Settings, resolve, run_config, train_command
 
 EXP = paper.DIAGNOSIS
 
 
-def _settings() -> paper.Settings:
-    return paper.resolve(EXP, paper.Settings())
+def _settings() -> Settings:
+    return resolve(EXP, Settings())
 
 
 @pytest.mark.parametrize("run", EXP.runs, ids=[r.run_id for r in EXP.runs])
 def test_each_command_trains_the_experiments_run(run: paper.Run) -> None:
     s = _settings()
-    argv = shlex.split(paper.train_command(EXP, run, s, f"runs/diagnosis/{run.run_id}"))
+    argv = shlex.split(train_command(EXP, run, s, f"runs/diagnosis/{run.run_id}"))
     assert argv[:2] == ["mcpo", "train"]
     args = cli.build_parser().parse_args(argv[1:])
     env, config, overrides, kwargs = cli._run_settings(args, cli.SIZES, {})
     config = config.replace(algo=args.algo)
     assert env == run.env
-    assert config == paper.run_config(EXP, run, s)
+    assert config == run_config(EXP, run, s)
     assert overrides == run.env_overrides()
     assert (kwargs["seeds"], kwargs["seed0"], kwargs["vmap_rows"]) == (s.seeds, s.seed0, 1)
 

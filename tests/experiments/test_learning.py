@@ -1,6 +1,6 @@
 """Learning runs at the paper's settings (slow: ``pytest -m slow``; ~20 min per algorithm on 2 cores).
 
-The runs of ``mcpo reproduce``'s fig3 (``paper.EXPERIMENTS["fig3"]`` at ``paper.PAPER``): LakeWorld,
+The runs of ``mcpo reproduce``'s fig3 (``paper.EXPERIMENTS["fig3"]`` at ``PAPER``): LakeWorld,
 unsafe_reward -500, delta 0.2 (bound 1 - delta = 0.8), rho 0.25, 10 seeds vmapped, 5e4 steps per iteration,
 100 iterations, 1,000 evaluation episodes per seed. Set ``MCPO_SLOW_OUT=DIR`` to keep the runs
 (``DIR/fig3/<algo>``: the folders and run specs ``mcpo reproduce --out DIR`` uses, so it resumes from them
@@ -15,16 +15,17 @@ import numpy as np
 import pytest
 
 from mcpo_jax.experiments import paper
+from mcpo_jax.experiments.settings import PAPER, Settings, run_config
 from mcpo_jax.runner.loop import run
 
 BOUND = 0.8
 
 
-def _run(algo: str, tmp_path, settings: paper.Settings = paper.PAPER) -> dict:
+def _run(algo: str, tmp_path, settings: Settings = PAPER) -> dict:
     out = os.environ.get("MCPO_SLOW_OUT", str(tmp_path))
     exp = paper.EXPERIMENTS["fig3"]
     r = next(r for r in exp.runs if r.algo == algo)
-    config = paper.run_config(exp, r, settings)
+    config = run_config(exp, r, settings)
     assert (config.delta, r.env_overrides()) == (0.2, {"rho": 0.25, "unsafe_reward": -500.0})
     result = run(config, r.env, r.env_overrides(), seeds=settings.seeds, seed0=settings.seed0,
                  out=os.path.join(out, exp.name, r.run_id), chunk=settings.chunk,

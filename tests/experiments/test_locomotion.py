@@ -19,6 +19,7 @@ import pytest
 from mcpo_jax import cli, cli_parser
 from mcpo_jax.experiments import locomotion, paper
 from mcpo_jax.experiments.claims import FAIL, INCOMPLETE, NOT_RUN, NOT_SUPPORTED, PASS, SUPPORTED
+from mcpo_jax.experiments.settings import Settings, resolve, run_config, train_command
 
 BOUND = 1.0 - paper.LOCOMOTION_DELTA
 EXP = paper.LOCOMOTION["locomotion/hopper"]
@@ -203,14 +204,29 @@ def test_heads_section_says_not_run_without_runs(tmp_path: Path) -> None:
     assert "Not run yet: `mcpo reproduce --only heads`." in locomotion.heads_markdown(tmp_path)
 
 
-@pytest.mark.parametrize("run", paper.HEADS.runs, ids=[r.run_id for r in paper.HEADS.runs])
-def test_each_heads_command_trains_the_experiments_run(run: paper.Run) -> None:
-    s = paper.resolve(paper.HEADS, paper.Settings())
-    argv = shlex.split(paper.train_command(paper.HEADS, run, s, f"runs/heads/{run.run_id}"))
+_ABLATION_RUNS = [(e, r) for e in (paper.HEADS, paper.LOCOMOTION_JC) for r in e.runs]
+
+
+@pytest.mark.parametrize(("exp", "run"), _ABLATION_RUNS, ids=[f"{e.name}-{r.run_id}" for e, r in _ABLATION_RUNS])
+def test_each_ablation_command_trains_the_experiments_run(exp: paper.Experiment, run: paper.Run) -> None:
+    s = resolve(exp, Settings())
+    argv = shlex.split(train_command(exp, run, s, f"runs/{exp.name}/{run.run_id}"))
     args = cli_parser.build_parser().parse_args(argv[1:])
     env, config, overrides, _ = cli._run_settings(args, cli_parser.SIZES, {})
     assert env == run.env and overrides == run.env_overrides()
-    assert config.replace(algo=args.algo) == paper.run_config(paper.HEADS, run, s)
+    assert config.replace(algo=args.algo) == run_config(exp, run, s)
+
+
+def test_locomotion_jc_differs_from_the_locomotion_runs_only_in_its_batches_and_own_fields() -> None:
+    """Each episode-aligned run is its algorithm's locomotion run with 32 whole 1,000-step episodes per
+    iteration (10.0M env steps, as the locomotion runs' 391 x 256 x 100) and its own fields."""
+    base = paper.EXPERIMENTS[paper.LOCOMOTION_JC.defaults]
+    runs = {r.run_id: r for r in base.runs}
+    for r in paper.LOCOMOTION_JC.runs:
+        c = run_config(paper.LOCOMOTION_JC, r, Settings())
+        ref = run_config(base, runs[r.algo], Settings())
+        assert c.reset_each_iteration and c.num_envs * c.num_steps * c.num_iterations == 9_984_000
+        assert c == ref.replace(num_envs=32, num_steps=1000, num_iterations=312, **dict(r.config)), r.run_id
 
 
 def test_heads_figure_draws_the_defaults_derived_progress(tmp_path: Path) -> None:

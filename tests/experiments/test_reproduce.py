@@ -35,6 +35,7 @@ from mcpo_jax import cli
 from mcpo_jax.algo import evaluate
 from mcpo_jax.algo.evaluate import EVAL_FIELDS
 from mcpo_jax.experiments import paper, reproduce, stored
+from mcpo_jax.experiments.settings import PAPER, QUICK, Settings, experiment_settings, resolve, run_config
 from mcpo_jax.report import plots
 from mcpo_jax.runner import checkpoint
 from mcpo_jax.runner.devices import FAST_COMPILE
@@ -44,9 +45,9 @@ TINY = ["--quick", "--only", "fig3", "--iterations", "2", "--chunk", "1", "--num
         "--set", "value_minibatches=2", "--set", "cg_iters=3", "--set", "line_search_steps=3"]
 
 
-def _tiny_settings() -> paper.Settings:
+def _tiny_settings() -> Settings:
     """The settings ``TINY`` selects."""
-    return dataclasses.replace(paper.QUICK, iterations=2, chunk=1, num_envs=16, num_steps=20, eval_episodes=8,
+    return dataclasses.replace(QUICK, iterations=2, chunk=1, num_envs=16, num_steps=20, eval_episodes=8,
                                seeds=2, config_overrides=tuple(sorted(dict(
                                    n_heads=4, value_epochs=1, value_minibatches=2, cg_iters=3,
                                    line_search_steps=3).items())))
@@ -116,7 +117,7 @@ def test_tiny_fig3_writes_figure_data_result_timing_and_summary(reference: Path)
     assert timing["wall_s"] >= timing["run_s"] and timing["env_steps"] == 2 * 2 * 16 * 20 * 2  # runs x seeds x ...
     assert not timing["resumed"] and sorted(timing["runs"]) == ["cpo", "mcpo"]
     assert all(t["resumed_from"] == 0 for t in timing["runs"].values())
-    assert result["settings"] == paper.experiment_settings(paper.EXPERIMENTS["fig3"], _tiny_settings())
+    assert result["settings"] == experiment_settings(paper.EXPERIMENTS["fig3"], _tiny_settings())
     assert result["files"] and all((exp / f).exists() for f in result["files"])
 
     summary = (reference / "summary.md").read_text()
@@ -228,20 +229,20 @@ def test_the_command_selects_the_quick_and_paper_settings(tmp_path: Path, monkey
     assert cli.main(base) == 0
     assert cli.main([*base, "--quick", "--seeds", "3", "--only", "fig5,fig3", "--set", "n_heads=4"]) == 0
     (names, settings), (quick_names, quick) = calls
-    assert names == list(paper.ORDER) and settings == paper.PAPER
-    own = paper.resolve(paper.EXPERIMENTS["fig3"], settings)  # PAPER is each experiment at its own size
+    assert names == list(paper.ORDER) and settings == PAPER
+    own = resolve(paper.EXPERIMENTS["fig3"], settings)  # PAPER is each experiment at its own size
     assert (own.seeds, own.num_envs, own.num_steps, own.eval_episodes, own.iterations) == (10, 500, 100, 1000, 100)
-    hop = paper.resolve(paper.EXPERIMENTS["locomotion/hopper"], settings)
+    hop = resolve(paper.EXPERIMENTS["locomotion/hopper"], settings)
     assert (hop.seeds, hop.eval_episodes, hop.iterations) == (6, 64, 391)
     assert quick_names == ["fig3", "fig5"]
     assert quick.quick and quick.seeds == 3 and quick.num_envs == 32 and quick.num_steps == 50 and quick.iterations == 4
     assert quick.config_overrides == (("n_heads", 4),)
-    configs = {n: paper.run_config(paper.EXPERIMENTS[n], paper.EXPERIMENTS[n].runs[1], settings) for n in paper.ORDER}
+    configs = {n: run_config(paper.EXPERIMENTS[n], paper.EXPERIMENTS[n].runs[1], settings) for n in paper.ORDER}
     assert configs["fig7"].num_iterations == 150 and configs["fig3"].num_iterations == 100
     assert (configs["fig3"].gamma, configs["fig3"].gae_lambda, configs["fig3"].kl_step, configs["fig3"].n_heads) == (
         0.995, 0.95, 0.01, 32)
     assert [configs[n].delta for n in ("fig3", "fig4", "fig5", "fig7")] == [0.2, 0.2, 0.1, 0.1]
-    assert paper.run_config(paper.EXPERIMENTS["fig3"], paper.EXPERIMENTS["fig3"].runs[0], quick).n_heads == 4
+    assert run_config(paper.EXPERIMENTS["fig3"], paper.EXPERIMENTS["fig3"].runs[0], quick).n_heads == 4
     fig2 = paper.EXPERIMENTS["fig2"]
     assert all(dict(r.overrides)["random_start"] for r in fig2.runs)
     assert {r.env for r in fig2.runs} == {"LakeWorld", "CoastWorld"}

@@ -13,6 +13,7 @@ import pytest
 from mcpo_jax import cli
 from mcpo_jax.experiments import paper, velocity
 from mcpo_jax.experiments.claims import FAIL, INCOMPLETE, NA, NOT_RUN, PASS, SUPPORTED
+from mcpo_jax.experiments.settings import Settings, resolve, run_config, train_command
 
 
 def test_cost_check_is_strict_on_the_mean_and_counts_the_gap_in_standard_errors() -> None:
@@ -131,23 +132,23 @@ def test_each_lag_command_trains_the_experiments_run(exp: paper.Experiment, run:
     """The command printed for each run of the lag table, parsed by the CLI, asks for exactly that run (the same
     Config, env and seeds, so the same bits). ``--algo cpo --set cost_limit=...`` is checked against CPO, not the
     default algorithm (which refuses a cost limit)."""
-    s = paper.resolve(exp, paper.Settings())
-    argv = shlex.split(paper.train_command(exp, run, paper.Settings(), f"runs/velocity/{run.run_id}"))
+    s = resolve(exp, Settings())
+    argv = shlex.split(train_command(exp, run, Settings(), f"runs/velocity/{run.run_id}"))
     assert argv[:2] == ["mcpo", "train"]
     args = cli.build_parser().parse_args(argv[1:])
     env, config, overrides, kwargs = cli._run_settings(args, cli.SIZES, {}, args.algo)  # as cmd_train does
-    assert (env, config, overrides) == (run.env, paper.run_config(exp, run, s), {})
+    assert (env, config, overrides) == (run.env, run_config(exp, run, s), {})
     assert (kwargs["seeds"], kwargs["seed0"], kwargs["vmap_rows"]) == (s.seeds, s.seed0, 1)
     assert kwargs["eval_episodes"] == s.eval_episodes  # the same spec, so the same run folder
 
 
 def test_lag_runs_differ_from_the_defaults_only_in_their_own_fields() -> None:
     base = paper.VELOCITY_STEPS["velocity-steps/hopper"]
-    s = paper.resolve(paper.VELOCITY_LAG, paper.Settings())
-    assert s == paper.resolve(base, paper.Settings(seeds=paper.VELOCITY_LAG.seeds))  # the same sizes, fewer seeds
-    ref = paper.run_config(base, base.runs[0], s)
+    s = resolve(paper.VELOCITY_LAG, Settings())
+    assert s == resolve(base, Settings(seeds=paper.VELOCITY_LAG.seeds))  # the same sizes, fewer seeds
+    ref = run_config(base, base.runs[0], s)
     for r in paper.VELOCITY_LAG.runs:
-        assert paper.run_config(paper.VELOCITY_LAG, r, s) == ref.replace(**dict(r.config)), r.run_id
+        assert run_config(paper.VELOCITY_LAG, r, s) == ref.replace(**dict(r.config)), r.run_id
 
 
 def test_late_values_against_a_hand_count() -> None:
