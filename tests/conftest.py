@@ -36,11 +36,12 @@ def pytest_configure(config: pytest.Config) -> None:
 # ``--dist loadfile --no-loadscope-reorder`` the two workers take files in this order (xdist would otherwise order
 # them by their number of tests), so the long ones do not start last and leave one worker running alone at the
 # end (longest first is the classic rule for balancing a fixed set of jobs).
-LONGEST_FIRST = ("tests/run/test_bits.py", "tests/algo/test_update.py", "tests/run/test_streaming.py",
-                 "tests/run/test_run_folders.py", "tests/run/test_distributed.py", "tests/run/test_runner.py",
-                 "tests/run/test_cli.py", "tests/envs/test_navigation.py", "tests/algo/test_learning_smoke.py",
-                 "tests/envs/test_env_contract.py", "tests/algo/test_value_fit.py", "tests/algo/test_trust_region.py",
-                 "tests/envs/test_foraging.py", "tests/algo/test_cost_limit.py")
+LONGEST_FIRST = ("tests/run/test_bits.py", "tests/algo/test_update.py", "tests/run/test_run_folders.py",
+                 "tests/algo/test_episode_starts.py", "tests/run/test_runner.py", "tests/algo/test_cost_limit.py",
+                 "tests/algo/test_learning_smoke.py", "tests/envs/test_env_contract.py",
+                 "tests/run/test_distributed.py", "tests/algo/test_cost_options.py", "tests/algo/test_value_fit.py",
+                 "tests/envs/test_navigation.py", "tests/algo/test_evaluate_costs.py", "tests/envs/test_foraging.py",
+                 "tests/algo/test_trust_region.py", "tests/run/test_streaming.py", "tests/run/test_cli.py")
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
