@@ -272,7 +272,25 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     for name in names:  # validate every configuration before anything compiles
         exp = paper.EXPERIMENTS[name]
         for r in exp.runs:
-            run_config(exp, r, settings)
+            config = run_config(exp, r, settings)
+            own = [option for field, option in (("num_envs", "--num-envs"), ("num_steps", "--num-steps"),
+                                                 ("num_iterations", "--iterations"))
+                   if field in dict(r.config) and option.lstrip("-").replace("-", "_") in changes]
+            if own and not args.quick:
+                raise ValueError(f"{own[0]}: {name}'s run {r.run_id} sets its own {own[0].lstrip('-')} "
+                                 f"({', '.join(f'{k}={v}' for k, v in r.config if k.startswith('num_'))}); "
+                                 "leave the option out for this experiment")
+            if config.reset_each_iteration or config.stagger_starts:  # the env's time limit decides
+                import envs_jax
+                from mcpo_jax.algo.rollout import check_episode_starts
+
+                env, env_params = envs_jax.make(r.env, **r.env_overrides())
+                try:
+                    check_episode_starts(config.num_steps, config.stagger_starts, config.reset_each_iteration,
+                                         env, env_params)
+                except ValueError as err:
+                    raise ValueError(f"{name}'s run {r.run_id} at these sizes{' (--quick)' if args.quick else ''}"
+                                     f": {err}") from None
     from mcpo_jax.experiments import reproduce
 
     return reproduce.reproduce(names, settings, out, force=args.force, progress=not args.quiet)

@@ -102,8 +102,9 @@ class Config(metaclass=_ValidatedFields):
     end in every iteration (with ``cost_estimator="life_table"``: every age is seen in every batch).
     ``reset_each_iteration`` starts fresh episodes at every iteration (``num_steps`` at least the env's
     ``max_steps``): every ended episode of a batch was played by the current policy alone, the protocol of
-    OmniSafe, Safety-Starter-Agents and the original CPO; J_C and L are then those of each env's first episode
-    (an episode that starts after an early end ends in the batch only if it is short too).
+    OmniSafe, Safety-Starter-Agents and the original CPO; J_C and L (and the logged episode metrics) are then
+    those of each env's first episode (an episode that starts after an early end ends in the batch only if it is
+    short too); ``cost_estimator="life_table"`` estimates from every step of the batch instead.
 
     ``fvp_fraction``: the share of the batch on which the Fisher-vector products are formed (every
     ``round(1 / fvp_fraction)``-th sample, as in the CPO author's code).
@@ -224,6 +225,11 @@ class Config(metaclass=_ValidatedFields):
         if self.head_bootstrap != "value" and (self.algo != "mcpo" or self.value_model == "scalar"):
             raise ValueError("head_bootstrap is the target of MCPO's bootstrap head: it needs algo='mcpo' with "
                              "its heads (value_model None or 'heads')")
+        if self.head_bootstrap == "lambda_return" and self.advantage != "gae":
+            # V + A is the masked lambda-return only with masked GAE: with unmasked GAE it holds the unsafe
+            # reward, with the Monte Carlo estimator it is a Monte Carlo return
+            raise ValueError(f"head_bootstrap='lambda_return' is the masked lambda-return at t+n: it needs "
+                             f"advantage='gae' (masked GAE), got advantage={self.advantage!r}")
         for name in ("stagger_starts", "reset_each_iteration"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")

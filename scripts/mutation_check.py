@@ -139,7 +139,7 @@ MUTATIONS: tuple[Mutation, ...] = (
       "    names = sorted(leaf_names(template))\n",
       ("tests/run/test_checkpoint.py",), "checkpoint restore pairs arrays with leaves in name order"),
     M("resume_fresh_state", "mcpo_jax/runner/loop.py",
-      'state, done = rows.put(restored["state"]), int(meta["done"])',
+      'state, done = devices_lib.put(rows.lay, restored["state"]), int(meta["done"])',
       'state, done = rows.init(), int(meta["done"])',
       ("tests/run/test_bits.py",), "a resumed run restarts from a fresh state instead of the checkpoint"),
     M("kl_direction", "mcpo_jax/algo/update.py",

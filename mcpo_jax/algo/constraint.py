@@ -36,7 +36,8 @@ def constraint_value(stats: EpisodeStatsBatch, cost_estimate: Array, length_esti
     the paper's constraint), so that the step aims the estimate's upper bound, not its mean, at d.
 
     ``first_only`` (``Config.reset_each_iteration``): J_C and L of each env's first episode in the batch
-    (:func:`mcpo_jax.algo.rollout.first_episodes`), the batch's draws of the current policy's episode."""
+    (:func:`mcpo_jax.algo.rollout.first_episodes`), the batch's draws of the current policy's episode (the
+    life-table estimator, :func:`life_table_value`, takes every step of the batch instead)."""
     if first_only:  # a static choice: without it the program is the paper's
         stats = first_episodes(stats)
     m = episode_metrics(stats)

@@ -58,6 +58,7 @@ from mcpo_jax.algo.rollout import (
     EpisodeStatsBatch,
     check_episode_starts,
     episode_metrics,
+    first_episodes,
     reset_envs,
     rollout,
     start_episodes,
@@ -457,7 +458,10 @@ def update(static: Static, hp: HyperParams, env_params: Any, state: TrainState
     est = estimate(static, hp, state, batch, stats)
     policy_params, pinfo = policy_step(static, hp, state.params["policy"], est)
     fitted = fit_values(static, hp, state, est, k_fit)
-    metrics = dict(episode_metrics(stats), cost_estimate=est.cost_estimate, **pinfo, **fitted.info)
+    # Fresh episodes every iteration: the log counts the episodes J_C counts, each env's first (a draw of the
+    # current policy's episode; the later ones end in the batch only if short), so it reads what the step aimed at.
+    logged = first_episodes(stats) if static.config.reset_each_iteration else stats
+    metrics = dict(episode_metrics(logged), cost_estimate=est.cost_estimate, **pinfo, **fitted.info)
     new_stats = state.obs_stats
     if static.running_obs:  # this rollout's observations join the statistics; the next rollout uses them
         new_stats = obs_norm.merge(state.obs_stats, batch.obs)
@@ -481,7 +485,7 @@ def make_train(config: Config, env: Any, env_params: Any, static: Static | None 
                ) -> Callable[..., tuple[TrainState, dict[str, Array]]]:
     """``train(key, hparams=None, env_params=None) -> (state, metrics)`` with metrics ``[num_iterations]``;
     jit it, vmap it over seeds (or over a traceable hyperparameter or env param, like a seed). ``static``:
-    ``make_static(config, env, env_params)`` where the caller holds it already (a run's plan does)."""
+    ``make_static(config, env, env_params)`` where the caller holds it already (built here otherwise)."""
     static = make_static(config, env, env_params) if static is None else static
     default_ep = env_params
 

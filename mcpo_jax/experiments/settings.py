@@ -14,7 +14,8 @@ from mcpo_jax.runner.spec import run_spec, same_run
 if TYPE_CHECKING:  # the records are defined with the experiments; only their fields are read here
     from mcpo_jax.experiments.paper import Experiment, Run
 
-#: Recorded in each result's settings. The evaluation keys themselves come from the seeds (``runner.EVAL_SALT``).
+#: Recorded in each result's settings. The evaluation keys themselves come from the seeds
+#: (``mcpo_jax.algo.evaluate.EVAL_SALT``).
 EVAL_SEED = 20200
 
 
@@ -51,12 +52,21 @@ def resolve(exp: Experiment, settings: Settings) -> Settings:
     return dataclasses.replace(settings, **{k: own[k] for k in _SIZES if getattr(settings, k) is None})
 
 
+#: The batch sizes of a run, as ``Settings`` names them and as ``Config`` does.
+BATCH_SIZES = (("num_envs", "num_envs"), ("num_steps", "num_steps"), ("iterations", "num_iterations"))
+
+
 def run_config(exp: Experiment, run: Run, settings: Settings) -> Config:
-    """The validated ``Config`` of one run under ``settings``."""
+    """The validated ``Config`` of one run under ``settings``: the settings' sizes, the experiment's fields, the
+    ``--set`` overrides, then the run's own fields (a run may have its own batch sizes, as the episode-aligned
+    ablations do). Under ``--quick`` the quick sizes come last: a smoke run is small whatever the run asks."""
     settings = resolve(exp, settings)
     config = Config(algo=run.algo, num_envs=settings.num_envs, num_steps=settings.num_steps,
                     num_iterations=settings.iterations, delta=run.delta)
-    return config.replace(**dict(exp.config)).replace(**dict(settings.config_overrides)).replace(**dict(run.config))
+    config = config.replace(**dict(exp.config)).replace(**dict(settings.config_overrides)).replace(**dict(run.config))
+    if settings.quick:
+        config = config.replace(**{field: getattr(settings, name) for name, field in BATCH_SIZES})
+    return config
 
 
 #: Flags of ``mcpo train`` for Config fields that have one (the others go through ``--set``).

@@ -28,7 +28,7 @@ def load_result(exp_dir: str | Path) -> dict[str, Any] | None:
 
 def load_metrics(run_dir: str | Path) -> dict[str, Any] | None:
     """A run folder's ``metrics.json`` (metric -> ``[seeds, iterations]`` nested lists), or ``None`` before the run
-    has finished (a run folder has it once its last chunk is written)."""
+    has finished (the runner writes it with the final evaluation, after the last chunk)."""
     path = Path(run_dir) / "metrics.json"
     return json.loads(path.read_text()) if path.exists() else None
 

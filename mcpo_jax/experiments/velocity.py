@@ -252,10 +252,10 @@ LATE_WINDOW = 100
 
 def late_values(metrics: dict[str, Any], limit: float = VELOCITY_LIMIT, window: int = LATE_WINDOW
                 ) -> dict[str, list[float]]:
-    """Per seed, over the last ``window`` iterations in which an episode ended (``episode_cost`` finite): the mean
-    episode cost, the share of those iterations with an episode cost above ``limit``, and the mean J_C that the
-    steps used (``cost_estimate``). The final window of every report (:func:`stored.final_values`), on the
-    iterations with an ended episode; a seed with none in its window is NaN."""
+    """Per seed, over those of the last ``window`` iterations in which an episode ended (``episode_cost``
+    finite): the mean episode cost, the share of them with an episode cost above ``limit``, and the mean J_C
+    that the steps used (``cost_estimate``). The final window of every report (:func:`stored.final_values`),
+    skipping the iterations without an ended episode; a seed with none in its window is NaN."""
     cost = np.asarray(metrics["episode_cost"], np.float64)
     ended = np.isfinite(cost)
     late = {"episode_cost": cost, "above": np.where(ended, cost > limit, np.nan),
@@ -283,7 +283,7 @@ def lag_markdown(out: str | Path) -> list[str]:
     late = [late_values(m) for m in metrics]
     finals = [{k: v[:n] for k, v in base["runs"][hopper.runs[0].run_id]["final"].items()}]
     finals += [result["runs"][r.run_id]["final"] for r in VELOCITY_LAG.runs]
-    lines += [f"*Final*: the last {s['final_window']} iterations of each seed, as above; *late*: the last "
+    lines += [f"*Final*: the last {s['final_window']} iterations of each seed, as above; *late*: those of the last "
               f"{LATE_WINDOW} iterations in which an episode ended. *Above {VELOCITY_LIMIT:g}*: the share of late "
               f"iterations whose episode cost is above the task's limit {VELOCITY_LIMIT:g}. *J_C used*: the estimate "
               "that the steps were taken with (the cost of the episodes that ended in the batch, or the life "

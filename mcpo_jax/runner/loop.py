@@ -19,8 +19,9 @@ grid, on any number of devices or processes.
    and handed to the callbacks (the progress display is one); a chunk of K updates is the same scan as K steps
    of one scan, so a resumed run equals an uninterrupted one bit for bit;
 5. :func:`finish`: the final evaluation (``eval_episodes > 0``: the stochastic policy of every row on
-   ``eval_episodes`` episodes with every risk set to 0, ``task``, and with the true risk, ``eval``, keys
-   ``fold_in(PRNGKey(seed0 + k), EVAL_SALT)`` at every point), the result, and the run folder's files
+   ``eval_episodes`` episodes with every risk set to 0, ``task``, with the true risk, ``eval``, and the mean
+   action at the true risk, ``mean``; keys split from ``fold_in(PRNGKey(seed0 + k), EVAL_SALT)`` at every
+   point), the result, and the run folder's files
    (:mod:`mcpo_jax.runner.folder`). Only process 0 writes.
 
 Ctrl-C stops at once and SIGTERM at the end of the chunk under way, each with :class:`Interrupted`

@@ -69,10 +69,11 @@ def _first_episode_shares(done: np.ndarray, unsafe: np.ndarray) -> tuple[float, 
     return float(np.mean(first)), float(np.mean(every))
 
 
-def test_reset_each_iteration_takes_j_c_from_each_envs_first_episode():
+def test_reset_each_iteration_takes_j_c_and_the_log_from_each_envs_first_episode():
     """With falls, an env whose first episode ends early starts a second, which ends in the 12-step batch only
-    by a fall: J_C of every ended episode reads high. The estimate of the first update is set against the first
-    episodes of an independent batch of the same (initial) policy, and the all-episodes share is far from it."""
+    by a fall: J_C of every ended episode reads high. The estimate of the first update and its logged unsafe
+    probability are set against the first episodes of an independent batch of the same (initial) policy, and
+    the all-episodes share is far from them."""
     num_envs = 16384
     config = Config(algo="cpo", num_envs=num_envs, num_steps=MAX_STEPS, num_iterations=1, value_minibatches=1,
                     value_epochs=1, cg_iters=1, line_search_steps=1, hidden=(4,), reset_each_iteration=True)
@@ -90,4 +91,6 @@ def test_reset_each_iteration_takes_j_c_from_each_envs_first_episode():
     first, every = _first_episode_shares(done, unsafe)
     se = np.sqrt(first * (1 - first) / num_envs)
     assert abs(float(metrics["cost_estimate"]) - first) < 4 * np.sqrt(2) * se, (metrics["cost_estimate"], first)
-    assert float(metrics["unsafe_prob"]) - first > 6 * se and every - first > 6 * se, (metrics["unsafe_prob"], every)
+    assert abs(float(metrics["unsafe_prob"]) - first) < 4 * np.sqrt(2) * se, (metrics["unsafe_prob"], first)
+    assert int(metrics["num_episodes"]) == num_envs  # one per env
+    assert every - first > 6 * se, (every, first)

@@ -115,6 +115,8 @@ def test_mcpo_stays_exactly_invariant_to_the_unsafe_reward_with_both_options() -
     ({"head_bootstrap": "td"}, "head_bootstrap must be one of"),
     ({"algo": "cpo", "head_bootstrap": "lambda_return"}, "head_bootstrap is the target of MCPO's bootstrap head"),
     ({"value_model": "scalar", "head_bootstrap": "lambda_return"}, "head_bootstrap is the target"),
+    ({"advantage": "unmasked_gae", "head_bootstrap": "lambda_return"}, "needs advantage='gae'"),
+    ({"advantage": "masked_mc", "head_bootstrap": "lambda_return"}, "got advantage='masked_mc'"),
     ({"value_hidden": (0,)}, "value_hidden must be None"),
     ({"value_hidden": ()}, "value_hidden must be None"),
 ])

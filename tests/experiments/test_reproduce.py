@@ -204,6 +204,13 @@ def test_a_finished_experiment_is_not_run_again_and_other_settings_are_refused(
     (["--set", "delta=0.3"], "delta"),
     (["--set", "gamma=2"], "gamma"),
     (["--set", "n_heads"], "FIELD=VALUE"),
+    # a run with fresh episodes every iteration needs batches as long as the env's time limit (1,000 steps)
+    (["--quick", "--only", "locomotion-jc"], r"locomotion-jc's run cpo-episodes at these sizes \(--quick\): "
+                                             r"reset_each_iteration needs num_steps >= the env's max_steps \(1000\)"),
+    (["--only", "velocity/hopper", "--num-steps", "100"], "velocity/hopper's run cpo at these sizes"),
+    # a run's own batch sizes are not overridden silently
+    (["--only", "velocity-jc/hopper", "--iterations", "3"], "--iterations: velocity-jc/hopper's run cpo-episodes "
+                                                            "sets its own iterations"),
 ])
 def test_bad_input_is_one_line_naming_the_field(args: list[str], match: str, tmp_path: Path,
                                                capsys: pytest.CaptureFixture[str]) -> None:
@@ -243,6 +250,13 @@ def test_the_command_selects_the_quick_and_paper_settings(tmp_path: Path, monkey
         0.995, 0.95, 0.01, 32)
     assert [configs[n].delta for n in ("fig3", "fig4", "fig5", "fig7")] == [0.2, 0.2, 0.1, 0.1]
     assert run_config(paper.EXPERIMENTS["fig3"], paper.EXPERIMENTS["fig3"].runs[0], quick).n_heads == 4
+    # a run with its own batch sizes keeps them at paper size and takes the quick ones under --quick
+    jc = paper.VELOCITY_JC["velocity-jc/hopper"]
+    episodes = next(r for r in jc.runs if r.run_id == "cpo-episodes")
+    c = run_config(jc, episodes, settings)
+    assert (c.num_envs, c.num_steps, c.num_iterations) == (32, 1000, 312)
+    c = run_config(jc, episodes, quick)
+    assert (c.num_envs, c.num_steps, c.num_iterations, c.reset_each_iteration) == (32, 50, 4, True)
     fig2 = paper.EXPERIMENTS["fig2"]
     assert all(dict(r.overrides)["random_start"] for r in fig2.runs)
     assert {r.env for r in fig2.runs} == {"LakeWorld", "CoastWorld"}
