@@ -1,10 +1,11 @@
 """Evaluation of trained policies (paper Section 5).
 
 - ``evaluate``: N vmapped episodes with the stochastic policy (or its mean), optionally with every
-  risk set to 0: the paper's *task performance* (Fig. 3c: rho = 0, 10^3 trajectories per seed, all
-  of which complete the task or run out of time).
+  risk set to 0 (the env's risk-free variant): the paper's *task performance* (Fig. 3c, 10^3 trajectories
+  per seed).
 - ``deterministic_trajectory``: the path of the mean action from the start (Fig. 2).
-- ``vector_field``: the mean action on a grid of positions (Fig. 2).
+- ``vector_field``: the mean action on a grid of 2-D positions, for a policy whose observation starts with a
+  position and whose action is a 2-D move (Fig. 2).
 - ``eval_row``: one trained row's final evaluation, as the runner and ``mcpo eval`` report it: the sampled-action
   policy (the policy the constraint is about) with the true risk, the mean-action policy with the true risk, and
   the sampled-action policy with every risk set to 0 (the task performance).
