@@ -235,6 +235,11 @@ def _redraw_sweep(out: Path) -> list[Path]:
     return written
 
 
+#: Batch sizes a run of an experiment may set itself: (Config field, option, ``Settings`` field).
+_RUN_SIZES = (("num_envs", "--num-envs", "num_envs"), ("num_steps", "--num-steps", "num_steps"),
+              ("num_iterations", "--iterations", "iterations"))
+
+
 def cmd_reproduce(args: argparse.Namespace) -> int:
     """``mcpo reproduce``: the selected experiments of Section 5, then ``summary.md``."""
     import dataclasses
@@ -273,13 +278,12 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         exp = paper.EXPERIMENTS[name]
         for r in exp.runs:
             config = run_config(exp, r, settings)
-            own = [option for field, option in (("num_envs", "--num-envs"), ("num_steps", "--num-steps"),
-                                                 ("num_iterations", "--iterations"))
-                   if field in dict(r.config) and option.lstrip("-").replace("-", "_") in changes]
+            # a size the run sets itself (its batches are part of what it tests) is not overridden silently
+            own = [(field, option) for field, option, key in _RUN_SIZES if field in dict(r.config) and key in changes]
             if own and not args.quick:
-                raise ValueError(f"{own[0]}: {name}'s run {r.run_id} sets its own {own[0].lstrip('-')} "
-                                 f"({', '.join(f'{k}={v}' for k, v in r.config if k.startswith('num_'))}); "
-                                 "leave the option out for this experiment")
+                field, option = own[0]
+                raise ValueError(f"{option}: {name}'s run {r.run_id} sets its own {field} "
+                                 f"({dict(r.config)[field]}); leave the option out for this experiment")
             if config.reset_each_iteration or config.stagger_starts:  # the env's time limit decides
                 import envs_jax
                 from mcpo_jax.algo.rollout import check_episode_starts

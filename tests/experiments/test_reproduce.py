@@ -210,7 +210,7 @@ def test_a_finished_experiment_is_not_run_again_and_other_settings_are_refused(
     (["--only", "velocity/hopper", "--num-steps", "100"], "velocity/hopper's run cpo at these sizes"),
     # a run's own batch sizes are not overridden silently
     (["--only", "velocity-jc/hopper", "--iterations", "3"], "--iterations: velocity-jc/hopper's run cpo-episodes "
-                                                            "sets its own iterations"),
+                                                            "sets its own num_iterations \\(312\\)"),
 ])
 def test_bad_input_is_one_line_naming_the_field(args: list[str], match: str, tmp_path: Path,
                                                capsys: pytest.CaptureFixture[str]) -> None:
