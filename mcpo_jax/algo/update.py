@@ -458,9 +458,7 @@ def update(static: Static, hp: HyperParams, env_params: Any, state: TrainState
     est = estimate(static, hp, state, batch, stats)
     policy_params, pinfo = policy_step(static, hp, state.params["policy"], est)
     fitted = fit_values(static, hp, state, est, k_fit)
-    # Fresh episodes every iteration: the log counts the episodes J_C counts, each env's first (a draw of the
-    # current policy's episode; the later ones end in the batch only if short), so it reads what the step aimed at.
-    logged = first_episodes(stats) if static.config.reset_each_iteration else stats
+    logged = first_episodes(stats) if static.config.reset_each_iteration else stats  # the episodes J_C counts
     metrics = dict(episode_metrics(logged), cost_estimate=est.cost_estimate, **pinfo, **fitted.info)
     new_stats = state.obs_stats
     if static.running_obs:  # this rollout's observations join the statistics; the next rollout uses them
